@@ -1,0 +1,236 @@
+"""Heuristic baselines: each is a policy ``act(obs) -> (o, x, y)`` over feasible LPs only.
+
+Every heuristic scores the feasible loading positions of the current item (``obs["mask"]``)
+and takes the lexicographic minimum of its keys, so ties break the same way every time.
+
+- ``random``: uniform over feasible LPs.
+- ``dblf``: deepest-bottom-left-fill (Karabulut & İnceoğlu 2004): min (x, z, y).
+- ``hm``: height-map minimization (Wang & Hauser 2019): min increase of Σ height map.
+- ``br``: boundary rule (Zhao et al. 2020): place side by side with walls and packed boxes —
+  max lateral contact area of the new box, then lowest, then DBL.
+- ``bph``: OnlineBPH (Ha et al. 2017) on the height map: candidate LPs are the corner points
+  of empty maximal spaces (flush with a wall or a higher stack towards -x and -y); the space
+  sorted deepest-bottom-left first, the orientation that fits it best.
+- ``lsah``: least surface area (Hu et al. 2017): min surface area of the packed bounding box.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numba as nb
+import numpy as np
+
+from bpp3d.core.kernels import window_max
+
+
+class Policy:
+    """A packing policy. ``act`` gets a Gymnasium observation and returns ``(o, x, y)``."""
+
+    name = "policy"
+
+    def reset(self, seed: int | None = None) -> None:  # noqa: B027 - optional hook
+        pass
+
+    def act(self, obs) -> tuple[int, int, int]:
+        raise NotImplementedError
+
+
+def _candidates(obs):
+    """Feasible LPs of the current item per orientation: list of (o, a, b, c, xs, ys, z)."""
+    hm = obs["heightmap"]
+    l, w, h = (int(v) for v in obs["items"][0])
+    mask = obs["mask"]
+    out = []
+    for o in (0, 1):
+        if o == 1 and l == w:
+            break
+        a, b = (l, w) if o == 0 else (w, l)
+        if a > hm.shape[0] or b > hm.shape[1]:
+            continue
+        m = mask[o, : hm.shape[0] - a + 1, : hm.shape[1] - b + 1]
+        xs, ys = np.nonzero(m)
+        if len(xs) == 0:
+            continue
+        z = window_max(hm, a, b)[xs, ys]
+        out.append((o, a, b, h, xs, ys, z))
+    return out
+
+
+def _lexmin(cands, keyfn) -> tuple[int, int, int]:
+    """Pick the candidate with the smallest keys (first key most significant)."""
+    keys, os_, xs, ys = [], [], [], []
+    for c in cands:
+        o, _, _, _, x, y, _ = c
+        keys.append(keyfn(c))
+        os_.append(np.full(len(x), o))
+        xs.append(x)
+        ys.append(y)
+    if not keys:
+        return (0, 0, 0)  # no feasible LP: any action ends the episode
+    cols = [np.concatenate([k[i] for k in keys]) for i in range(len(keys[0]))]
+    o = np.concatenate(os_)
+    x = np.concatenate(xs)
+    y = np.concatenate(ys)
+    idx = np.lexsort(tuple(reversed(cols + [o])))[0]
+    return int(o[idx]), int(x[idx]), int(y[idx])
+
+
+class RandomPolicy(Policy):
+    name = "random"
+
+    def __init__(self, seed: int | None = 0):
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, seed=None):
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+
+    def act(self, obs):
+        idx = np.flatnonzero(obs["mask"])
+        if len(idx) == 0:
+            return (0, 0, 0)
+        o, x, y = np.unravel_index(idx[self.rng.integers(len(idx))], obs["mask"].shape)
+        return int(o), int(x), int(y)
+
+
+class DBLF(Policy):
+    """Deepest (min x), then bottom (min z), then left (min y)."""
+
+    name = "dblf"
+
+    def act(self, obs):
+        return _lexmin(_candidates(obs), lambda c: (c[4], c[6], c[5]))
+
+
+class HeightMapMin(Policy):
+    """Wang & Hauser 2019: minimise the increase of the height map's sum, then DBL."""
+
+    name = "hm"
+
+    def act(self, obs):
+        hm = obs["heightmap"].astype(np.int64)
+        S = np.zeros((hm.shape[0] + 1, hm.shape[1] + 1), dtype=np.int64)
+        S[1:, 1:] = hm.cumsum(0).cumsum(1)
+
+        def key(c):
+            _, a, b, h, x, y, z = c
+            under = S[x + a, y + b] - S[x, y + b] - S[x + a, y] + S[x, y]
+            return (a * b * (z + h) - under, z, x, y)
+
+        return _lexmin(_candidates(obs), key)
+
+
+@nb.njit(cache=True)
+def side_contact(hm, xs, ys, z, a, b, c):
+    """Lateral contact area of a box (a×b×c at (x, y, z)) with walls and packed stacks."""
+    L, W = hm.shape
+    out = np.zeros(len(xs), dtype=np.int64)
+    for k in range(len(xs)):
+        x, y, zz = xs[k], ys[k], z[k]
+        s = 0
+        for side in range(4):
+            if side == 0:
+                wall, fixed, lo, hi, alongx = x == 0, x - 1, y, y + b, False
+            elif side == 1:
+                wall, fixed, lo, hi, alongx = x + a == L, x + a, y, y + b, False
+            elif side == 2:
+                wall, fixed, lo, hi, alongx = y == 0, y - 1, x, x + a, True
+            else:
+                wall, fixed, lo, hi, alongx = y + b == W, y + b, x, x + a, True
+            if wall:
+                s += (hi - lo) * c
+                continue
+            for t in range(lo, hi):
+                hh = hm[t, fixed] if alongx else hm[fixed, t]
+                d = hh - zz
+                if d > 0:
+                    s += min(d, c)
+        out[k] = s
+    return out
+
+
+class BoundaryRule(Policy):
+    """Zhao et al. 2020: side by side with what is there — max lateral contact, low, DBL."""
+
+    name = "br"
+
+    def act(self, obs):
+        hm = obs["heightmap"]
+
+        def key(c):
+            _, a, b, h, x, y, z = c
+            return (-side_contact(hm, x, y, z, a, b, h), z, x, y)
+
+        return _lexmin(_candidates(obs), key)
+
+
+class OnlineBPH(Policy):
+    """Ha et al. 2017 on a height map: EMS corner points sorted deepest-bottom-left, best fit.
+
+    A corner point is a feasible LP flush towards -x and -y (a wall, or a stack higher than
+    the LP's z along the footprint's back and left edges). The empty maximal space there
+    extends to the first higher stack along +x and +y; among orientations the one leaving the
+    smallest margin in that space is taken. Without a corner point it falls back to DBL.
+    """
+
+    name = "bph"
+
+    def act(self, obs):
+        hm = obs["heightmap"]
+        L, W = hm.shape
+        cands = _candidates(obs)
+        best, best_key = None, None
+        for o, a, b, h, xs, ys, z in cands:
+            back = (xs == 0) | (hm[np.maximum(xs - 1, 0), ys] > z)
+            left = (ys == 0) | (hm[xs, np.maximum(ys - 1, 0)] > z)
+            corner = back & left
+            for k in np.flatnonzero(corner):
+                x, y, zz = int(xs[k]), int(ys[k]), int(z[k])
+                ex = x
+                while ex < L and hm[ex, y] <= zz:
+                    ex += 1
+                ey = y
+                while ey < W and hm[x, ey] <= zz:
+                    ey += 1
+                margin = min(ex - x - a, ey - y - b)
+                margin = margin if margin >= 0 else L + W  # footprint crosses a higher stack
+                key = (zz, x, y, margin, o)
+                if best_key is None or key < best_key:
+                    best, best_key = (o, x, y), key
+        if best is None:
+            return DBLF().act(obs)
+        return best
+
+
+class LSAH(Policy):
+    """Hu et al. 2017: least surface area of the packed items' bounding box, then DBL."""
+
+    name = "lsah"
+
+    def act(self, obs):
+        hm = obs["heightmap"]
+        occ_x = np.flatnonzero(hm.any(axis=1))
+        occ_y = np.flatnonzero(hm.any(axis=0))
+        X = occ_x[-1] + 1 if len(occ_x) else 0
+        Y = occ_y[-1] + 1 if len(occ_y) else 0
+        Z = int(hm.max())
+
+        def key(c):
+            _, a, b, h, x, y, z = c
+            bx = np.maximum(X, x + a)
+            by = np.maximum(Y, y + b)
+            bz = np.maximum(Z, z + h)
+            return (bx * by + by * bz + bx * bz, z, x, y)
+
+        return _lexmin(_candidates(obs), key)
+
+
+HEURISTICS: dict[str, Callable[..., Policy]] = {
+    "random": RandomPolicy,
+    "dblf": DBLF,
+    "hm": HeightMapMin,
+    "br": BoundaryRule,
+    "bph": OnlineBPH,
+    "lsah": LSAH,
+}

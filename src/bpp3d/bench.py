@@ -1,0 +1,97 @@
+"""``bpp3d bench``: mask time per rule and env steps per second (medians, one core).
+
+Each figure comes with a baseline measured in the same run: the plain-Python reference mask
+(:mod:`bpp3d.stability.reference`, one LP at a time) for the mask.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from bpp3d.core.bin import Bin
+
+
+def bench_scene(resolution: int, items: int = 30, seed: int = 0) -> Bin:
+    """A bin with ~``items`` boxes packed by DBLF under the centroid rule (RS items)."""
+    from bpp3d.agents.heuristics import DBLF
+    from bpp3d.env.env import OnlineBPPEnv
+
+    R = resolution
+    env = OnlineBPPEnv(bin_size=(R, R, R), sequences="rs", stability="centroid")
+    rng = np.random.default_rng(seed)
+    unit = R // 10
+    # small items first so ~30 fit, then the usual mix
+    seq = np.concatenate([rng.integers(1, 4, (items, 3)), rng.integers(1, 6, (200, 3))]) * unit
+    obs, _ = env.reset(options={"sequence": seq})
+    pol = DBLF()
+    while env.state.bin.n < items:
+        obs, _, term, _, _ = env.step(pol.act(obs))
+        if term:
+            break
+    return env.state.bin
+
+
+def _median_time(fn, repeats: int, min_time: float = 0.2) -> float:
+    fn()
+    ts = []
+    t_end = time.perf_counter() + min_time
+    while len(ts) < repeats or time.perf_counter() < t_end:
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+        if len(ts) > 100 * repeats:
+            break
+    return float(np.median(ts))
+
+
+def mask_times(rules=("none", "heuristic", "centroid"), resolutions=(10, 100),
+               reference: bool = True) -> dict:
+    from bpp3d.stability.reference import reference_mask
+    from bpp3d.stability.rules import get_rule
+
+    out: dict = {"mask_ms": {}, "reference_mask_ms": {}, "scene_items": {}}
+    for R in resolutions:
+        b = bench_scene(R)
+        out["scene_items"][str(R)] = b.n
+        item = np.array([3, 2, 2]) * (R // 10)
+        for name in rules:
+            rule = get_rule(name)
+            m = np.zeros((2, R, R), np.uint8)
+            z = np.empty((2, R, R), np.int32)
+            t = _median_time(lambda: rule.mask(b, item, m, z), 200)
+            out["mask_ms"].setdefault(name, {})[str(R)] = t * 1e3
+            if reference and name in ("none", "heuristic", "centroid"):
+                tr = _median_time(lambda: reference_mask(b, item, name), 3, 0.0)
+                out["reference_mask_ms"].setdefault(name, {})[str(R)] = tr * 1e3
+    return out
+
+
+def env_steps_per_s(resolution: int, seconds: float = 2.0, stability="centroid") -> float:
+    from bpp3d.env.env import OnlineBPPEnv
+
+    R = resolution
+    env = OnlineBPPEnv(bin_size=(R, R, R), sequences="rs", stability=stability)
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    steps = 0
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        idx = np.flatnonzero(obs["mask"])
+        a = np.unravel_index(idx[rng.integers(len(idx))], obs["mask"].shape)
+        obs, _, term, trunc, _ = env.step(a)
+        steps += 1
+        if term or trunc:
+            obs, _ = env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
+def run(quick: bool = False) -> dict:
+    res = mask_times()
+    secs = 0.5 if quick else 2.0
+    res["env_steps_per_s"] = {str(R): env_steps_per_s(R, secs) for R in (10, 100)}
+    res["speedup_vs_reference"] = {
+        rule: {R: res["reference_mask_ms"][rule][R] / v for R, v in d.items()}
+        for rule, d in res["mask_ms"].items() if rule in res["reference_mask_ms"]}
+    return res

@@ -1,0 +1,175 @@
+"""The ``bpp3d`` command line. Bad input gives one line on stderr and exit code 2."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="bpp3d — online 3D bin packing for palletizing robots.")
+
+
+class UserError(Exception):
+    """An input problem: reported as one line, exit code 2."""
+
+
+def _fail(msg: str) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(2)
+
+
+def _dataset(name: str, resolution: int, nonunit: bool = False):
+    """A named test set (rs/cut1/cut2, 2000 sequences) or a sequence file."""
+    from bpp3d.core import datasets
+
+    if name in datasets.KINDS:
+        if resolution in (10, 100):
+            return datasets.test_set(name, resolution, nonunit=nonunit)
+        return datasets.generate(name, datasets.TEST_SET_COUNT, resolution,
+                                 datasets.TEST_SET_SEEDS[name], nonunit=nonunit)
+    p = Path(name)
+    if not p.exists():
+        raise UserError(f"unknown dataset {name!r}: not one of {', '.join(datasets.KINDS)} "
+                        f"and no such file")
+    return datasets.load(p, bin_size=(resolution,) * 3)
+
+
+def _run(fn):
+    """Run ``fn`` turning expected errors into one line and exit code 2."""
+    from bpp3d.core.datasets import DatasetError
+
+    try:
+        return fn()
+    except typer.Exit:
+        raise
+    except (UserError, DatasetError, ValueError, FileNotFoundError, IsADirectoryError,
+            PermissionError) as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        _fail(msg)
+    except KeyboardInterrupt:
+        _fail("interrupted")
+
+
+@app.command()
+def generate(
+    kind: str = typer.Option(..., "--kind", help="rs | cut1 | cut2"),
+    count: int = typer.Option(2000, "--count", min=1),
+    resolution: int = typer.Option(10, "--resolution", help="bin R×R×R"),
+    seed: int = typer.Option(0, "--seed"),
+    nonunit: bool = typer.Option(False, "--nonunit", help="non-unit item sizes (section 5.4)"),
+    output: Path = typer.Option(..., "-o", "--output", help="FILE.npz | .json | .csv | .pt"),
+):
+    """Generate a benchmark sequence set (section 4.2)."""
+    def go():
+        from bpp3d.core import datasets
+
+        ss = datasets.generate(kind, count, resolution, seed, nonunit=nonunit)
+        datasets.save(ss, output)
+        n = sum(len(s) for s in ss.sequences)
+        typer.echo(f"wrote {len(ss)} {kind} sequences ({n} items, bin {ss.bin_size}) to {output}")
+    _run(go)
+
+
+@app.command()
+def evaluate(
+    policy: str = typer.Option("dblf", "--policy", help="heuristic name, pretrained:NAME or PATH"),
+    dataset: str = typer.Option("rs", "--dataset", help="rs | cut1 | cut2 | FILE"),
+    resolution: int = typer.Option(10, "--resolution"),
+    stability: str = typer.Option("centroid", "--stability", help="feasibility rule"),
+    episodes: Optional[int] = typer.Option(None, "--episodes", min=1),
+    seed: int = typer.Option(0, "--seed"),
+    workers: int = typer.Option(1, "--workers", min=1),
+    nonunit: bool = typer.Option(False, "--nonunit"),
+    save_placements: Optional[Path] = typer.Option(None, "--save-placements"),
+    json_out: Optional[Path] = typer.Option(None, "--json"),
+):
+    """Pack a test set with a policy; report utilization, items and decision time."""
+    def go():
+        from rich.console import Console
+        from rich.progress import Progress
+        from rich.table import Table
+
+        from bpp3d.agents.registry import get_policy
+        from bpp3d.evaluate import evaluate as run_eval, placements_jsonl, write_atomic
+        from bpp3d.stability.rules import get_rule
+
+        get_policy(policy)
+        get_rule(stability)
+        ss = _dataset(dataset, resolution, nonunit)
+        n = len(ss) if episodes is None else min(episodes, len(ss))
+        with Progress(transient=True, console=Console(stderr=True)) as prog:
+            task = prog.add_task(f"{policy} on {dataset}", total=n)
+            res = run_eval(policy, ss, rule=stability, episodes=n, seed=seed, workers=workers,
+                           record=save_placements is not None,
+                           progress=lambda k: prog.advance(task, k))
+        s = res["summary"]
+        s["dataset"] = dataset
+        t = Table(title=f"{policy} · {dataset} · {s['bin']} · {stability} · {n} episodes")
+        for c in ("utilization", "items", "decision ms (median)", "decision ms (p99)"):
+            t.add_column(c, justify="right")
+        t.add_row(f"{100 * s['utilization_mean']:.1f}% ± {100 * s['utilization_std']:.1f}",
+                  f"{s['items_mean']:.1f} ± {s['items_std']:.1f}",
+                  f"{s['decision_ms_median']:.3f}", f"{s['decision_ms_p99']:.3f}")
+        Console().print(t)
+        if save_placements is not None:
+            write_atomic(str(save_placements), placements_jsonl(res["episodes"], s["bin"]))
+        if json_out is not None:
+            write_atomic(str(json_out), json.dumps(s, indent=2) + "\n")
+    _run(go)
+
+
+@app.command()
+def bench(
+    json_out: Optional[Path] = typer.Option(None, "--json"),
+    quick: bool = typer.Option(False, "--quick", help="shorter env timing"),
+):
+    """Mask time per rule (10×10, 100×100, ~30 items) and env steps/s; medians, one core."""
+    def go():
+        from rich.console import Console
+        from rich.table import Table
+
+        from bpp3d import bench as B
+
+        r = B.run(quick=quick)
+        t = Table(title="feasibility mask, ms (median) — speed-up vs plain-Python reference")
+        t.add_column("rule")
+        for R in ("10", "100"):
+            t.add_column(f"{R}×{R}", justify="right")
+        for rule, d in r["mask_ms"].items():
+            sp = r["speedup_vs_reference"].get(rule, {})
+            t.add_row(rule, *(f"{d[R]:.4f} (×{sp.get(R, float('nan')):.0f})" for R in ("10", "100")))
+        c = Console()
+        c.print(t)
+        c.print(f"scene items: {r['scene_items']}")
+        c.print("env steps/s (random feasible actions): "
+                + ", ".join(f"{R}×{R}: {v:,.0f}" for R, v in r["env_steps_per_s"].items()))
+        if json_out is not None:
+            from bpp3d.evaluate import write_atomic
+
+            write_atomic(str(json_out), json.dumps(r, indent=2) + "\n")
+    _run(go)
+
+
+@app.command()
+def demo(
+    episodes: int = typer.Option(50, "--episodes", min=1),
+    out: Path = typer.Option(Path("out"), "--out", help="folder for the picture"),
+):
+    """Pack RS sequences with the best available policy and with dblf; draw a bin."""
+    def go():
+        from bpp3d.demo import run_demo
+
+        run_demo(episodes, out)
+    _run(go)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

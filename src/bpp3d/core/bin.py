@@ -1,0 +1,189 @@
+"""The bin: an integer L×W×H grid with a height map and the list of placed boxes (section 3.1).
+
+Placing item ``(l, w, h)`` with orientation ``o`` (0: ``l`` along x, 1: ``w`` along x) at LP
+``(x, y)`` puts its front-left-bottom corner at ``z = max`` height over the footprint and
+raises the footprint to ``z + h``. Copy and undo cost one small array copy each.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from bpp3d.core.kernels import window_max
+
+MIN_SIDE, MAX_SIDE = 5, 200
+
+
+class InfeasiblePlacement(ValueError):
+    """A placement leaves the bin or rises over its top."""
+
+
+@dataclass(frozen=True)
+class Placement:
+    """One placed box, in grid units."""
+
+    item: tuple[int, int, int]
+    size: tuple[int, int, int]
+    pos: tuple[int, int, int]
+    orientation: int
+    mass: float
+
+    def to_dict(self) -> dict:
+        return {"item": list(self.item), "size": list(self.size), "pos": list(self.pos),
+                "orientation": self.orientation, "mass": self.mass}
+
+
+def oriented(item, o: int) -> tuple[int, int, int]:
+    """Placed size of ``item`` under orientation ``o`` (the two horizontal orientations)."""
+    l, w, h = int(item[0]), int(item[1]), int(item[2])
+    return (l, w, h) if o == 0 else (w, l, h)
+
+
+def check_bin_size(size) -> tuple[int, int, int]:
+    """Validate a bin size: three integers in [5, 200]."""
+    try:
+        vals = tuple(int(v) for v in size)
+    except (TypeError, ValueError):
+        raise ValueError(f"bin size must be three integers, got {size!r}") from None
+    if len(vals) != 3 or any(float(v) != float(s) for v, s in zip(vals, size)):
+        raise ValueError(f"bin size must be three integers, got {size!r}")
+    if any(v < MIN_SIDE or v > MAX_SIDE for v in vals):
+        raise ValueError(f"bin sides must be in [{MIN_SIDE}, {MAX_SIDE}], got {vals}")
+    return vals
+
+
+class Bin:
+    """Height map plus placed boxes. Boxes are rows ``[x, y, z, l, w, h]`` of placed sizes."""
+
+    __slots__ = ("L", "W", "H", "heightmap", "boxes", "orient", "items", "mass", "volume",
+                 "n", "packed_volume", "_undo")
+
+    def __init__(self, L: int = 10, W: int = 10, H: int = 10):
+        self.L, self.W, self.H = check_bin_size((L, W, H))
+        cap = 64
+        self.heightmap = np.zeros((self.L, self.W), dtype=np.int32)
+        self.boxes = np.zeros((cap, 6), dtype=np.int32)
+        self.orient = np.zeros(cap, dtype=np.int8)
+        self.items = np.zeros((cap, 3), dtype=np.int32)
+        self.mass = np.zeros(cap, dtype=np.float64)
+        self.volume = np.zeros(cap, dtype=np.float64)
+        self.n = 0
+        self.packed_volume = 0.0
+        self._undo: list[np.ndarray] = []
+
+    # -- queries -----------------------------------------------------------------------
+    @property
+    def size(self) -> tuple[int, int, int]:
+        return (self.L, self.W, self.H)
+
+    @property
+    def utilization(self) -> float:
+        """Packed volume / bin volume (true volumes where items carry them, section 5.4)."""
+        return self.packed_volume / (self.L * self.W * self.H)
+
+    def z_at(self, x: int, y: int, a: int, b: int) -> int:
+        return int(self.heightmap[x:x + a, y:y + b].max())
+
+    def fits(self, item, o: int, x: int, y: int) -> bool:
+        """Containment only: the footprint inside the bin and the top not over H."""
+        a, b, h = oriented(item, o)
+        if o not in (0, 1) or x < 0 or y < 0 or x + a > self.L or y + b > self.W or h <= 0:
+            return False
+        return self.z_at(x, y, a, b) + h <= self.H
+
+    def placements(self) -> list[Placement]:
+        return [self.placement(i) for i in range(self.n)]
+
+    def placement(self, i: int) -> Placement:
+        bx = self.boxes[i]
+        return Placement(tuple(int(v) for v in self.items[i]), (int(bx[3]), int(bx[4]), int(bx[5])),
+                         (int(bx[0]), int(bx[1]), int(bx[2])), int(self.orient[i]),
+                         float(self.mass[i]))
+
+    def placement_heights(self, item, o: int) -> np.ndarray:
+        """z of every LP for one orientation, shape (L-a+1, W-b+1)."""
+        a, b, _ = oriented(item, o)
+        return window_max(self.heightmap, a, b)
+
+    # -- updates -----------------------------------------------------------------------
+    def _grow(self) -> None:
+        cap = 2 * self.boxes.shape[0]
+        for name in ("boxes", "orient", "items", "mass", "volume"):
+            old = getattr(self, name)
+            new = np.zeros((cap,) + old.shape[1:], dtype=old.dtype)
+            new[: old.shape[0]] = old
+            setattr(self, name, new)
+
+    def place(self, item, o: int, x: int, y: int, *, mass: float | None = None,
+              volume: float | None = None) -> Placement:
+        """Place ``item`` with orientation ``o`` at LP ``(x, y)``; containment is checked.
+
+        Stability is the rules' business (:mod:`bpp3d.stability`), not the bin's.
+        """
+        l, w, h = int(item[0]), int(item[1]), int(item[2])
+        o, x, y = int(o), int(x), int(y)
+        a, b = (l, w) if o == 0 else (w, l)
+        if o not in (0, 1) or min(l, w, h) <= 0 or x < 0 or y < 0 \
+                or x + a > self.L or y + b > self.W:
+            raise InfeasiblePlacement(
+                f"item {(l, w, h)} orientation {o} at ({x}, {y}) leaves the bin {self.size}")
+        patch = self.heightmap[x:x + a, y:y + b]
+        z = int(patch.max())
+        if z + h > self.H:
+            raise InfeasiblePlacement(
+                f"item {(l, w, h)} orientation {o} at ({x}, {y}) rises to {z + h} over the "
+                f"bin's height {self.H}")
+        if self.n == self.boxes.shape[0]:
+            self._grow()
+        i = self.n
+        vol = float(a * b * h) if volume is None else float(volume)
+        m = vol if mass is None else float(mass)
+        self.boxes[i] = (x, y, z, a, b, h)
+        self.orient[i] = o
+        self.items[i] = (l, w, h)
+        self.mass[i] = m
+        self.volume[i] = vol
+        self._undo.append(patch.copy())
+        patch[...] = z + h
+        self.n += 1
+        self.packed_volume += vol
+        return Placement((l, w, h), (a, b, h), (x, y, z), o, m)
+
+    def undo(self) -> Placement:
+        """Remove the last placed box and restore the height map under it."""
+        if self.n == 0:
+            raise IndexError("undo on an empty bin")
+        self.n -= 1
+        i = self.n
+        p = self.placement(i)
+        x, y, _, a, b, _ = (int(v) for v in self.boxes[i])
+        self.heightmap[x:x + a, y:y + b] = self._undo.pop()
+        self.packed_volume -= float(self.volume[i])
+        if self.n == 0:
+            self.packed_volume = 0.0
+        return p
+
+    def copy(self) -> "Bin":
+        c = Bin.__new__(Bin)
+        c.L, c.W, c.H = self.L, self.W, self.H
+        c.heightmap = self.heightmap.copy()
+        c.boxes = self.boxes.copy()
+        c.orient = self.orient.copy()
+        c.items = self.items.copy()
+        c.mass = self.mass.copy()
+        c.volume = self.volume.copy()
+        c.n = self.n
+        c.packed_volume = self.packed_volume
+        c._undo = list(self._undo)  # patches are never mutated, sharing them is safe
+        return c
+
+    def reset(self) -> None:
+        self.heightmap[:] = 0
+        self.n = 0
+        self.packed_volume = 0.0
+        self._undo.clear()
+
+    def __repr__(self) -> str:
+        return f"Bin({self.L}x{self.W}x{self.H}, {self.n} boxes, {100 * self.utilization:.1f}%)"

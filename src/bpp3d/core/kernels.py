@@ -1,0 +1,241 @@
+"""Numba kernels for the packing model's hot paths (section 3.1, 3.2).
+
+All kernels work on one orientation of the current item: a footprint of ``a`` cells along x
+and ``b`` cells along y, height ``h``. A loading position (LP) ``(x, y)`` is the front-left-bottom
+corner of the footprint; the item rests at ``z = max(heightmap[x:x+a, y:y+b])``.
+
+Boxes are rows ``[x, y, z, l, w, h]`` of placed sizes (an int32 array with ``n`` valid rows).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+RULE_NONE = 0
+RULE_HEURISTIC = 1
+RULE_CENTROID = 2
+
+_EPS = 1e-9
+
+
+@nb.njit(cache=True, inline="always")
+def _sliding_max_1d(src: np.ndarray, k: int, dst: np.ndarray) -> None:
+    """Max over every window of length ``k`` (van Herk / Gil-Werman, O(n))."""
+    n = src.shape[0]
+    m = n - k + 1
+    if k == 1:
+        for i in range(m):
+            dst[i] = src[i]
+        return
+    g = np.empty(n, dtype=src.dtype)  # prefix max inside blocks of k
+    s = np.empty(n, dtype=src.dtype)  # suffix max inside blocks of k
+    for i in range(n):
+        if i % k == 0:
+            g[i] = src[i]
+        else:
+            g[i] = max(g[i - 1], src[i])
+    for i in range(n - 1, -1, -1):
+        if i == n - 1 or (i + 1) % k == 0:
+            s[i] = src[i]
+        else:
+            s[i] = max(s[i + 1], src[i])
+    for i in range(m):
+        dst[i] = max(s[i], g[i + k - 1])
+
+
+@nb.njit(cache=True)
+def window_max(hm: np.ndarray, a: int, b: int) -> np.ndarray:
+    """``z[x, y] = max(hm[x:x+a, y:y+b])`` for every LP, shape (L-a+1, W-b+1)."""
+    L, W = hm.shape
+    mx = L - a + 1
+    my = W - b + 1
+    tmp = np.empty((mx, W), dtype=hm.dtype)
+    col = np.empty(L, dtype=hm.dtype)
+    out_col = np.empty(mx, dtype=hm.dtype)
+    for y in range(W):
+        for x in range(L):
+            col[x] = hm[x, y]
+        _sliding_max_1d(col, a, out_col)
+        for x in range(mx):
+            tmp[x, y] = out_col[x]
+    out = np.empty((mx, my), dtype=hm.dtype)
+    for x in range(mx):
+        _sliding_max_1d(tmp[x], b, out[x])
+    return out
+
+
+@nb.njit(cache=True)
+def _strictly_inside_hull(px: float, py: float, pts: np.ndarray, m: int) -> bool:
+    """True iff (px, py) lies strictly inside the convex hull of ``pts[:m]``.
+
+    A point is strictly interior iff the directions from it to the hull points leave no
+    angular gap of π or more (a gap ≥ π means a line through the point has every hull point on
+    one closed side, i.e. the point is outside or on the boundary).
+    """
+    ang = np.empty(m, dtype=np.float64)
+    k = 0
+    for i in range(m):
+        dx = pts[i, 0] - px
+        dy = pts[i, 1] - py
+        if abs(dx) < _EPS and abs(dy) < _EPS:
+            continue
+        ang[k] = math.atan2(dy, dx)
+        k += 1
+    if k < 3:
+        return False
+    a = np.sort(ang[:k])
+    max_gap = a[0] + 2.0 * math.pi - a[k - 1]
+    for i in range(1, k):
+        g = a[i] - a[i - 1]
+        if g > max_gap:
+            max_gap = g
+    return max_gap < math.pi - 1e-7
+
+
+@nb.njit(cache=True)
+def sorted_tops(boxes: np.ndarray, n: int):
+    """Indices of the first ``n`` boxes sorted by top height, and those tops."""
+    tops = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        tops[i] = boxes[i, 2] + boxes[i, 5]
+    order = np.argsort(tops, kind="mergesort")
+    return order, tops[order]
+
+
+@nb.njit(cache=True)
+def centroid_supported(
+    x: int, y: int, a: int, b: int, z: int,
+    boxes: np.ndarray, order: np.ndarray, tops_sorted: np.ndarray, pts: np.ndarray,
+) -> bool:
+    """Supported-centroid test for one LP (section 3.2, fig. 3).
+
+    Stable when the item stands on the floor, when its centroid's projection lies strictly
+    inside one supporting top face, or strictly inside the convex hull of all contact regions
+    (the parts of the footprint covered by top faces at height ``z``).
+    """
+    if z == 0:
+        return True
+    cx = x + 0.5 * a
+    cy = y + 0.5 * b
+    lo = np.searchsorted(tops_sorted, z, side="left")
+    hi = np.searchsorted(tops_sorted, z, side="right")
+    m = 0
+    for t in range(lo, hi):
+        j = order[t]
+        rx0 = max(x, boxes[j, 0])
+        rx1 = min(x + a, boxes[j, 0] + boxes[j, 3])
+        if rx1 <= rx0:
+            continue
+        ry0 = max(y, boxes[j, 1])
+        ry1 = min(y + b, boxes[j, 1] + boxes[j, 4])
+        if ry1 <= ry0:
+            continue
+        if rx0 < cx - _EPS and cx + _EPS < rx1 and ry0 < cy - _EPS and cy + _EPS < ry1:
+            return True
+        pts[m, 0] = rx0
+        pts[m, 1] = ry0
+        pts[m + 1, 0] = rx1
+        pts[m + 1, 1] = ry0
+        pts[m + 2, 0] = rx1
+        pts[m + 2, 1] = ry1
+        pts[m + 3, 0] = rx0
+        pts[m + 3, 1] = ry1
+        m += 4
+    if m < 8:
+        return False
+    return _strictly_inside_hull(cx, cy, pts, m)
+
+
+@nb.njit(cache=True)
+def support_stats(
+    x: int, y: int, a: int, b: int, z: int,
+    boxes: np.ndarray, order: np.ndarray, tops_sorted: np.ndarray,
+) -> int:
+    """Supported bottom area (cells) of the LP: footprint covered by top faces at height z."""
+    lo = np.searchsorted(tops_sorted, z, side="left")
+    hi = np.searchsorted(tops_sorted, z, side="right")
+    area = 0
+    for t in range(lo, hi):
+        j = order[t]
+        rx = min(x + a, boxes[j, 0] + boxes[j, 3]) - max(x, boxes[j, 0])
+        if rx <= 0:
+            continue
+        ry = min(y + b, boxes[j, 1] + boxes[j, 4]) - max(y, boxes[j, 1])
+        if ry <= 0:
+            continue
+        area += rx * ry
+    return area
+
+
+@nb.njit(cache=True)
+def mask_one(
+    hm: np.ndarray, boxes: np.ndarray, n: int, a: int, b: int, h: int, H: int,
+    rule: int, params: np.ndarray, mask: np.ndarray, zout: np.ndarray,
+) -> int:
+    """Fill ``mask[x, y]`` (uint8) and ``zout[x, y]`` for one orientation; return #feasible.
+
+    ``params`` for the heuristic rule: [r4, r3, r_any] support ratios (Zhao 2020: 0.6, 0.8, 0.95)
+    needing 4 corners, 3 corners, or none. Cells where the footprint leaves the bin get mask 0
+    and z = -1.
+    """
+    L, W = hm.shape
+    mask[:, :] = 0
+    zout[:, :] = -1
+    if a > L or b > W or h > H:
+        return 0
+    z = window_max(hm, a, b)
+    order, tops_sorted = sorted_tops(boxes, n)
+    pts = np.empty((4 * n + 4, 2), dtype=np.float64)
+    mx = L - a + 1
+    my = W - b + 1
+    count = 0
+    ab = a * b
+    for x in range(mx):
+        for y in range(my):
+            zz = z[x, y]
+            zout[x, y] = zz
+            if zz + h > H:
+                continue
+            ok = True
+            if zz > 0:
+                if rule == RULE_HEURISTIC:
+                    area = support_stats(x, y, a, b, zz, boxes, order, tops_sorted)
+                    ratio = area / ab
+                    corners = 0
+                    if hm[x, y] == zz:
+                        corners += 1
+                    if hm[x + a - 1, y] == zz:
+                        corners += 1
+                    if hm[x, y + b - 1] == zz:
+                        corners += 1
+                    if hm[x + a - 1, y + b - 1] == zz:
+                        corners += 1
+                    ok = (
+                        (ratio >= params[0] - 1e-12 and corners == 4)
+                        or (ratio >= params[1] - 1e-12 and corners >= 3)
+                        or ratio >= params[2] - 1e-12
+                    )
+                elif rule == RULE_CENTROID:
+                    ok = centroid_supported(x, y, a, b, zz, boxes, order, tops_sorted, pts)
+            if ok:
+                mask[x, y] = 1
+                count += 1
+    return count
+
+
+@nb.njit(cache=True)
+def full_mask(
+    hm: np.ndarray, boxes: np.ndarray, n: int, l: int, w: int, h: int, H: int,
+    rule: int, params: np.ndarray, mask: np.ndarray, zout: np.ndarray,
+) -> int:
+    """Mask M[o, x, y] for both horizontal orientations (o=0: l along x; o=1: w along x)."""
+    c0 = mask_one(hm, boxes, n, l, w, h, H, rule, params, mask[0], zout[0])
+    if l == w:
+        mask[1, :, :] = mask[0]
+        zout[1, :, :] = zout[0]
+        return 2 * c0
+    c1 = mask_one(hm, boxes, n, w, l, h, H, rule, params, mask[1], zout[1])
+    return c0 + c1

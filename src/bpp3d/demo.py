@@ -1,0 +1,52 @@
+"""``bpp3d demo``: the best available policy against DBLF on RS sequences, plus a picture."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+# Preference order: a trained model once one ships (issue: agent), else the strongest heuristic
+# on the RS test set (docs/RESULTS.md, "Heuristic baselines").
+PREFERENCE = ("pretrained:rs-10", "br")
+
+
+def best_policy() -> str:
+    from bpp3d.agents.registry import get_policy
+
+    for name in PREFERENCE:
+        try:
+            get_policy(name)
+            return name
+        except ValueError:
+            continue
+    return "dblf"
+
+
+def run_demo(episodes: int, out: Path) -> dict:
+    from rich.console import Console
+    from rich.table import Table
+
+    from bpp3d.core import datasets
+    from bpp3d.env.viewer import save_png
+    from bpp3d.evaluate import evaluate
+
+    console = Console()
+    ss = datasets.test_set("rs", 10)
+    best = best_policy()
+    rows = {}
+    for name in dict.fromkeys((best, "dblf")):
+        rows[name] = evaluate(name, ss, rule="centroid", episodes=episodes, record=True)
+    t = Table(title=f"RS 10×10×10, first {episodes} test sequences, centroid rule")
+    for c in ("policy", "utilization", "items", "decision ms (median)"):
+        t.add_column(c, justify="right")
+    for name, r in rows.items():
+        s = r["summary"]
+        t.add_row(name, f"{100 * s['utilization_mean']:.1f}%", f"{s['items_mean']:.1f}",
+                  f"{s['decision_ms_median']:.3f}")
+    console.print(t)
+    out.mkdir(parents=True, exist_ok=True)
+    ep = rows[best]["episodes"][0]
+    png = out / "demo_bin.png"
+    save_png((10, 10, 10), ep.placements, png,
+             title=f"{best}: {100 * ep.utilization:.1f}% with {ep.items} items")
+    console.print(f"picture of the first bin packed by {best}: {png}")
+    return {k: v["summary"] for k, v in rows.items()}

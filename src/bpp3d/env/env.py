@@ -1,0 +1,128 @@
+"""``bpp3d/OnlineBPP-v0``: the online packing MDP of section 3.1 as a Gymnasium environment.
+
+Observation: ``heightmap`` (L×W), ``items`` (k×3, the current item first, zero-padded) and
+``mask`` (2×L×W). Action: ``(o, x, y)`` in ``MultiDiscrete([2, L, W])``. Reward 10·l·w·h/(L·W·H)
+per placed item (section 3.3). The episode ends when the current item has no feasible
+placement or the sequence runs out; an infeasible action ends it with reward 0 and
+``info["invalid"] = True``. Masks follow sb3-contrib: ``action_masks()`` returns the flat
+concatenation of per-dimension masks ``[o(2) | x(L) | y(W)]``; the joint mask is ``obs["mask"]``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from bpp3d.core.bin import Bin, check_bin_size
+from bpp3d.env.generator import SequenceGenerator, sequence_with_volumes
+from bpp3d.env.reward import VolumeReward
+from bpp3d.env.types import State
+from bpp3d.stability.rules import get_rule
+
+
+class OnlineBPPEnv(gym.Env):
+    """Online 3D-BPP with a feasibility mask (sections 3.1–3.3)."""
+
+    metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
+
+    def __init__(self, bin_size=(10, 10, 10), sequences="rs", lookahead: int = 1,
+                 stability="centroid", reward_alpha: float = 10.0, nonunit: bool = False,
+                 render_mode: str | None = None, resolution: int | None = None):
+        if resolution is not None:
+            bin_size = (resolution, resolution, resolution)
+        self.L, self.W, self.H = check_bin_size(bin_size)
+        if int(lookahead) < 1:
+            raise ValueError(f"lookahead must be ≥ 1, got {lookahead}")
+        self.k = int(lookahead)
+        self.rule = get_rule(stability)
+        self.reward_fn = VolumeReward(reward_alpha)
+        self.generator = SequenceGenerator(sequences, (self.L, self.W, self.H), nonunit)
+        self.render_mode = render_mode
+        side = max(self.L, self.W, self.H)
+        self.observation_space = spaces.Dict({
+            "heightmap": spaces.Box(0, self.H, (self.L, self.W), dtype=np.int32),
+            "items": spaces.Box(0, side, (self.k, 3), dtype=np.int32),
+            "mask": spaces.Box(0, 1, (2, self.L, self.W), dtype=np.uint8),
+        })
+        self.action_space = spaces.MultiDiscrete([2, self.L, self.W])
+        self._bin_volume = float(self.L * self.W * self.H)
+        self._z = np.empty((2, self.L, self.W), dtype=np.int32)
+        self.state: State | None = None
+        self.mask_ms = 0.0  # time of the last mask computation, part of a decision's cost
+
+    # -- helpers -------------------------------------------------------------------------
+    def _update_mask(self) -> int:
+        s = self.state
+        if s.done:
+            s.mask[:] = 0
+            return 0
+        t0 = time.perf_counter()
+        self.rule.mask(s.bin, s.sequence[s.index], s.mask, self._z)
+        self.mask_ms = (time.perf_counter() - t0) * 1e3
+        return int(s.mask.any())
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        s = self.state
+        return {"heightmap": s.bin.heightmap.copy(), "items": s.visible(), "mask": s.mask.copy()}
+
+    def _info(self, **extra) -> dict[str, Any]:
+        s = self.state
+        info = {"utilization": s.bin.utilization, "items": s.bin.n}
+        info.update(extra)
+        return info
+
+    # -- Gymnasium API -------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start an episode; ``options={"sequence": items}`` packs a given sequence."""
+        super().reset(seed=seed)
+        options = options or {}
+        if "sequence" in options:
+            seq = np.asarray(options["sequence"], dtype=np.int32).reshape(-1, 3)
+            vol = np.asarray(options.get("volumes", np.prod(seq.astype(np.float64), axis=1)),
+                             dtype=np.float64)
+        elif "seqset" in options:
+            seq, vol = sequence_with_volumes(options["seqset"], int(options.get("index", 0)))
+        else:
+            seq, vol = self.generator(self.np_random)
+        self.state = State(Bin(self.L, self.W, self.H), seq, vol, 0,
+                           np.zeros((2, self.L, self.W), dtype=np.uint8), self.k)
+        self._update_mask()
+        return self._obs(), self._info()
+
+    def step(self, action):
+        s = self.state
+        if s is None:
+            raise RuntimeError("call reset() before step()")
+        try:
+            o, x, y = action
+            o, x, y = int(o), int(x), int(y)
+        except (TypeError, ValueError):
+            return self._obs(), 0.0, True, False, self._info(invalid=True)
+        if s.done or not (0 <= o < 2 and 0 <= x < self.L and 0 <= y < self.W) \
+                or not s.mask[o, x, y]:
+            return self._obs(), 0.0, True, False, self._info(invalid=True)
+        item = s.sequence[s.index]
+        vol = float(s.volumes[s.index])
+        s.bin.place(item, o, x, y, volume=vol)
+        s.index += 1
+        reward = self.reward_fn(vol, self._bin_volume)
+        terminated = not self._update_mask()
+        return self._obs(), reward, terminated, False, self._info()
+
+    def action_masks(self) -> np.ndarray:
+        """Per-dimension masks for sb3-contrib's MultiDiscrete convention: [o | x | y]."""
+        m = self.state.mask
+        return np.concatenate([m.any(axis=(1, 2)), m.any(axis=(0, 2)), m.any(axis=(0, 1))])
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        from bpp3d.env import viewer
+
+        if self.render_mode == "ansi":
+            return viewer.ansi(self.state.bin)
+        return viewer.rgb_array(self.state.bin)

@@ -1,0 +1,63 @@
+"""Sequence sources for the environment (section 4.2): a benchmark kind, a file or a fixed set.
+
+A generator returns a fresh item sequence (and the items' true volumes) for every episode,
+drawing its randomness from the environment's seeded ``np_random``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class SequenceGenerator:
+    """Draw sequences of kind ``rs``/``cut1``/``cut2`` or cycle/sample a :class:`SequenceSet`."""
+
+    source: object = "rs"
+    bin_size: tuple[int, int, int] = (10, 10, 10)
+    nonunit: bool = False
+    sample: bool = True  # for a fixed set: sample a sequence (True) or go through in order
+
+    def __post_init__(self):
+        from bpp3d.core import datasets
+
+        self._set = None
+        self._next = 0
+        if isinstance(self.source, datasets.SequenceSet):
+            self._set = self.source
+        elif isinstance(self.source, str) and self.source not in datasets.KINDS:
+            self._set = datasets.load(self.source, bin_size=self.bin_size)
+        if self._set is not None:
+            if tuple(self._set.bin_size) != tuple(self.bin_size):
+                raise ValueError(f"sequence set is for bin {tuple(self._set.bin_size)}, "
+                                 f"environment bin is {tuple(self.bin_size)}")
+            if len(self._set) == 0:
+                raise ValueError("sequence set is empty")
+
+    def __call__(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        from bpp3d.core import datasets
+
+        if self._set is None:
+            seed = int(rng.integers(0, 2**63 - 1))
+            s = datasets.generate(self.source, 1, self.bin_size, seed, nonunit=self.nonunit)
+            i = 0
+        else:
+            s = self._set
+            if self.sample:
+                i = int(rng.integers(len(s)))
+            else:
+                i = self._next % len(s)
+                self._next += 1
+        return sequence_with_volumes(s, i)
+
+
+def sequence_with_volumes(seqset, i: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sequence ``i`` of a set as int32 (n, 3) and its items' true volumes."""
+    seq = np.asarray(seqset.sequences[i], dtype=np.int32).reshape(-1, 3)
+    if seqset.true_sizes is not None:
+        vol = np.prod(np.asarray(seqset.true_sizes[i], dtype=np.float64), axis=1)
+    else:
+        vol = np.prod(seq.astype(np.float64), axis=1)
+    return seq, vol

@@ -1,0 +1,125 @@
+"""Evaluation of a policy on a sequence set (section 5): utilization, items, decision time.
+
+Episodes are independent and seeded by index, so ``workers > 1`` (processes) gives exactly
+the results of a serial run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bpp3d.agents.registry import get_policy
+from bpp3d.env.env import OnlineBPPEnv
+
+
+@dataclass
+class EpisodeResult:
+    utilization: float
+    items: int
+    decision_ms: list[float]
+    placements: list[dict] = field(default_factory=list)
+
+
+def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False) -> EpisodeResult:
+    """Pack one sequence. A decision's time is the item's mask computation plus ``act``."""
+    obs, info = env.reset(options={"sequence": seq, "volumes": vol})
+    times = []
+    terminated = not obs["mask"].any()
+    while not terminated:
+        t0 = time.perf_counter()
+        action = policy.act(obs)
+        times.append((time.perf_counter() - t0) * 1e3 + env.mask_ms)
+        obs, _, terminated, truncated, info = env.step(action)
+        if info.get("invalid"):
+            raise RuntimeError(f"policy {policy.name!r} chose an infeasible action {action}")
+        terminated = terminated or truncated
+    placements = [p.to_dict() for p in env.state.bin.placements()] if record else []
+    for p in placements:
+        p.pop("mass", None)
+    return EpisodeResult(env.state.bin.utilization, env.state.bin.n, times, placements)
+
+
+def _run_chunk(args) -> list[EpisodeResult]:
+    policy_name, seqset, indices, bin_size, rule, seed, record = args
+    env = OnlineBPPEnv(bin_size=bin_size, stability=rule)
+    from bpp3d.env.generator import sequence_with_volumes
+
+    out = []
+    for i in indices:
+        policy = get_policy(policy_name, seed=seed + i)
+        policy.reset(seed + i)
+        seq, vol = sequence_with_volumes(seqset, i)
+        out.append(run_episode(env, policy, seq, vol, record))
+    return out
+
+
+def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | None = None,
+             seed: int = 0, workers: int = 1, record: bool = False, progress=None) -> dict:
+    """Evaluate ``policy`` on the first ``episodes`` sequences of ``seqset``."""
+    get_policy(policy, seed=seed)  # fail early on an unknown name
+    n = len(seqset) if episodes is None else min(int(episodes), len(seqset))
+    if n <= 0:
+        raise ValueError("nothing to evaluate: 0 episodes")
+    bin_size = tuple(int(v) for v in seqset.bin_size)
+    chunk = max(1, min(25, n // max(1, 4 * workers)))
+    jobs = [(policy, seqset, list(range(s, min(n, s + chunk))), bin_size, rule, seed, record)
+            for s in range(0, n, chunk)]
+    results: list[EpisodeResult] = []
+    if workers <= 1:
+        for job in jobs:
+            results.extend(_run_chunk(job))
+            if progress:
+                progress(len(job[2]))
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("fork").Pool(workers) as pool:
+            for res in pool.imap(_run_chunk, jobs):
+                results.extend(res)
+                if progress:
+                    progress(len(res))
+    util = np.array([r.utilization for r in results])
+    items = np.array([r.items for r in results])
+    dms = np.concatenate([np.asarray(r.decision_ms) for r in results]) if results else np.zeros(1)
+    summary = {
+        "policy": policy,
+        "dataset": getattr(seqset, "kind", "file"),
+        "resolution": bin_size[0],
+        "bin": list(bin_size),
+        "stability": rule,
+        "episodes": n,
+        "seed": seed,
+        "utilization_mean": float(util.mean()),
+        "utilization_std": float(util.std()),
+        "items_mean": float(items.mean()),
+        "items_std": float(items.std()),
+        "decision_ms_median": float(np.median(dms)) if len(dms) else 0.0,
+        "decision_ms_p99": float(np.percentile(dms, 99)) if len(dms) else 0.0,
+    }
+    return {"summary": summary, "episodes": results}
+
+
+def write_atomic(path: str, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary file and rename: never a partial file."""
+    d = os.path.dirname(os.path.abspath(path)) or "."
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=d)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def placements_jsonl(results: list[EpisodeResult], bin_size) -> str:
+    lines = [json.dumps({"bin": list(bin_size), "placements": r.placements,
+                         "utilization": r.utilization}) for r in results]
+    return "\n".join(lines) + "\n"

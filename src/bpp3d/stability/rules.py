@@ -1,0 +1,132 @@
+"""Feasibility rules behind one interface (section 3.2 and Zhao et al. 2020).
+
+A rule turns a bin state and the current item into the mask ``M[o, x, y]`` (section 3.1):
+1 where placing the item's FLB corner at LP ``(x, y)`` with orientation ``o`` is feasible.
+Every rule includes containment (inside the bin, not over its top).
+
+- ``none``: containment only.
+- ``heuristic``: Zhao 2020 — ≥60% of the bottom supported and all 4 bottom corners, or ≥80%
+  and 3 corners, or ≥95% (thresholds are options; the 2021 public code used 50/85/95).
+- ``centroid``: the supported-centroid test for the new item alone (fig. 3): its centroid
+  projects strictly inside the convex hull of its contact with the items at the max height
+  beneath it, or it stands on the floor.
+
+More rules plug in with :func:`register_rule`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from bpp3d.core.bin import Bin, oriented
+from bpp3d.core import kernels as K
+
+
+class Rule:
+    """A feasibility rule. Subclasses implement :meth:`mask`."""
+
+    name: str = "rule"
+
+    def mask(self, bin: Bin, item, out: np.ndarray | None = None,
+             z_out: np.ndarray | None = None) -> np.ndarray:
+        """Full mask ``M[o, x, y]`` (uint8, shape (2, L, W)) for ``item`` on ``bin``."""
+        raise NotImplementedError
+
+    def feasible(self, bin: Bin, item, o: int, x: int, y: int) -> bool:
+        """Whether one placement is feasible; the same answer as the mask at ``[o, x, y]``."""
+        if not bin.fits(item, o, x, y):
+            return False
+        return bool(self.mask(bin, item)[o, x, y])
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+@dataclass
+class KernelRule(Rule):
+    """A rule evaluated by the vectorized kernel :func:`bpp3d.core.kernels.full_mask`."""
+
+    kind: int = K.RULE_NONE
+    params: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    name: str = "none"
+
+    def mask(self, bin, item, out=None, z_out=None):
+        L, W = bin.L, bin.W
+        if out is None:
+            out = np.zeros((2, L, W), dtype=np.uint8)
+        if z_out is None:
+            z_out = np.empty((2, L, W), dtype=np.int32)
+        K.full_mask(bin.heightmap, bin.boxes, bin.n, int(item[0]), int(item[1]), int(item[2]), bin.H, self.kind, self.params,
+                    out, z_out)
+        return out
+
+    def feasible(self, bin, item, o, x, y):
+        if not bin.fits(item, o, x, y):
+            return False
+        if self.kind == K.RULE_NONE:
+            return True
+        a, b, h = oriented(item, o)
+        z = bin.z_at(x, y, a, b)
+        if z == 0:
+            return True
+        order, tops = K.sorted_tops(bin.boxes, bin.n)
+        if self.kind == K.RULE_CENTROID:
+            pts = np.empty((4 * bin.n + 4, 2))
+            return bool(K.centroid_supported(x, y, a, b, z, bin.boxes, order, tops, pts))
+        area = K.support_stats(x, y, a, b, z, bin.boxes, order, tops)
+        hm = bin.heightmap
+        corners = sum(int(hm[i, j] == z) for i, j in
+                      ((x, y), (x + a - 1, y), (x, y + b - 1), (x + a - 1, y + b - 1)))
+        r = area / (a * b)
+        p = self.params
+        e = 1e-12
+        return bool((r >= p[0] - e and corners == 4) or (r >= p[1] - e and corners >= 3)
+                    or r >= p[2] - e)
+
+
+def none_rule() -> Rule:
+    return KernelRule(K.RULE_NONE, np.zeros(3), "none")
+
+
+def heuristic_rule(r4: float = 0.6, r3: float = 0.8, r_any: float = 0.95) -> Rule:
+    """Zhao 2020's support heuristic; ``heuristic_rule(0.5, 0.85, 0.95)`` is the 2021 code's."""
+    for v in (r4, r3, r_any):
+        if not 0.0 <= v <= 1.0:
+            raise ValueError(f"heuristic thresholds must be in [0, 1], got {(r4, r3, r_any)}")
+    return KernelRule(K.RULE_HEURISTIC, np.array([r4, r3, r_any], dtype=np.float64), "heuristic")
+
+
+def centroid_rule() -> Rule:
+    return KernelRule(K.RULE_CENTROID, np.zeros(3), "centroid")
+
+
+RULES: dict[str, Callable[..., Rule]] = {
+    "none": none_rule,
+    "heuristic": heuristic_rule,
+    "centroid": centroid_rule,
+}
+
+DEFAULT_RULE = "centroid"
+
+
+def register_rule(name: str, factory: Callable[..., Rule]) -> None:
+    """Make a rule available by name (``get_rule``, ``--stability``)."""
+    RULES[name] = factory
+
+
+def get_rule(rule: str | Rule | None = None, **options) -> Rule:
+    """A rule by name (or pass an instance through). Unknown names raise ``ValueError``."""
+    if isinstance(rule, Rule):
+        return rule
+    name = DEFAULT_RULE if rule is None else rule
+    if name not in RULES:
+        raise ValueError(f"unknown stability rule {name!r}; choose from {', '.join(sorted(RULES))}")
+    return RULES[name](**options)
+
+
+def compute_mask(bin: Bin, item, rule: str | Rule | None = None) -> np.ndarray:
+    """``M[o, x, y]`` for ``item`` on ``bin`` under ``rule`` (default: the environment's)."""
+    return get_rule(rule).mask(bin, item)
