@@ -29,7 +29,9 @@ class SequenceGenerator:
             self._set = self.source
         elif isinstance(self.source, str) and self.source not in datasets.KINDS:
             self._set = datasets.load(self.source, bin_size=self.bin_size)
-        if self._set is not None:
+        if self._set is None:  # fail now, not at the first reset, on a bin the set cannot fill
+            datasets.generate(self.source, 1, self.bin_size, 0, nonunit=self.nonunit)
+        else:
             if tuple(self._set.bin_size) != tuple(self.bin_size):
                 raise ValueError(f"sequence set is for bin {tuple(self._set.bin_size)}, "
                                  f"environment bin is {tuple(self.bin_size)}")

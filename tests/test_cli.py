@@ -1,0 +1,109 @@
+"""CLI smoke tests: the commands run, bad input gives one line and exit code 2."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+from typer.testing import CliRunner
+
+from bpp3d.cli import app
+from bpp3d.core import datasets
+
+runner = CliRunner()
+
+
+def run(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def test_generate_and_evaluate_roundtrip(tmp_path):
+    f = tmp_path / "s.npz"
+    r = run("generate", "--kind", "cut2", "--count", "20", "--resolution", "10", "--seed", "0",
+            "-o", f)
+    assert r.exit_code == 0, r.output
+    assert len(datasets.load(f)) == 20
+    js, pl = tmp_path / "r.json", tmp_path / "p.jsonl"
+    r = run("evaluate", "--policy", "dblf", "--dataset", f, "--episodes", "5",
+            "--json", js, "--save-placements", pl)
+    assert r.exit_code == 0, r.output
+    s = json.loads(js.read_text())
+    for k in ("policy", "dataset", "resolution", "stability", "episodes", "utilization_mean",
+              "utilization_std", "items_mean", "decision_ms_median", "decision_ms_p99"):
+        assert k in s
+    assert s["episodes"] == 5 and 0 < s["utilization_mean"] <= 1
+    lines = [json.loads(x) for x in pl.read_text().splitlines()]
+    assert len(lines) == 5 and lines[0]["bin"] == [10, 10, 10]
+    p = lines[0]["placements"][0]
+    assert set(p) == {"item", "size", "pos", "orientation"}
+    assert lines[0]["utilization"] == pytest.approx(
+        sum(a * b * c for a, b, c in (q["size"] for q in lines[0]["placements"])) / 1000)
+
+
+def test_evaluate_named_dataset_workers(tmp_path):
+    js = tmp_path / "r.json"
+    r = run("evaluate", "--policy", "random", "--dataset", "rs", "--episodes", "6",
+            "--workers", "2", "--stability", "heuristic", "--json", js)
+    assert r.exit_code == 0, r.output
+    assert json.loads(js.read_text())["stability"] == "heuristic"
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["evaluate", "--policy", "genius"], "unknown policy"),
+    (["evaluate", "--stability", "magic"], "unknown stability rule"),
+    (["evaluate", "--dataset", "nope"], "unknown dataset"),
+    (["generate", "--kind", "zz", "-o", "x.npz"], "unknown data kind"),
+    (["generate", "--kind", "rs", "--resolution", "7", "-o", "x.npz"], "divisible by 10"),
+])
+def test_bad_names_exit_2(tmp_path, args, msg):
+    os.chdir(tmp_path)
+    r = run(*args)
+    assert r.exit_code == 2
+    assert msg in r.output
+    assert "Traceback" not in r.output
+    assert not (tmp_path / "x.npz").exists()
+
+
+@pytest.mark.parametrize("content, msg", [
+    ("", "empty"),
+    ("1,2,3\n4,-5,6\n", "size"),
+    ("1,2,3\n11,2,2\n", "does not fit"),
+    ("1,2\n", ""),
+    ("a,b,c\nx,y,z\n", ""),
+])
+def test_bad_dataset_file_exit_2(tmp_path, content, msg):
+    f = tmp_path / "bad.csv"
+    f.write_text(content)
+    out = tmp_path / "r.json"
+    r = run("evaluate", "--dataset", f, "--json", out)
+    assert r.exit_code == 2, r.output
+    assert msg in r.output and "Traceback" not in r.output
+    assert not out.exists()
+
+
+def test_real_entry_point_one_line_error(tmp_path):
+    f = tmp_path / "broken.npz"
+    f.write_bytes(b"not a zip file")
+    p = subprocess.run([sys.executable, "-m", "bpp3d.cli", "evaluate", "--dataset", str(f)],
+                       capture_output=True, text=True)
+    assert p.returncode == 2
+    err = p.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "Traceback" not in p.stderr
+
+
+def test_bench_json(tmp_path):
+    js = tmp_path / "b.json"
+    r = run("bench", "--quick", "--json", js)
+    assert r.exit_code == 0, r.output
+    b = json.loads(js.read_text())
+    assert set(b["mask_ms"]) >= {"none", "heuristic", "centroid"}
+    assert set(b["mask_ms"]["heuristic"]) == {"10", "100"}
+    assert b["env_steps_per_s"]["10"] > 0
+
+
+def test_demo(tmp_path):
+    r = run("demo", "--episodes", "3", "--out", tmp_path)
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "demo_bin.png").stat().st_size > 1000
+    assert "dblf" in r.output

@@ -1,0 +1,67 @@
+"""Heuristic baselines: feasible actions only, known choices, evaluation determinism."""
+
+import numpy as np
+import pytest
+
+from bpp3d.agents.heuristics import HEURISTICS
+from bpp3d.agents.registry import get_policy
+from bpp3d.core import datasets
+from bpp3d.env.env import OnlineBPPEnv
+from bpp3d.evaluate import evaluate
+
+
+@pytest.mark.parametrize("name", sorted(HEURISTICS))
+def test_policies_only_pick_feasible(name):
+    env = OnlineBPPEnv(stability="heuristic")
+    pol = get_policy(name)
+    for ep in range(3):
+        obs, _ = env.reset(seed=ep)
+        term = False
+        while not term:
+            a = pol.act(obs)
+            assert obs["mask"][a] == 1
+            obs, _, term, _, info = env.step(a)
+            assert not info.get("invalid")
+
+
+def test_dblf_known_choice():
+    env = OnlineBPPEnv()
+    obs, _ = env.reset(options={"sequence": [[3, 2, 2], [3, 2, 2]]})
+    assert get_policy("dblf").act(obs) == (0, 0, 0)
+    obs, *_ = env.step((0, 0, 0))
+    # deepest first: x = 0 next to the first box (y = 2) rather than on top of it
+    assert get_policy("dblf").act(obs) == (0, 0, 2)
+
+
+def test_hm_prefers_filling_a_hole():
+    env = OnlineBPPEnv(stability="none")
+    seq = [[2, 10, 3], [2, 10, 3], [2, 10, 2]]
+    obs, _ = env.reset(options={"sequence": seq})
+    obs, *_ = env.step((0, 0, 0))
+    obs, *_ = env.step((0, 4, 0))
+    # the 2x10 slot between the two walls at x = 2 costs no wasted volume
+    assert get_policy("hm").act(obs) in [(0, 2, 0), (0, 6, 0), (0, 8, 0)]
+    o, x, y = get_policy("br").act(obs)
+    assert (o, x, y) == (0, 2, 0)  # br: contact on both sides
+
+
+def test_unknown_policy():
+    with pytest.raises(ValueError, match="unknown policy"):
+        get_policy("genius")
+    with pytest.raises(ValueError, match="not available"):
+        get_policy("pretrained:rs-10")
+
+
+def test_evaluate_workers_identical_to_serial():
+    ss = datasets.generate("rs", 12, 10, 5)
+    a = evaluate("random", ss, rule="centroid", seed=3, workers=1, record=True)
+    b = evaluate("random", ss, rule="centroid", seed=3, workers=2, record=True)
+    assert [e.placements for e in a["episodes"]] == [e.placements for e in b["episodes"]]
+    assert a["summary"]["utilization_mean"] == b["summary"]["utilization_mean"]
+
+
+def test_heuristics_beat_random_on_rs():
+    ss = datasets.test_set("rs", 10)
+    r = evaluate("random", ss, episodes=40)["summary"]["utilization_mean"]
+    for name in ("dblf", "br"):
+        assert evaluate(name, ss, episodes=40)["summary"]["utilization_mean"] > r + 0.1
