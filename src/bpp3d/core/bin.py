@@ -58,7 +58,7 @@ class Bin:
     """Height map plus placed boxes. Boxes are rows ``[x, y, z, l, w, h]`` of placed sizes."""
 
     __slots__ = ("L", "W", "H", "heightmap", "boxes", "orient", "items", "mass", "volume",
-                 "n", "packed_volume", "_undo")
+                 "n", "packed_volume", "_undo", "tree")
 
     def __init__(self, L: int = 10, W: int = 10, H: int = 10):
         self.L, self.W, self.H = check_bin_size((L, W, H))
@@ -72,6 +72,8 @@ class Bin:
         self.n = 0
         self.packed_volume = 0.0
         self._undo: list[np.ndarray] = []
+        # incremental stability state (a StackingTree), attached by the rules that need it
+        self.tree = None
 
     # -- queries -----------------------------------------------------------------------
     @property
@@ -149,6 +151,8 @@ class Bin:
         patch[...] = z + h
         self.n += 1
         self.packed_volume += vol
+        if self.tree is not None:
+            self.tree.add(self, i)
         return Placement((l, w, h), (a, b, h), (x, y, z), o, m)
 
     def undo(self) -> Placement:
@@ -161,6 +165,8 @@ class Bin:
         x, y, _, a, b, _ = (int(v) for v in self.boxes[i])
         self.heightmap[x:x + a, y:y + b] = self._undo.pop()
         self.packed_volume -= float(self.volume[i])
+        if self.tree is not None:
+            self.tree.undo()
         if self.n == 0:
             self.packed_volume = 0.0
         return p
@@ -177,6 +183,7 @@ class Bin:
         c.n = self.n
         c.packed_volume = self.packed_volume
         c._undo = list(self._undo)  # patches are never mutated, sharing them is safe
+        c.tree = None if self.tree is None else self.tree.copy()
         return c
 
     def reset(self) -> None:
@@ -184,6 +191,7 @@ class Bin:
         self.n = 0
         self.packed_volume = 0.0
         self._undo.clear()
+        self.tree = None
 
     def __repr__(self) -> str:
         return f"Bin({self.L}x{self.W}x{self.H}, {self.n} boxes, {100 * self.utilization:.1f}%)"

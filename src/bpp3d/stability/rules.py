@@ -31,8 +31,11 @@ class Rule:
     name: str = "rule"
 
     def mask(self, bin: Bin, item, out: np.ndarray | None = None,
-             z_out: np.ndarray | None = None) -> np.ndarray:
-        """Full mask ``M[o, x, y]`` (uint8, shape (2, L, W)) for ``item`` on ``bin``."""
+             z_out: np.ndarray | None = None, mass: float | None = None) -> np.ndarray:
+        """Full mask ``M[o, x, y]`` (uint8, shape (2, L, W)) for ``item`` on ``bin``.
+
+        ``mass`` is the item's mass where the rule uses one (default: its volume).
+        """
         raise NotImplementedError
 
     def feasible(self, bin: Bin, item, o: int, x: int, y: int) -> bool:
@@ -53,7 +56,7 @@ class KernelRule(Rule):
     params: np.ndarray = field(default_factory=lambda: np.zeros(3))
     name: str = "none"
 
-    def mask(self, bin, item, out=None, z_out=None):
+    def mask(self, bin, item, out=None, z_out=None, mass=None):
         L, W = bin.L, bin.W
         if out is None:
             out = np.zeros((2, L, W), dtype=np.uint8)
@@ -87,6 +90,56 @@ class KernelRule(Rule):
                     or r >= p[2] - e)
 
 
+class StackingTreeRule(KernelRule):
+    """Section 3.2: the centroid screen, then the adaptive stacking tree where it matters.
+
+    The bin's :class:`~bpp3d.stability.stacking_tree.StackingTree` is built on first use and
+    then kept up to date by ``Bin.place``/``undo``/``copy``. The new item's mass defaults to
+    its volume (uniform density); ``mass_coef`` scales it (virtual items, section 3.4).
+    """
+
+    def __init__(self, mass_coef: float = 1.0):
+        super().__init__(K.RULE_CENTROID, np.zeros(3), "stacking_tree")
+        self.mass_coef = float(mass_coef)
+
+    @staticmethod
+    def tree_of(bin: Bin):
+        from bpp3d.stability.stacking_tree import StackingTree
+
+        if bin.tree is None or bin.tree.n != bin.n:
+            bin.tree = StackingTree.build(bin)
+        return bin.tree
+
+    def mask(self, bin, item, out=None, z_out=None, mass=None):
+        from bpp3d.stability.stacking_tree import tree_mask_one
+
+        L, W = bin.L, bin.W
+        if out is None:
+            out = np.zeros((2, L, W), dtype=np.uint8)
+        if z_out is None:
+            z_out = np.empty((2, L, W), dtype=np.int32)
+        l, w, h = int(item[0]), int(item[1]), int(item[2])
+        K.full_mask(bin.heightmap, bin.boxes, bin.n, l, w, h, bin.H, K.RULE_CENTROID,
+                    self.params, out, z_out)
+        t = self.tree_of(bin)
+        m = float(l * w * h) if mass is None else float(mass)
+        m *= self.mass_coef
+        for o in (0, 1):
+            if o == 1 and l == w:
+                out[1] = out[0]
+                break
+            a, b = (l, w) if o == 0 else (w, l)
+            tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m, out[o], z_out[o],
+                          t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
+                          t.e_rect, t.e_F)
+        return out
+
+    def feasible(self, bin, item, o, x, y):
+        if not bin.fits(item, o, x, y):
+            return False
+        return bool(self.mask(bin, item)[o, x, y])
+
+
 def none_rule() -> Rule:
     return KernelRule(K.RULE_NONE, np.zeros(3), "none")
 
@@ -107,6 +160,7 @@ RULES: dict[str, Callable[..., Rule]] = {
     "none": none_rule,
     "heuristic": heuristic_rule,
     "centroid": centroid_rule,
+    "stacking_tree": StackingTreeRule,
 }
 
 DEFAULT_RULE = "centroid"

@@ -1,0 +1,457 @@
+"""Adaptive stacking tree (section 3.2): supported-centroid stability with mass propagation.
+
+Each placed item ``i`` keeps its supports (the items whose top face touches its bottom, with
+the clipped contact rectangle of each), the load it carries from above (mass ``L_i`` and
+moment ``Q_i = Σ F·p``, p the contact centre the load acts at) and the force ``F_e`` it
+passes down each support edge. Its *group* has mass ``G_i = m_i + L_i`` and XY centroid
+``g_i = (m_i c_i + Q_i) / G_i`` (eq. 1). It is stable when it stands on the floor or ``g_i``
+lies strictly inside the convex hull of its contact rectangles.
+
+Placing item ``n`` sends its mass to its supports — all of it to a single support; by the
+lever rule between two (eq. 2–3); among more, by least squares over the C(k,2) pairwise lever
+constraints plus total mass — and the change flows down the *active* subgraph only (the items
+under ``n``, visited top-down: every support of an item was placed before it, so decreasing
+index is a topological order). The flow stops at the floor; the placement is unstable at the
+first item whose loaded centroid leaves its hull. Items not under ``n`` are not touched.
+
+An item is *robust* when the hull of its contact covers its whole footprint and its supports
+are robust (or it is on the floor): no load put on it can tip it or anything beneath it, so
+the mask skips the tree for LPs resting only on robust items.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from bpp3d.core import kernels as K
+
+_TINY = 1e-12
+
+
+# ---------------------------------------------------------------------------------------------
+# numba kernels
+# ---------------------------------------------------------------------------------------------
+@nb.njit(cache=True)
+def distribute(gx: float, gy: float, G: float, px: np.ndarray, py: np.ndarray, k: int,
+               out: np.ndarray) -> None:
+    """Split a group of mass ``G`` at ``(gx, gy)`` among ``k`` supports at ``(px, py)``."""
+    if k == 1:
+        out[0] = G
+        return
+    if k == 2:
+        ux = px[1] - px[0]
+        uy = py[1] - py[0]
+        uu = ux * ux + uy * uy
+        t = 0.5 if uu < _TINY else ((gx - px[0]) * ux + (gy - py[0]) * uy) / uu
+        t = min(1.0, max(0.0, t))
+        out[0] = G * (1.0 - t)
+        out[1] = G * t
+        return
+    rows = k * (k - 1) // 2 + 1
+    A = np.zeros((rows, k))
+    bvec = np.zeros(rows)
+    r = 0
+    for i in range(k):
+        for j in range(i + 1, k):
+            ux = px[j] - px[i]
+            uy = py[j] - py[i]
+            uu = ux * ux + uy * uy
+            if uu < _TINY:
+                continue
+            t = ((gx - px[i]) * ux + (gy - py[i]) * uy) / uu
+            t = min(1.0, max(0.0, t))
+            # lever about the projection g' = p_i + t u: F_i t = F_j (1 - t)
+            A[r, i] = t
+            A[r, j] = -(1.0 - t)
+            r += 1
+    wgt = float(k)  # total-mass row weighted so the split keeps G
+    for i in range(k):
+        A[r, i] = wgt
+    bvec[r] = wgt * G
+    r += 1
+    sol = np.linalg.lstsq(A[:r], bvec[:r])[0]
+    s = 0.0
+    for i in range(k):
+        v = sol[i] if sol[i] > 0.0 else 0.0
+        out[i] = v
+        s += v
+    if s <= _TINY:
+        for i in range(k):
+            out[i] = G / k
+    else:
+        for i in range(k):
+            out[i] *= G / s
+
+
+@nb.njit(cache=True)
+def _find_supports(boxes, n, x, y, a, b, z, order, tops_sorted, sup, rects):
+    """Boxes whose top is at ``z`` and overlap the footprint; their clipped contact rects."""
+    lo = np.searchsorted(tops_sorted, z, side="left")
+    hi = np.searchsorted(tops_sorted, z, side="right")
+    k = 0
+    for t in range(lo, hi):
+        j = order[t]
+        if j >= n:
+            continue
+        rx0 = max(x, boxes[j, 0])
+        rx1 = min(x + a, boxes[j, 0] + boxes[j, 3])
+        if rx1 <= rx0:
+            continue
+        ry0 = max(y, boxes[j, 1])
+        ry1 = min(y + b, boxes[j, 1] + boxes[j, 4])
+        if ry1 <= ry0:
+            continue
+        sup[k] = j
+        rects[k, 0] = rx0
+        rects[k, 1] = ry0
+        rects[k, 2] = rx1
+        rects[k, 3] = ry1
+        k += 1
+    return k
+
+
+@nb.njit(cache=True)
+def _inside(gx, gy, rects, k, pts) -> bool:
+    """``(gx, gy)`` strictly inside one rect or strictly inside the hull of all of them."""
+    m = 0
+    for e in range(k):
+        x0, y0, x1, y1 = rects[e, 0], rects[e, 1], rects[e, 2], rects[e, 3]
+        if x0 + 1e-9 < gx < x1 - 1e-9 and y0 + 1e-9 < gy < y1 - 1e-9:
+            return True
+        pts[m, 0] = x0
+        pts[m, 1] = y0
+        pts[m + 1, 0] = x1
+        pts[m + 1, 1] = y0
+        pts[m + 2, 0] = x1
+        pts[m + 2, 1] = y1
+        pts[m + 3, 0] = x0
+        pts[m + 3, 1] = y1
+        m += 4
+    if k < 2:
+        return False
+    return K._strictly_inside_hull(gx, gy, pts, m)
+
+
+@nb.njit(cache=True)
+def _covers_footprint(x, y, a, b, rects, k) -> bool:
+    """The contact hull is the whole footprint: each footprint corner lies in some rect."""
+    for c in range(4):
+        cx = float(x + a) if c & 1 else float(x)
+        cy = float(y + b) if c & 2 else float(y)
+        ok = False
+        for e in range(k):
+            if rects[e, 0] <= cx <= rects[e, 2] and rects[e, 1] <= cy <= rects[e, 3]:
+                ok = True
+                break
+        if not ok:
+            return False
+    return True
+
+
+@nb.njit(cache=True)
+def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect, e_F,
+              sup, rects, F0, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb,
+              commit, log_items, log_edges, log_F):
+    """Push a new item's forces ``F0`` (to supports ``sup[:k]``) down the active tree.
+
+    Returns (stable, n_logged_items, n_logged_edges). With ``commit`` the loads and edge
+    forces are written back (old values logged for undo); otherwise nothing is modified.
+    The walk continues after an instability only when committing.
+    """
+    hi = -1
+    for e in range(k):
+        t = sup[e]
+        cx = 0.5 * (rects[e, 0] + rects[e, 2])
+        cy = 0.5 * (rects[e, 1] + rects[e, 3])
+        dL[t] += F0[e]
+        dQ[t, 0] += F0[e] * cx
+        dQ[t, 1] += F0[e] * cy
+        if not dirty[t]:
+            dirty[t] = True
+        if t > hi:
+            hi = t
+    stable = True
+    nli = 0
+    nle = 0
+    s = hi
+    while s >= 0:
+        if not dirty[s]:
+            s -= 1
+            continue
+        dirty[s] = False
+        newL = load[s] + dL[s]
+        newQx = moment[s, 0] + dQ[s, 0]
+        newQy = moment[s, 1] + dQ[s, 1]
+        dL[s] = 0.0
+        dQ[s, 0] = 0.0
+        dQ[s, 1] = 0.0
+        if commit:
+            log_items[nli, 0] = s
+            log_items[nli, 1] = load[s]
+            log_items[nli, 2] = moment[s, 0]
+            log_items[nli, 3] = moment[s, 1]
+            nli += 1
+            load[s] = newL
+            moment[s, 0] = newQx
+            moment[s, 1] = newQy
+        ks = e_cnt[s]
+        if ks == 0:  # on the floor
+            s -= 1
+            continue
+        m = mass[s]
+        G = m + newL
+        cxs = boxes[s, 0] + 0.5 * boxes[s, 3]
+        cys = boxes[s, 1] + 0.5 * boxes[s, 4]
+        gx = (m * cxs + newQx) / G
+        gy = (m * cys + newQy) / G
+        e0 = e_start[s]
+        if not _inside(gx, gy, e_rect[e0:e0 + ks], ks, pts):
+            stable = False
+            if not commit:
+                # clear what is left before returning
+                for t in range(s - 1, -1, -1):
+                    if dirty[t]:
+                        dirty[t] = False
+                        dL[t] = 0.0
+                        dQ[t, 0] = 0.0
+                        dQ[t, 1] = 0.0
+                return False, 0, 0
+        for e in range(ks):
+            pxb[e] = 0.5 * (e_rect[e0 + e, 0] + e_rect[e0 + e, 2])
+            pyb[e] = 0.5 * (e_rect[e0 + e, 1] + e_rect[e0 + e, 3])
+        distribute(gx, gy, G, pxb, pyb, ks, Fbuf)
+        for e in range(ks):
+            d = Fbuf[e] - e_F[e0 + e]
+            if abs(d) <= 1e-15 * (1.0 + G):
+                continue
+            t = e_dst[e0 + e]
+            dL[t] += d
+            dQ[t, 0] += d * pxb[e]
+            dQ[t, 1] += d * pyb[e]
+            dirty[t] = True
+            if commit:
+                log_edges[nle] = e0 + e
+                log_F[nle] = e_F[e0 + e]
+                nle += 1
+                e_F[e0 + e] = Fbuf[e]
+        s -= 1
+    return stable, nli, nle
+
+
+@nb.njit(cache=True)
+def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, load, moment,
+                  e_start, e_cnt, e_dst, e_rect, e_F):
+    """Refine a centroid-screened mask (one orientation) with the stacking tree, in place."""
+    L, W = hm.shape
+    if a > L or b > W or h > H:
+        return 0
+    order, tops_sorted = K.sorted_tops(boxes, n)
+    cap = n + 1
+    sup = np.empty(cap, dtype=np.int64)
+    rects = np.empty((cap, 4))
+    pts = np.empty((4 * cap + 4, 2))
+    F0 = np.empty(cap)
+    Fbuf = np.empty(cap)
+    pxb = np.empty(cap)
+    pyb = np.empty(cap)
+    dL = np.zeros(cap)
+    dQ = np.zeros((cap, 2))
+    dirty = np.zeros(cap, dtype=np.bool_)
+    dummy_i = np.empty((1, 4))
+    dummy_e = np.empty(1, dtype=np.int64)
+    dummy_f = np.empty(1)
+    count = 0
+    for x in range(L - a + 1):
+        for y in range(W - b + 1):
+            if mask[x, y] == 0:
+                continue
+            z = zout[x, y]
+            if z == 0:
+                count += 1
+                continue
+            k = _find_supports(boxes, n, x, y, a, b, z, order, tops_sorted, sup, rects)
+            all_robust = True
+            for e in range(k):
+                if not robust[sup[e]]:
+                    all_robust = False
+                    break
+            if all_robust:
+                count += 1
+                continue
+            cx = x + 0.5 * a
+            cy = y + 0.5 * b
+            for e in range(k):
+                pxb[e] = 0.5 * (rects[e, 0] + rects[e, 2])
+                pyb[e] = 0.5 * (rects[e, 1] + rects[e, 3])
+            distribute(cx, cy, m_new, pxb, pyb, k, F0)
+            ok, _, _ = propagate(n, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
+                                 e_F, sup, rects, F0, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb,
+                                 False, dummy_i, dummy_e, dummy_f)
+            if ok:
+                count += 1
+            else:
+                mask[x, y] = 0
+    return count
+
+
+@nb.njit(cache=True)
+def add_item(i, boxes, mass, load, moment, robust, e_start, e_cnt, e_dst, e_rect, e_F,
+             n_edges, log_items, log_edges, log_F):
+    """Register box ``i`` (its supports among boxes < i) and commit its mass flow.
+
+    Edge arrays must have room for ``i`` more edges past ``n_edges``.
+    Returns (n_edges_after, stable, n_logged_items, n_logged_edges).
+    """
+    x, y, z = np.int64(boxes[i, 0]), np.int64(boxes[i, 1]), np.int64(boxes[i, 2])
+    a, b = np.int64(boxes[i, 3]), np.int64(boxes[i, 4])
+    load[i] = 0.0
+    moment[i, 0] = 0.0
+    moment[i, 1] = 0.0
+    e_start[i] = n_edges
+    cap = i + 1
+    sup = np.empty(cap, dtype=np.int64)
+    rects = np.empty((cap, 4))
+    k = 0
+    if z > 0:
+        order, tops_sorted = K.sorted_tops(boxes, i)
+        k = _find_supports(boxes, i, x, y, a, b, z, order, tops_sorted, sup, rects)
+    e_cnt[i] = k
+    if z == 0:
+        robust[i] = True
+        return n_edges, True, 0, 0
+    rb = _covers_footprint(x, y, a, b, rects, k)
+    for e in range(k):
+        e_dst[n_edges + e] = sup[e]
+        e_rect[n_edges + e, 0] = rects[e, 0]
+        e_rect[n_edges + e, 1] = rects[e, 1]
+        e_rect[n_edges + e, 2] = rects[e, 2]
+        e_rect[n_edges + e, 3] = rects[e, 3]
+        if not robust[sup[e]]:
+            rb = False
+    robust[i] = rb
+    pts = np.empty((4 * cap + 4, 2))
+    cx = x + 0.5 * a
+    cy = y + 0.5 * b
+    self_ok = k > 0 and _inside(cx, cy, rects, k, pts)
+    pxb = np.empty(cap)
+    pyb = np.empty(cap)
+    F0 = np.empty(cap)
+    Fbuf = np.empty(cap)
+    for e in range(k):
+        pxb[e] = 0.5 * (rects[e, 0] + rects[e, 2])
+        pyb[e] = 0.5 * (rects[e, 1] + rects[e, 3])
+    if k == 0:
+        return n_edges, False, 0, 0
+    distribute(cx, cy, mass[i], pxb, pyb, k, F0)
+    for e in range(k):
+        e_F[n_edges + e] = F0[e]
+    dL = np.zeros(cap)
+    dQ = np.zeros((cap, 2))
+    dirty = np.zeros(cap, dtype=np.bool_)
+    ok, nli, nle = propagate(i, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect, e_F,
+                             sup, rects, F0, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb,
+                             True, log_items, log_edges, log_F)
+    return n_edges + k, ok and self_ok, nli, nle
+
+
+# ---------------------------------------------------------------------------------------------
+# incremental state
+# ---------------------------------------------------------------------------------------------
+class StackingTree:
+    """Loads and support edges of a bin's boxes, updated incrementally on place/undo."""
+
+    __slots__ = ("load", "moment", "robust", "e_start", "e_cnt", "e_dst", "e_rect", "e_F",
+                 "n_edges", "n", "stable", "_undo")
+
+    def __init__(self, cap: int = 64):
+        self.load = np.zeros(cap)
+        self.moment = np.zeros((cap, 2))
+        self.robust = np.zeros(cap, dtype=np.bool_)
+        self.e_start = np.zeros(cap, dtype=np.int64)
+        self.e_cnt = np.zeros(cap, dtype=np.int64)
+        ecap = 4 * cap
+        self.e_dst = np.zeros(ecap, dtype=np.int64)
+        self.e_rect = np.zeros((ecap, 4))
+        self.e_F = np.zeros(ecap)
+        self.n_edges = 0
+        self.n = 0
+        self.stable = True  # every committed placement kept the stack stable
+        self._undo: list = []
+
+    @classmethod
+    def build(cls, bin) -> "StackingTree":
+        """From scratch: replay the bin's placements in order."""
+        t = cls(max(64, bin.boxes.shape[0]))
+        for i in range(bin.n):
+            t.add(bin, i)
+        return t
+
+    def _ensure(self, n_items: int) -> None:
+        cap = self.load.shape[0]
+        if n_items > cap:
+            new = max(2 * cap, n_items)
+            for name in ("load", "moment", "robust", "e_start", "e_cnt"):
+                old = getattr(self, name)
+                arr = np.zeros((new,) + old.shape[1:], dtype=old.dtype)
+                arr[:cap] = old
+                setattr(self, name, arr)
+        need = self.n_edges + n_items
+        ecap = self.e_dst.shape[0]
+        if need > ecap:
+            new = max(2 * ecap, need)
+            for name in ("e_dst", "e_rect", "e_F"):
+                old = getattr(self, name)
+                arr = np.zeros((new,) + old.shape[1:], dtype=old.dtype)
+                arr[:ecap] = old
+                setattr(self, name, arr)
+
+    def add(self, bin, i: int) -> bool:
+        """Commit box ``i`` of ``bin``; returns whether the stack stayed stable."""
+        self._ensure(i + 1)
+        log_items = np.empty((i + 1, 4))
+        log_edges = np.empty(self.n_edges + 1, dtype=np.int64)
+        log_F = np.empty(self.n_edges + 1)
+        n_edges, ok, nli, nle = add_item(
+            i, bin.boxes, bin.mass, self.load, self.moment, self.robust, self.e_start,
+            self.e_cnt, self.e_dst, self.e_rect, self.e_F, self.n_edges, log_items, log_edges,
+            log_F)
+        self._undo.append((self.n_edges, self.stable, log_items[:nli].copy(),
+                           log_edges[:nle].copy(), log_F[:nle].copy()))
+        self.n_edges = n_edges
+        self.n = i + 1
+        self.stable = self.stable and bool(ok)
+        return bool(ok)
+
+    def undo(self) -> None:
+        n_edges, stable, li, le, lf = self._undo.pop()
+        for row in li[::-1]:
+            s = int(row[0])
+            self.load[s] = row[1]
+            self.moment[s] = row[2:4]
+        self.e_F[le[::-1]] = lf[::-1]
+        self.n_edges = n_edges
+        self.stable = stable
+        self.n -= 1
+
+    def copy(self) -> "StackingTree":
+        c = StackingTree.__new__(StackingTree)
+        for name in ("load", "moment", "robust", "e_start", "e_cnt", "e_dst", "e_rect", "e_F"):
+            setattr(c, name, getattr(self, name).copy())
+        c.n_edges, c.n, c.stable = self.n_edges, self.n, self.stable
+        c._undo = list(self._undo)
+        return c
+
+    def group(self, bin, i: int) -> tuple[float, float, float]:
+        """(G, gx, gy): group mass and loaded XY centroid of box ``i`` (eq. 1)."""
+        x, y, _, a, b, _ = bin.boxes[i]
+        m = bin.mass[i]
+        G = m + self.load[i]
+        return (G, (m * (x + a / 2) + self.moment[i, 0]) / G,
+                (m * (y + b / 2) + self.moment[i, 1]) / G)
+
+    def supports(self, i: int) -> list[tuple[int, tuple[float, float, float, float], float]]:
+        """(support index, contact rect, force) for each support edge of box ``i``."""
+        s, k = int(self.e_start[i]), int(self.e_cnt[i])
+        return [(int(self.e_dst[e]), tuple(float(v) for v in self.e_rect[e]), float(self.e_F[e]))
+                for e in range(s, s + k)]

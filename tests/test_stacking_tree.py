@@ -1,0 +1,202 @@
+"""Adaptive stacking tree (section 3.2): known scenes, oracle, incremental = rebuild."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from bpp3d.core.bin import Bin
+from bpp3d.stability.rules import get_rule
+from bpp3d.stability.stacking_tree import StackingTree, distribute
+
+from helpers import random_bin
+
+TREE = get_rule("stacking_tree")
+CENTROID = get_rule("centroid")
+
+
+def full_traversal(b: Bin):
+    """Oracle: loads by one top-down pass over every item (the O(N²)-per-step method)."""
+    n = b.n
+    load = np.zeros(n)
+    mom = np.zeros((n, 2))
+    stable = True
+    for s in range(n - 1, -1, -1):
+        x, y, z, a, bb, _ = (int(v) for v in b.boxes[s])
+        if z == 0:
+            continue
+        sups = []
+        for t in range(s):
+            tx, ty, tz, ta, tb, tc = (int(v) for v in b.boxes[t])
+            if tz + tc != z:
+                continue
+            r = (max(x, tx), max(y, ty), min(x + a, tx + ta), min(y + bb, ty + tb))
+            if r[2] > r[0] and r[3] > r[1]:
+                sups.append((t, r))
+        m = b.mass[s]
+        G = m + load[s]
+        g = (m * np.array([x + a / 2, y + bb / 2]) + mom[s]) / G
+        pts = np.array([(rx, ry) for _, r in sups for rx in (r[0], r[2]) for ry in (r[1], r[3])],
+                       dtype=float)
+        if not _strictly_inside(g, pts):
+            stable = False
+        p = np.array([((r[0] + r[2]) / 2, (r[1] + r[3]) / 2) for _, r in sups])
+        F = np.zeros(len(sups))
+        distribute(g[0], g[1], G, p[:, 0].copy(), p[:, 1].copy(), len(sups), F)
+        for (t, _), f, pp in zip(sups, F, p):
+            load[t] += f
+            mom[t] += f * pp
+    return load, mom, stable
+
+
+def _strictly_inside(g, pts):
+    if len(pts) == 0:
+        return False
+    # inside one rect or hull: use angular-gap test in numpy
+    d = pts - g
+    keep = np.hypot(d[:, 0], d[:, 1]) > 1e-9
+    ang = np.sort(np.arctan2(d[keep, 1], d[keep, 0]))
+    if len(ang) < 3:
+        return False
+    gaps = np.diff(np.concatenate([ang, [ang[0] + 2 * np.pi]]))
+    return gaps.max() < np.pi - 1e-7
+
+
+def test_distribute_lever_and_total():
+    F = np.zeros(2)
+    distribute(1.0, 0.0, 10.0, np.array([0.0, 4.0]), np.array([0.0, 0.0]), 2, F)
+    assert F.tolist() == pytest.approx([7.5, 2.5])
+    F = np.zeros(3)
+    # equilateral-ish symmetric case: centroid of three supports -> equal thirds
+    px, py = np.array([0.0, 2.0, 1.0]), np.array([0.0, 0.0, np.sqrt(3)])
+    distribute(1.0, np.sqrt(3) / 3, 9.0, px, py, 3, F)
+    assert F.tolist() == pytest.approx([3, 3, 3], rel=1e-6)
+    F = np.zeros(4)
+    distribute(0.5, 0.5, 4.0, np.array([0.0, 1, 0, 1]), np.array([0.0, 0, 1, 1]), 4, F)
+    assert F.sum() == pytest.approx(4) and (F >= 0).all()
+    assert F.tolist() == pytest.approx([1, 1, 1, 1], rel=1e-6)
+
+
+def test_bridge_over_two_supports():
+    b = Bin()
+    b.place((2, 4, 3), 0, 0, 0)
+    b.place((2, 4, 3), 0, 6, 0)
+    assert TREE.feasible(b, (8, 4, 1), 0, 0, 0)   # plank across, centroid in the middle
+    b.place((8, 4, 1), 0, 0, 0)
+    t = TREE.tree_of(b)
+    forces = [f for _, _, f in t.supports(2)]
+    assert forces == pytest.approx([16, 16])  # symmetric: half the plank's mass each
+
+
+def test_overhang_just_inside_and_outside():
+    b = Bin()
+    b.place((3, 2, 2), 0, 0, 0)
+    assert TREE.feasible(b, (5, 2, 1), 0, 0, 0)      # centroid 2.5 < 3: inside
+    assert not TREE.feasible(b, (6, 2, 1), 0, 0, 0)  # centroid 3.0 on the edge
+    assert not TREE.feasible(b, (7, 2, 1), 0, 0, 0)  # centroid 3.5 outside
+
+
+def test_tower_load_tips_a_lower_item():
+    b = Bin()
+    b.place((3, 2, 2), 0, 0, 0)   # post, x in [0, 3]
+    b.place((5, 2, 1), 0, 0, 0)   # plank x in [0, 5], centroid 2.5: stable alone
+    assert TREE.tree_of(b).stable
+    # a 2x2x4 block on the plank's overhang: stable on the plank by itself (centroid rule) ...
+    assert CENTROID.feasible(b, (2, 2, 4), 0, 3, 0)
+    # ... but its mass pulls the plank's group centroid to (10·2.5 + 16·4)/26 ≈ 3.42 > 3
+    assert not TREE.feasible(b, (2, 2, 4), 0, 3, 0)
+    # a light block (virtual mass) does not tip it
+    assert get_rule("stacking_tree", mass_coef=1e-6).feasible(b, (2, 2, 4), 0, 3, 0)
+    # placing it anyway marks the stack unstable; undo restores
+    b.place((2, 2, 4), 0, 3, 0)
+    assert not TREE.tree_of(b).stable
+    b.undo()
+    assert TREE.tree_of(b).stable and TREE.feasible(b, (2, 2, 1), 0, 0, 0)
+
+
+def test_many_supports():
+    b = Bin()
+    for x, y in [(0, 0), (0, 4), (4, 0), (4, 4)]:
+        b.place((1, 1, 2), 0, x, y)
+    assert TREE.feasible(b, (5, 5, 1), 0, 0, 0)
+    b.place((5, 5, 1), 0, 0, 0)
+    F = [f for _, _, f in TREE.tree_of(b).supports(4)]
+    assert len(F) == 4 and sum(F) == pytest.approx(25) and min(F) > 0
+    assert F == pytest.approx([25 / 4] * 4, rel=1e-6)
+    # a heavy item at one corner still stands (hull is the whole top)
+    assert TREE.feasible(b, (2, 2, 5), 0, 0, 0)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_incremental_equals_full_traversal(seed):
+    rng = np.random.default_rng(seed)
+    b = random_bin(rng, n_items=int(rng.integers(1, 30)), rule="centroid")
+    t = StackingTree.build(b)
+    load, mom, stable = full_traversal(b)
+    assert t.load[: b.n] == pytest.approx(load, abs=1e-7)
+    assert t.moment[: b.n] == pytest.approx(mom, abs=1e-7)
+    # the tree's flag: every prefix was stable when placed (a later counterweight cannot undo
+    # a tip-over), i.e. the oracle is stable on every prefix
+    prefixes_stable, c = stable, b.copy()
+    while c.n:
+        c.undo()
+        prefixes_stable = prefixes_stable and full_traversal(c)[2]
+    assert t.stable == prefixes_stable
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.lists(st.booleans(), min_size=1, max_size=40))
+def test_incremental_with_undo_equals_rebuild(seed, ops):
+    rng = np.random.default_rng(seed)
+    b = Bin()
+    TREE.tree_of(b)
+    for do_place in ops:
+        if do_place or b.n == 0:
+            item = rng.integers(1, 6, 3)
+            m = CENTROID.mask(b, item)
+            idx = np.flatnonzero(m)
+            if len(idx):
+                o, x, y = np.unravel_index(idx[rng.integers(len(idx))], m.shape)
+                b.place(item, o, x, y)
+        else:
+            b.undo()
+        c = b.copy()
+        if rng.random() < 0.2 and c.n:
+            c.undo()  # a copy's undo leaves the original alone
+        fresh = StackingTree.build(b)
+        t = b.tree
+        assert t.n == b.n
+        assert t.load[: b.n] == pytest.approx(fresh.load[: b.n], abs=1e-7)
+        assert t.moment[: b.n] == pytest.approx(fresh.moment[: b.n], abs=1e-7)
+        assert t.stable == fresh.stable
+        assert (t.robust[: b.n] == fresh.robust[: b.n]).all()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from([10, 20]))
+def test_mask_iff_placement_keeps_stack_stable(seed, R):
+    rng = np.random.default_rng(seed)
+    b = random_bin(rng, size=(R, R, R), n_items=int(rng.integers(5, 30)), rule="stacking_tree")
+    assert TREE.tree_of(b).stable
+    item = rng.integers(1, 6, 3) * (R // 10)
+    m = TREE.mask(b, item)
+    mc = CENTROID.mask(b, item)
+    assert not (m & ~mc).any(), "the tree only removes LPs the centroid screen kept"
+    cand = np.argwhere(mc)
+    for o, x, y in cand[rng.permutation(len(cand))[:25]]:
+        c = b.copy()
+        c.place(item, o, x, y)
+        assert bool(m[o, x, y]) == c.tree.stable, (o, x, y)
+
+
+def test_rule_registered_and_env_runs():
+    from bpp3d.env.env import OnlineBPPEnv
+
+    env = OnlineBPPEnv(stability="stacking_tree")
+    obs, _ = env.reset(seed=0)
+    term, rng = False, np.random.default_rng(0)
+    while not term:
+        idx = np.flatnonzero(obs["mask"])
+        obs, _, term, _, info = env.step(np.unravel_index(idx[rng.integers(len(idx))], (2, 10, 10)))
+        assert not info.get("invalid")
+    assert env.state.bin.tree.stable
