@@ -79,11 +79,11 @@ def test_action_masks_sb3_convention():
 
 def test_stacking_respects_rule():
     env = OnlineBPPEnv(stability="centroid")
-    obs, _ = env.reset(options={"sequence": [[2, 2, 2], [4, 4, 1]]})
+    obs, _ = env.reset(options={"sequence": [[1, 1, 2], [4, 4, 1]]})
     obs, *_ = env.step((0, 0, 0))
-    # 4x4 item on a 2x2 post at the corner: centroid (2, 2) on the post's corner -> infeasible
+    # 4x4 item on a 1x1 post at the corner: centroid (2, 2) far outside the post -> infeasible
     assert obs["mask"][0, 0, 0] == 0
-    assert obs["mask"][0, 2, 0] == 1  # beside the post on the floor
+    assert obs["mask"][0, 1, 0] == 1  # beside the post on the floor
 
 
 def test_fixed_set_source_and_seeding():

@@ -60,8 +60,13 @@ def test_centroid_known_scenes():
     rule = get_rule("centroid")
     # 4x4 item over the support shifted by 1: centroid at (3, 2) inside support [0,4]x[0,4]
     assert rule.feasible(b, (4, 4, 1), 0, 1, 0)
-    # shifted by 2: centroid at x=4, on the support's edge -> not strictly inside -> unstable
+    # shifted by 2: centroid at x=4, on the support's edge -> unstable equilibrium ...
     assert not rule.feasible(b, (4, 4, 1), 0, 2, 0)
+    # ... admitted with margin 0; a 0.25 margin keeps shift 1 (1 cell inside), not more
+    assert get_rule("centroid", margin=0.0).feasible(b, (4, 4, 1), 0, 2, 0)
+    assert get_rule("centroid", margin=0.25).feasible(b, (4, 4, 1), 0, 1, 0)
+    assert not get_rule("centroid", margin=1.5).feasible(b, (4, 4, 1), 0, 1, 0)
+    assert not rule.feasible(b, (4, 4, 1), 0, 3, 0)
     # heuristic: shifted by 1 gives 75% support, 2 corners -> unstable
     assert not get_rule("heuristic").feasible(b, (4, 4, 1), 0, 1, 0)
 
@@ -95,6 +100,16 @@ def test_centroid_diagonal_supports_hull():
     b2.place((1, 1, 2), 0, 3, 0)
     # two posts along one edge: the hull is the strip y in [0, 1], centroid y = 2 outside
     assert not rule.feasible(b2, (4, 4, 1), 0, 0, 0)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from([0.0, 0.1, 0.3, 0.5, 1.0]))
+def test_centroid_margin_matches_reference(seed, margin):
+    rng = np.random.default_rng(seed)
+    b = random_bin(rng, n_items=int(rng.integers(0, 30)))
+    item = rng.integers(1, 6, 3)
+    assert (get_rule("centroid", margin=margin).mask(b, item)
+            == reference_mask(b, item, "centroid", margin=margin)).all()
 
 
 def test_floor_always_stable_and_unknown_rule():

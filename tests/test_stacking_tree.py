@@ -37,7 +37,7 @@ def full_traversal(b: Bin):
         g = (m * np.array([x + a / 2, y + bb / 2]) + mom[s]) / G
         pts = np.array([(rx, ry) for _, r in sups for rx in (r[0], r[2]) for ry in (r[1], r[3])],
                        dtype=float)
-        if not _strictly_inside(g, pts):
+        if not _inside(g, pts):
             stable = False
         p = np.array([((r[0] + r[2]) / 2, (r[1] + r[3]) / 2) for _, r in sups])
         F = np.zeros(len(sups))
@@ -48,17 +48,14 @@ def full_traversal(b: Bin):
     return load, mom, stable
 
 
-def _strictly_inside(g, pts):
+def _inside(g, pts):
+    """Hull membership, 1e-6 inside (the default margin), by scipy: an independent check."""
+    from scipy.spatial import ConvexHull
+
     if len(pts) == 0:
         return False
-    # inside one rect or hull: use angular-gap test in numpy
-    d = pts - g
-    keep = np.hypot(d[:, 0], d[:, 1]) > 1e-9
-    ang = np.sort(np.arctan2(d[keep, 1], d[keep, 0]))
-    if len(ang) < 3:
-        return False
-    gaps = np.diff(np.concatenate([ang, [ang[0] + 2 * np.pi]]))
-    return gaps.max() < np.pi - 1e-7
+    hull = ConvexHull(pts)
+    return bool(np.all(hull.equations[:, :2] @ g + hull.equations[:, 2] <= -1e-6 + 1e-9))
 
 
 def test_distribute_lever_and_total():
@@ -91,7 +88,9 @@ def test_overhang_just_inside_and_outside():
     b = Bin()
     b.place((3, 2, 2), 0, 0, 0)
     assert TREE.feasible(b, (5, 2, 1), 0, 0, 0)      # centroid 2.5 < 3: inside
-    assert not TREE.feasible(b, (6, 2, 1), 0, 0, 0)  # centroid 3.0 on the edge
+    assert not TREE.feasible(b, (6, 2, 1), 0, 0, 0)  # centroid 3.0 on the edge: unstable
+    assert get_rule("stacking_tree", margin=0.0).feasible(b, (6, 2, 1), 0, 0, 0)
+    assert not get_rule("stacking_tree", margin=0.6).feasible(b, (5, 2, 1), 0, 0, 0)
     assert not TREE.feasible(b, (7, 2, 1), 0, 0, 0)  # centroid 3.5 outside
 
 

@@ -1,7 +1,8 @@
 """``bpp3d bench``: mask time per rule and env steps per second (medians, one core).
 
 Each figure comes with a baseline measured in the same run: the plain-Python reference mask
-(:mod:`bpp3d.stability.reference`, one LP at a time) for the mask.
+(:mod:`bpp3d.stability.reference`, one LP at a time) for the mask; ``--quick`` times it at
+10×10 only.
 """
 
 from __future__ import annotations
@@ -46,8 +47,8 @@ def _median_time(fn, repeats: int, min_time: float = 0.2) -> float:
     return float(np.median(ts))
 
 
-def mask_times(rules=("none", "heuristic", "centroid"), resolutions=(10, 100),
-               reference: bool = True) -> dict:
+def mask_times(rules=("none", "heuristic", "centroid", "stacking_tree"), resolutions=(10, 100),
+               reference_resolutions=(10, 100)) -> dict:
     from bpp3d.stability.reference import reference_mask
     from bpp3d.stability.rules import get_rule
 
@@ -62,7 +63,7 @@ def mask_times(rules=("none", "heuristic", "centroid"), resolutions=(10, 100),
             z = np.empty((2, R, R), np.int32)
             t = _median_time(lambda: rule.mask(b, item, m, z), 200)
             out["mask_ms"].setdefault(name, {})[str(R)] = t * 1e3
-            if reference and name in ("none", "heuristic", "centroid"):
+            if R in reference_resolutions and name in ("none", "heuristic", "centroid"):
                 tr = _median_time(lambda: reference_mask(b, item, name), 3, 0.0)
                 out["reference_mask_ms"].setdefault(name, {})[str(R)] = tr * 1e3
     return out
@@ -88,10 +89,11 @@ def env_steps_per_s(resolution: int, seconds: float = 2.0, stability="centroid")
 
 
 def run(quick: bool = False) -> dict:
-    res = mask_times()
+    res = mask_times(reference_resolutions=(10,) if quick else (10, 100))
     secs = 0.5 if quick else 2.0
     res["env_steps_per_s"] = {str(R): env_steps_per_s(R, secs) for R in (10, 100)}
     res["speedup_vs_reference"] = {
-        rule: {R: res["reference_mask_ms"][rule][R] / v for R, v in d.items()}
+        rule: {R: res["reference_mask_ms"][rule][R] / v for R, v in d.items()
+               if R in res["reference_mask_ms"][rule]}
         for rule, d in res["mask_ms"].items() if rule in res["reference_mask_ms"]}
     return res

@@ -141,7 +141,8 @@ def bench(
             t.add_column(f"{R}×{R}", justify="right")
         for rule, d in r["mask_ms"].items():
             sp = r["speedup_vs_reference"].get(rule, {})
-            t.add_row(rule, *(f"{d[R]:.4f} (×{sp.get(R, float('nan')):.0f})" for R in ("10", "100")))
+            t.add_row(rule, *(f"{d[R]:.4f}" + (f" (×{sp[R]:.0f})" if R in sp else "")
+                              for R in ("10", "100")))
         c = Console()
         c.print(t)
         c.print(f"scene items: {r['scene_items']}")
@@ -151,6 +152,68 @@ def bench(
             from bpp3d.evaluate import write_atomic
 
             write_atomic(str(json_out), json.dumps(r, indent=2) + "\n")
+    _run(go)
+
+
+@app.command("audit-stability")
+def audit_stability(
+    rules: str = typer.Option("heuristic,centroid,stacking_tree,none", "--rules"),
+    policy: str = typer.Option("dblf", "--policy"),
+    dataset: str = typer.Option("rs", "--dataset"),
+    resolution: int = typer.Option(10, "--resolution"),
+    episodes: int = typer.Option(100, "--episodes", min=1),
+    samples: int = typer.Option(2000, "--samples", min=0,
+                                help="physics-labelled candidates for the accuracy audit"),
+    seed: int = typer.Option(0, "--seed"),
+    json_out: Optional[Path] = typer.Option(None, "--json"),
+    cases_out: Optional[Path] = typer.Option(None, "--cases", help="labelled samples, JSONL"),
+):
+    """The stability table of section 5.3: each rule's packing and accuracy against PyBullet."""
+    def go():
+        from rich.console import Console
+        from rich.progress import Progress
+        from rich.table import Table
+
+        from bpp3d.agents.registry import get_policy
+        from bpp3d.audit import run_audit
+        from bpp3d.evaluate import write_atomic
+        from bpp3d.stability.rules import get_rule
+
+        names = [r.strip() for r in rules.split(",") if r.strip()]
+        if not names:
+            raise UserError("--rules is empty")
+        for r in names:
+            get_rule(r)
+        get_policy(policy)
+        ss = _dataset(dataset, resolution)
+        n = min(episodes, len(ss))
+        with Progress(transient=True, console=Console(stderr=True)) as prog:
+            task = prog.add_task("audit", total=n * len(names) + samples)
+            res = run_audit(names, policy, ss, n, samples, seed,
+                            progress=lambda k: prog.advance(task, k))
+        res["dataset"] = dataset
+        t = Table(title=f"stability audit · {policy} · {dataset} {tuple(res['bin'])} · {n} bins")
+        for c in ("rule", "util.", "items", "stable placements", "stable bins",
+                  "estimator µs/mask", "agreement", "false stable", "false unstable"):
+            t.add_column(c, justify="right")
+        for r, d in res["rules"].items():
+            a = res.get("accuracy", {}).get(r, {})
+            t.add_row(r, f"{100 * d['utilization_mean']:.1f}%", f"{d['items_mean']:.1f}",
+                      f"{100 * d['physics_stable_placements']:.2f}%",
+                      f"{100 * d['physics_stable_bins']:.1f}%", f"{d['estimator_us_per_eval']:.1f}",
+                      f"{100 * a['agreement']:.2f}%" if a else "-",
+                      f"{100 * a['false_stable_rate']:.2f}%" if a else "-",
+                      f"{100 * a['false_unstable_rate']:.2f}%" if a else "-")
+        c = Console()
+        c.print(t)
+        c.print(f"physics: {res['physics_ms_per_check']:.1f} ms per placement check"
+                + (f", {res['physics_ms_per_label']:.1f} ms per candidate label on "
+                   f"{res['accuracy'][names[0]]['samples']} samples" if samples else ""))
+        cases = res.pop("cases", [])
+        if cases_out is not None:
+            write_atomic(str(cases_out), "".join(json.dumps(x) + "\n" for x in cases))
+        if json_out is not None:
+            write_atomic(str(json_out), json.dumps(res, indent=2) + "\n")
     _run(go)
 
 

@@ -68,31 +68,73 @@ def window_max(hm: np.ndarray, a: int, b: int) -> np.ndarray:
 
 
 @nb.njit(cache=True)
-def _strictly_inside_hull(px: float, py: float, pts: np.ndarray, m: int) -> bool:
-    """True iff (px, py) lies strictly inside the convex hull of ``pts[:m]``.
+def inside_hull(px: float, py: float, pts: np.ndarray, m: int, margin: float) -> bool:
+    """Is (px, py) inside the convex hull of ``pts[:m]`` by at least ``margin``?
 
-    A point is strictly interior iff the directions from it to the hull points leave no
-    angular gap of π or more (a gap ≥ π means a line through the point has every hull point on
-    one closed side, i.e. the point is outside or on the boundary).
+    ``margin = 0`` admits the boundary (a centroid exactly over a support edge is in
+    equilibrium, as the physics reference finds); ``margin > 0`` asks for a safety band.
+    The hull is built by Andrew's monotone chain; the test is the signed distance to each edge.
     """
-    ang = np.empty(m, dtype=np.float64)
+    if m < 3:
+        return False
+    idx = np.argsort(pts[:m, 0] * 1e6 + pts[:m, 1])
+    hull = np.empty((2 * m, 2))
     k = 0
-    for i in range(m):
-        dx = pts[i, 0] - px
-        dy = pts[i, 1] - py
-        if abs(dx) < _EPS and abs(dy) < _EPS:
-            continue
-        ang[k] = math.atan2(dy, dx)
+    for t in range(m):  # lower hull
+        i = idx[t]
+        while k >= 2 and ((hull[k - 1, 0] - hull[k - 2, 0]) * (pts[i, 1] - hull[k - 2, 1])
+                          - (hull[k - 1, 1] - hull[k - 2, 1]) * (pts[i, 0] - hull[k - 2, 0])) <= _EPS:
+            k -= 1
+        hull[k, 0] = pts[i, 0]
+        hull[k, 1] = pts[i, 1]
         k += 1
+    lo = k + 1
+    for t in range(m - 2, -1, -1):  # upper hull
+        i = idx[t]
+        while k >= lo and ((hull[k - 1, 0] - hull[k - 2, 0]) * (pts[i, 1] - hull[k - 2, 1])
+                           - (hull[k - 1, 1] - hull[k - 2, 1]) * (pts[i, 0] - hull[k - 2, 0])) <= _EPS:
+            k -= 1
+        hull[k, 0] = pts[i, 0]
+        hull[k, 1] = pts[i, 1]
+        k += 1
+    k -= 1  # last point repeats the first
     if k < 3:
         return False
-    a = np.sort(ang[:k])
-    max_gap = a[0] + 2.0 * math.pi - a[k - 1]
-    for i in range(1, k):
-        g = a[i] - a[i - 1]
-        if g > max_gap:
-            max_gap = g
-    return max_gap < math.pi - 1e-7
+    for e in range(k):
+        ax, ay = hull[e, 0], hull[e, 1]
+        bx, by = hull[(e + 1) % k, 0], hull[(e + 1) % k, 1]
+        ex, ey = bx - ax, by - ay
+        ln = math.sqrt(ex * ex + ey * ey)
+        if ln < _EPS:
+            continue
+        if (ex * (py - ay) - ey * (px - ax)) / ln < margin - _EPS:
+            return False
+    return True
+
+
+@nb.njit(cache=True)
+def inside_contact(gx: float, gy: float, rects: np.ndarray, k: int, margin: float,
+                   pts: np.ndarray) -> bool:
+    """Supported-centroid test (fig. 3): (gx, gy) in one contact rect, or in their hull,
+    by at least ``margin`` cells. ``rects`` rows are [x0, y0, x1, y1]."""
+    m = 0
+    for e in range(k):
+        x0, y0, x1, y1 = rects[e, 0], rects[e, 1], rects[e, 2], rects[e, 3]
+        if (x0 + margin - _EPS <= gx <= x1 - margin + _EPS
+                and y0 + margin - _EPS <= gy <= y1 - margin + _EPS):
+            return True
+        pts[m, 0] = x0
+        pts[m, 1] = y0
+        pts[m + 1, 0] = x1
+        pts[m + 1, 1] = y0
+        pts[m + 2, 0] = x1
+        pts[m + 2, 1] = y1
+        pts[m + 3, 0] = x0
+        pts[m + 3, 1] = y1
+        m += 4
+    if k < 2:
+        return False
+    return inside_hull(gx, gy, pts, m, margin)
 
 
 @nb.njit(cache=True)
@@ -106,25 +148,18 @@ def sorted_tops(boxes: np.ndarray, n: int):
 
 
 @nb.njit(cache=True)
-def centroid_supported(
-    x: int, y: int, a: int, b: int, z: int,
-    boxes: np.ndarray, order: np.ndarray, tops_sorted: np.ndarray, pts: np.ndarray,
-) -> bool:
-    """Supported-centroid test for one LP (section 3.2, fig. 3).
-
-    Stable when the item stands on the floor, when its centroid's projection lies strictly
-    inside one supporting top face, or strictly inside the convex hull of all contact regions
-    (the parts of the footprint covered by top faces at height ``z``).
-    """
-    if z == 0:
-        return True
-    cx = x + 0.5 * a
-    cy = y + 0.5 * b
+def contact_rects(x: int, y: int, a: int, b: int, z: int, boxes: np.ndarray, n: int,
+                  order: np.ndarray, tops_sorted: np.ndarray, sup: np.ndarray,
+                  rects: np.ndarray) -> int:
+    """Supports of an LP: boxes with top ``z`` overlapping the footprint, their clipped
+    contact rects ``[x0, y0, x1, y1]`` (into ``sup``/``rects``); returns their count."""
     lo = np.searchsorted(tops_sorted, z, side="left")
     hi = np.searchsorted(tops_sorted, z, side="right")
-    m = 0
+    k = 0
     for t in range(lo, hi):
         j = order[t]
+        if j >= n:
+            continue
         rx0 = max(x, boxes[j, 0])
         rx1 = min(x + a, boxes[j, 0] + boxes[j, 3])
         if rx1 <= rx0:
@@ -133,20 +168,25 @@ def centroid_supported(
         ry1 = min(y + b, boxes[j, 1] + boxes[j, 4])
         if ry1 <= ry0:
             continue
-        if rx0 < cx - _EPS and cx + _EPS < rx1 and ry0 < cy - _EPS and cy + _EPS < ry1:
-            return True
-        pts[m, 0] = rx0
-        pts[m, 1] = ry0
-        pts[m + 1, 0] = rx1
-        pts[m + 1, 1] = ry0
-        pts[m + 2, 0] = rx1
-        pts[m + 2, 1] = ry1
-        pts[m + 3, 0] = rx0
-        pts[m + 3, 1] = ry1
-        m += 4
-    if m < 8:
-        return False
-    return _strictly_inside_hull(cx, cy, pts, m)
+        sup[k] = j
+        rects[k, 0] = rx0
+        rects[k, 1] = ry0
+        rects[k, 2] = rx1
+        rects[k, 3] = ry1
+        k += 1
+    return k
+
+
+@nb.njit(cache=True)
+def centroid_supported(x: int, y: int, a: int, b: int, z: int, boxes: np.ndarray, n: int,
+                       order: np.ndarray, tops_sorted: np.ndarray, sup: np.ndarray,
+                       rects: np.ndarray, pts: np.ndarray, margin: float) -> bool:
+    """Supported-centroid test for one LP (section 3.2): on the floor, or the centroid's
+    projection inside the contact with the items at the max height beneath."""
+    if z == 0:
+        return True
+    k = contact_rects(x, y, a, b, z, boxes, n, order, tops_sorted, sup, rects)
+    return inside_contact(x + 0.5 * a, y + 0.5 * b, rects, k, margin, pts)
 
 
 @nb.njit(cache=True)
@@ -178,7 +218,7 @@ def mask_one(
     """Fill ``mask[x, y]`` (uint8) and ``zout[x, y]`` for one orientation; return #feasible.
 
     ``params`` for the heuristic rule: [r4, r3, r_any] support ratios (Zhao 2020: 0.6, 0.8, 0.95)
-    needing 4 corners, 3 corners, or none. Cells where the footprint leaves the bin get mask 0
+    needing 4 corners, 3 corners, or none; for the centroid rule: [margin, -, -]. Cells where the footprint leaves the bin get mask 0
     and z = -1.
     """
     L, W = hm.shape
@@ -189,6 +229,8 @@ def mask_one(
     z = window_max(hm, a, b)
     order, tops_sorted = sorted_tops(boxes, n)
     pts = np.empty((4 * n + 4, 2), dtype=np.float64)
+    sup = np.empty(n + 1, dtype=np.int64)
+    rects = np.empty((n + 1, 4), dtype=np.float64)
     mx = L - a + 1
     my = W - b + 1
     count = 0
@@ -219,7 +261,8 @@ def mask_one(
                         or ratio >= params[2] - 1e-12
                     )
                 elif rule == RULE_CENTROID:
-                    ok = centroid_supported(x, y, a, b, zz, boxes, order, tops_sorted, pts)
+                    ok = centroid_supported(x, y, a, b, zz, boxes, n, order, tops_sorted,
+                                            sup, rects, pts, params[0])
             if ok:
                 mask[x, y] = 1
                 count += 1

@@ -31,8 +31,8 @@ def heuristic_ok(bin, item, o, x, y, r4=0.6, r3=0.8, r_any=0.95) -> bool:
         or ratio >= r_any - e
 
 
-def centroid_ok(bin, item, o, x, y) -> bool:
-    """Centroid strictly inside the convex hull of the contact cells' squares (or on floor)."""
+def centroid_ok(bin, item, o, x, y, margin: float = 1e-6) -> bool:
+    """Centroid inside the convex hull of the contact cells' squares by ``margin`` (or on floor)."""
     a, b, _ = oriented(item, o)
     z = bin.z_at(x, y, a, b)
     if z == 0:
@@ -46,8 +46,8 @@ def centroid_ok(bin, item, o, x, y) -> bool:
     from scipy.spatial import ConvexHull
 
     hull = ConvexHull(pts)
-    # strictly inside: every facet's plane equation negative at c
-    return bool(np.all(hull.equations[:, :2] @ c + hull.equations[:, 2] < -1e-9))
+    # every facet's plane equation (outward unit normals) at most -margin at c
+    return bool(np.all(hull.equations[:, :2] @ c + hull.equations[:, 2] <= -margin + 1e-9))
 
 
 def reference_mask(bin: Bin, item, rule: str = "none", **opts) -> np.ndarray:

@@ -9,7 +9,8 @@ Every rule includes containment (inside the bin, not over its top).
   and 3 corners, or ≥95% (thresholds are options; the 2021 public code used 50/85/95).
 - ``centroid``: the supported-centroid test for the new item alone (fig. 3): its centroid
   projects strictly inside the convex hull of its contact with the items at the max height
-  beneath it, or it stands on the floor.
+  beneath it, or it stands on the floor. ``margin`` (cells) widens the band; ``margin=0``
+  admits the boundary.
 
 More rules plug in with :func:`register_rule`.
 """
@@ -23,6 +24,12 @@ import numpy as np
 
 from bpp3d.core.bin import Bin, oriented
 from bpp3d.core import kernels as K
+
+
+# Default margin: strictly inside. A centroid exactly over a support edge is an unstable
+# equilibrium — an ideal simulation keeps it, but a stack built on such items falls at the
+# first nudge (measured: docs/RESULTS.md, stability audit) — so the boundary counts unstable.
+STRICT = 1e-6
 
 
 class Rule:
@@ -78,7 +85,10 @@ class KernelRule(Rule):
         order, tops = K.sorted_tops(bin.boxes, bin.n)
         if self.kind == K.RULE_CENTROID:
             pts = np.empty((4 * bin.n + 4, 2))
-            return bool(K.centroid_supported(x, y, a, b, z, bin.boxes, order, tops, pts))
+            sup = np.empty(bin.n + 1, dtype=np.int64)
+            rects = np.empty((bin.n + 1, 4))
+            return bool(K.centroid_supported(x, y, a, b, z, bin.boxes, bin.n, order, tops, sup,
+                                             rects, pts, float(self.params[0])))
         area = K.support_stats(x, y, a, b, z, bin.boxes, order, tops)
         hm = bin.heightmap
         corners = sum(int(hm[i, j] == z) for i, j in
@@ -98,16 +108,19 @@ class StackingTreeRule(KernelRule):
     its volume (uniform density); ``mass_coef`` scales it (virtual items, section 3.4).
     """
 
-    def __init__(self, mass_coef: float = 1.0):
-        super().__init__(K.RULE_CENTROID, np.zeros(3), "stacking_tree")
+    def __init__(self, mass_coef: float = 1.0, margin: float = STRICT):
+        if margin < 0:
+            raise ValueError(f"margin must be ≥ 0, got {margin}")
+        super().__init__(K.RULE_CENTROID, np.array([margin, 0.0, 0.0]), "stacking_tree")
         self.mass_coef = float(mass_coef)
+        self.margin = float(margin)
 
-    @staticmethod
-    def tree_of(bin: Bin):
+    def tree_of(self, bin: Bin):
+        """The bin's stacking tree, built (or rebuilt for another margin) when needed."""
         from bpp3d.stability.stacking_tree import StackingTree
 
-        if bin.tree is None or bin.tree.n != bin.n:
-            bin.tree = StackingTree.build(bin)
+        if bin.tree is None or bin.tree.n != bin.n or bin.tree.margin != self.margin:
+            bin.tree = StackingTree.build(bin, self.margin)
         return bin.tree
 
     def mask(self, bin, item, out=None, z_out=None, mass=None):
@@ -131,7 +144,7 @@ class StackingTreeRule(KernelRule):
             a, b = (l, w) if o == 0 else (w, l)
             tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m, out[o], z_out[o],
                           t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
-                          t.e_rect, t.e_F)
+                          t.e_rect, t.e_F, self.margin)
         return out
 
     def feasible(self, bin, item, o, x, y):
@@ -152,8 +165,11 @@ def heuristic_rule(r4: float = 0.6, r3: float = 0.8, r_any: float = 0.95) -> Rul
     return KernelRule(K.RULE_HEURISTIC, np.array([r4, r3, r_any], dtype=np.float64), "heuristic")
 
 
-def centroid_rule() -> Rule:
-    return KernelRule(K.RULE_CENTROID, np.zeros(3), "centroid")
+def centroid_rule(margin: float = STRICT) -> Rule:
+    """The new item's centroid inside its contact hull by ``margin`` cells (0: boundary ok)."""
+    if margin < 0:
+        raise ValueError(f"margin must be ≥ 0, got {margin}")
+    return KernelRule(K.RULE_CENTROID, np.array([margin, 0.0, 0.0]), "centroid")
 
 
 RULES: dict[str, Callable[..., Rule]] = {

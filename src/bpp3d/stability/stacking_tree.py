@@ -5,7 +5,8 @@ the clipped contact rectangle of each), the load it carries from above (mass ``L
 moment ``Q_i = Σ F·p``, p the contact centre the load acts at) and the force ``F_e`` it
 passes down each support edge. Its *group* has mass ``G_i = m_i + L_i`` and XY centroid
 ``g_i = (m_i c_i + Q_i) / G_i`` (eq. 1). It is stable when it stands on the floor or ``g_i``
-lies strictly inside the convex hull of its contact rectangles.
+lies strictly inside the convex hull of its contact rectangles (by ``margin`` cells; 0 admits
+the boundary, an unstable equilibrium).
 
 Placing item ``n`` sends its mass to its supports — all of it to a single support; by the
 lever rule between two (eq. 2–3); among more, by least squares over the C(k,2) pairwise lever
@@ -85,55 +86,6 @@ def distribute(gx: float, gy: float, G: float, px: np.ndarray, py: np.ndarray, k
 
 
 @nb.njit(cache=True)
-def _find_supports(boxes, n, x, y, a, b, z, order, tops_sorted, sup, rects):
-    """Boxes whose top is at ``z`` and overlap the footprint; their clipped contact rects."""
-    lo = np.searchsorted(tops_sorted, z, side="left")
-    hi = np.searchsorted(tops_sorted, z, side="right")
-    k = 0
-    for t in range(lo, hi):
-        j = order[t]
-        if j >= n:
-            continue
-        rx0 = max(x, boxes[j, 0])
-        rx1 = min(x + a, boxes[j, 0] + boxes[j, 3])
-        if rx1 <= rx0:
-            continue
-        ry0 = max(y, boxes[j, 1])
-        ry1 = min(y + b, boxes[j, 1] + boxes[j, 4])
-        if ry1 <= ry0:
-            continue
-        sup[k] = j
-        rects[k, 0] = rx0
-        rects[k, 1] = ry0
-        rects[k, 2] = rx1
-        rects[k, 3] = ry1
-        k += 1
-    return k
-
-
-@nb.njit(cache=True)
-def _inside(gx, gy, rects, k, pts) -> bool:
-    """``(gx, gy)`` strictly inside one rect or strictly inside the hull of all of them."""
-    m = 0
-    for e in range(k):
-        x0, y0, x1, y1 = rects[e, 0], rects[e, 1], rects[e, 2], rects[e, 3]
-        if x0 + 1e-9 < gx < x1 - 1e-9 and y0 + 1e-9 < gy < y1 - 1e-9:
-            return True
-        pts[m, 0] = x0
-        pts[m, 1] = y0
-        pts[m + 1, 0] = x1
-        pts[m + 1, 1] = y0
-        pts[m + 2, 0] = x1
-        pts[m + 2, 1] = y1
-        pts[m + 3, 0] = x0
-        pts[m + 3, 1] = y1
-        m += 4
-    if k < 2:
-        return False
-    return K._strictly_inside_hull(gx, gy, pts, m)
-
-
-@nb.njit(cache=True)
 def _covers_footprint(x, y, a, b, rects, k) -> bool:
     """The contact hull is the whole footprint: each footprint corner lies in some rect."""
     for c in range(4):
@@ -152,7 +104,7 @@ def _covers_footprint(x, y, a, b, rects, k) -> bool:
 @nb.njit(cache=True)
 def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect, e_F,
               sup, rects, F0, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb,
-              commit, log_items, log_edges, log_F):
+              commit, log_items, log_edges, log_F, margin):
     """Push a new item's forces ``F0`` (to supports ``sup[:k]``) down the active tree.
 
     Returns (stable, n_logged_items, n_logged_edges). With ``commit`` the loads and edge
@@ -206,7 +158,7 @@ def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
         gx = (m * cxs + newQx) / G
         gy = (m * cys + newQy) / G
         e0 = e_start[s]
-        if not _inside(gx, gy, e_rect[e0:e0 + ks], ks, pts):
+        if not K.inside_contact(gx, gy, e_rect[e0:e0 + ks], ks, margin, pts):
             stable = False
             if not commit:
                 # clear what is left before returning
@@ -241,7 +193,7 @@ def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
 
 @nb.njit(cache=True)
 def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, load, moment,
-                  e_start, e_cnt, e_dst, e_rect, e_F):
+                  e_start, e_cnt, e_dst, e_rect, e_F, margin):
     """Refine a centroid-screened mask (one orientation) with the stacking tree, in place."""
     L, W = hm.shape
     if a > L or b > W or h > H:
@@ -270,8 +222,8 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
             if z == 0:
                 count += 1
                 continue
-            k = _find_supports(boxes, n, x, y, a, b, z, order, tops_sorted, sup, rects)
-            all_robust = True
+            k = K.contact_rects(x, y, a, b, z, boxes, n, order, tops_sorted, sup, rects)
+            all_robust = margin <= 0.5  # robust items hold any load only for margin ≤ ½ cell
             for e in range(k):
                 if not robust[sup[e]]:
                     all_robust = False
@@ -287,7 +239,7 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
             distribute(cx, cy, m_new, pxb, pyb, k, F0)
             ok, _, _ = propagate(n, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
                                  e_F, sup, rects, F0, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb,
-                                 False, dummy_i, dummy_e, dummy_f)
+                                 False, dummy_i, dummy_e, dummy_f, margin)
             if ok:
                 count += 1
             else:
@@ -297,7 +249,7 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
 
 @nb.njit(cache=True)
 def add_item(i, boxes, mass, load, moment, robust, e_start, e_cnt, e_dst, e_rect, e_F,
-             n_edges, log_items, log_edges, log_F):
+             n_edges, log_items, log_edges, log_F, margin):
     """Register box ``i`` (its supports among boxes < i) and commit its mass flow.
 
     Edge arrays must have room for ``i`` more edges past ``n_edges``.
@@ -315,7 +267,7 @@ def add_item(i, boxes, mass, load, moment, robust, e_start, e_cnt, e_dst, e_rect
     k = 0
     if z > 0:
         order, tops_sorted = K.sorted_tops(boxes, i)
-        k = _find_supports(boxes, i, x, y, a, b, z, order, tops_sorted, sup, rects)
+        k = K.contact_rects(x, y, a, b, z, boxes, i, order, tops_sorted, sup, rects)
     e_cnt[i] = k
     if z == 0:
         robust[i] = True
@@ -333,7 +285,7 @@ def add_item(i, boxes, mass, load, moment, robust, e_start, e_cnt, e_dst, e_rect
     pts = np.empty((4 * cap + 4, 2))
     cx = x + 0.5 * a
     cy = y + 0.5 * b
-    self_ok = k > 0 and _inside(cx, cy, rects, k, pts)
+    self_ok = k > 0 and K.inside_contact(cx, cy, rects, k, margin, pts)
     pxb = np.empty(cap)
     pyb = np.empty(cap)
     F0 = np.empty(cap)
@@ -351,7 +303,7 @@ def add_item(i, boxes, mass, load, moment, robust, e_start, e_cnt, e_dst, e_rect
     dirty = np.zeros(cap, dtype=np.bool_)
     ok, nli, nle = propagate(i, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect, e_F,
                              sup, rects, F0, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb,
-                             True, log_items, log_edges, log_F)
+                             True, log_items, log_edges, log_F, margin)
     return n_edges + k, ok and self_ok, nli, nle
 
 
@@ -362,9 +314,10 @@ class StackingTree:
     """Loads and support edges of a bin's boxes, updated incrementally on place/undo."""
 
     __slots__ = ("load", "moment", "robust", "e_start", "e_cnt", "e_dst", "e_rect", "e_F",
-                 "n_edges", "n", "stable", "_undo")
+                 "n_edges", "n", "stable", "margin", "_undo")
 
-    def __init__(self, cap: int = 64):
+    def __init__(self, cap: int = 64, margin: float = 1e-6):
+        self.margin = float(margin)
         self.load = np.zeros(cap)
         self.moment = np.zeros((cap, 2))
         self.robust = np.zeros(cap, dtype=np.bool_)
@@ -380,9 +333,9 @@ class StackingTree:
         self._undo: list = []
 
     @classmethod
-    def build(cls, bin) -> "StackingTree":
+    def build(cls, bin, margin: float = 1e-6) -> "StackingTree":
         """From scratch: replay the bin's placements in order."""
-        t = cls(max(64, bin.boxes.shape[0]))
+        t = cls(max(64, bin.boxes.shape[0]), margin)
         for i in range(bin.n):
             t.add(bin, i)
         return t
@@ -415,7 +368,7 @@ class StackingTree:
         n_edges, ok, nli, nle = add_item(
             i, bin.boxes, bin.mass, self.load, self.moment, self.robust, self.e_start,
             self.e_cnt, self.e_dst, self.e_rect, self.e_F, self.n_edges, log_items, log_edges,
-            log_F)
+            log_F, self.margin)
         self._undo.append((self.n_edges, self.stable, log_items[:nli].copy(),
                            log_edges[:nle].copy(), log_F[:nle].copy()))
         self.n_edges = n_edges
@@ -438,7 +391,7 @@ class StackingTree:
         c = StackingTree.__new__(StackingTree)
         for name in ("load", "moment", "robust", "e_start", "e_cnt", "e_dst", "e_rect", "e_F"):
             setattr(c, name, getattr(self, name).copy())
-        c.n_edges, c.n, c.stable = self.n_edges, self.n, self.stable
+        c.n_edges, c.n, c.stable, c.margin = self.n_edges, self.n, self.stable, self.margin
         c._undo = list(self._undo)
         return c
 

@@ -1,0 +1,611 @@
+"""Physics reference: does a packing stand up in a rigid-body simulator (PyBullet)?
+
+The paper (section 5.3) labels placements with the Bullet simulator. Here every item is a
+dynamic box (mass ∝ volume by default), added in placement order onto a static floor (and
+optionally four walls); after each addition the scene is stepped for up to ``settle_steps``
+and an item that moved more than ``pos_tol`` cells or tilted more than ``tilt_tol_deg``
+degrees marks that placement as the first unstable one.
+
+- :class:`PhysicsChecker` — ``check(placements)`` for a whole sequence; ``scene(bin)`` builds a
+  base state once (pre-settled, snapshot with ``saveState``) and labels many candidate
+  placements on it; ``check_state(bin, extra)`` is the one-candidate shortcut.
+- :func:`validate_placements` / :func:`load_placements_jsonl` — sanity checks for
+  ``bpp3d evaluate --save-placements`` files before any physics.
+- :class:`PhysicsRule` — the mask rule ``physics`` (slow: one simulation per feasible LP).
+
+pybullet is imported lazily, so importing this module costs nothing without it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from bpp3d.core.bin import Bin, oriented
+from bpp3d.stability.rules import Rule, none_rule, register_rule
+
+
+# ---------------------------------------------------------------------------------------
+# validation of placement files
+# ---------------------------------------------------------------------------------------
+class PlacementError(ValueError):
+    """A placement list is not a physically meaningful packing (one-line message)."""
+
+
+def _int3(v, what: str, i: int) -> tuple[int, int, int]:
+    try:
+        vals = [float(t) for t in v]
+    except (TypeError, ValueError):
+        raise PlacementError(f"placement {i}: {what} must be three numbers, got {v!r}") from None
+    if len(vals) != 3 or any(not math.isfinite(t) or t != int(t) for t in vals):
+        raise PlacementError(f"placement {i}: {what} must be three integers, got {v!r}")
+    return int(vals[0]), int(vals[1]), int(vals[2])
+
+
+def _boxes_from_dicts(placements: Sequence[dict]) -> np.ndarray:
+    rows = []
+    for i, p in enumerate(placements):
+        if not isinstance(p, dict):
+            raise PlacementError(f"placement {i}: expected an object, got {type(p).__name__}")
+        for key in ("size", "pos"):
+            if key not in p:
+                raise PlacementError(f"placement {i}: missing {key!r}")
+        size, pos = _int3(p["size"], "size", i), _int3(p["pos"], "pos", i)
+        if min(size) <= 0:
+            raise PlacementError(f"placement {i}: non-positive size {list(size)}")
+        if "item" in p and "orientation" in p:
+            item = _int3(p["item"], "item", i)
+            o = p["orientation"]
+            if o not in (0, 1) or oriented(item, o) != size:
+                raise PlacementError(f"placement {i}: size {list(size)} is not item "
+                                     f"{list(item)} under orientation {o!r}")
+        rows.append(pos + size)
+    return np.array(rows, dtype=np.int64).reshape(-1, 6)
+
+
+def validate_placements(bin_size, placements: Sequence[dict]) -> None:
+    """Raise :class:`PlacementError` naming the first bad item, else return ``None``.
+
+    Checks, per item in order: integer size/pos, positive size, size = oriented item, inside
+    the bin, no positive-volume overlap with an earlier item, and (for ``z > 0``) a supporter
+    placed before it whose top equals ``z`` with positive xy-overlap.
+    """
+    try:
+        L, W, H = (int(v) for v in bin_size)
+    except (TypeError, ValueError):
+        raise PlacementError(f"bin size must be three integers, got {bin_size!r}") from None
+    bx = _boxes_from_dicts(placements)
+    lo, sz = bx[:, :3], bx[:, 3:]
+    hi = lo + sz
+    lim = np.array([L, W, H])
+    for i in range(len(bx)):
+        if (lo[i] < 0).any() or (hi[i] > lim).any():
+            raise PlacementError(f"placement {i}: box at {lo[i].tolist()} size "
+                                 f"{sz[i].tolist()} leaves the bin {[L, W, H]}")
+        if i == 0:
+            if lo[0, 2] > 0:
+                raise PlacementError(f"placement 0: floats at z={lo[0, 2]} over an empty bin")
+            continue
+        ov = np.minimum(hi[:i], hi[i]) - np.maximum(lo[:i], lo[i])  # (i, 3) overlaps
+        hit = np.flatnonzero((ov > 0).all(axis=1))
+        if len(hit):
+            raise PlacementError(f"placement {i}: overlaps placement {int(hit[0])}")
+        z = lo[i, 2]
+        if z > 0:
+            sup = (hi[:i, 2] == z) & (ov[:, 0] > 0) & (ov[:, 1] > 0)
+            if not sup.any():
+                later = [j for j in range(i + 1, len(bx)) if hi[j, 2] == z
+                         and min(hi[j, 0], hi[i, 0]) > max(lo[j, 0], lo[i, 0])
+                         and min(hi[j, 1], hi[i, 1]) > max(lo[j, 1], lo[i, 1])]
+                why = (f" (only placement {later[0]}, placed later, is under it)" if later
+                       else "")
+                raise PlacementError(f"placement {i}: floats at z={z} with nothing directly "
+                                     f"beneath it{why}")
+
+
+def load_placements_jsonl(path, validate: bool = True) -> list[dict]:
+    """Read a ``--save-placements`` file: one ``{"bin", "placements", "utilization"}`` per line.
+
+    Returns the records (``bin`` as a tuple). Blank lines are skipped; a malformed line raises
+    :class:`PlacementError` ``"<path>:<line>: ..."``; ``validate`` also runs
+    :func:`validate_placements` on each record.
+    """
+    out = []
+    with open(path, encoding="utf-8") as f:
+        for ln, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            where = f"{path}:{ln}"
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise PlacementError(f"{where}: invalid JSON ({e.msg} at column {e.colno})") \
+                    from None
+            if not isinstance(rec, dict):
+                raise PlacementError(f"{where}: expected a JSON object")
+            for key in ("bin", "placements"):
+                if key not in rec:
+                    raise PlacementError(f"{where}: missing {key!r}")
+            b = rec["bin"]
+            if not isinstance(b, list) or len(b) != 3 or not all(
+                    isinstance(v, int) and v > 0 for v in b):
+                raise PlacementError(f"{where}: 'bin' must be three positive integers, got {b!r}")
+            if not isinstance(rec["placements"], list):
+                raise PlacementError(f"{where}: 'placements' must be a list")
+            rec["bin"] = tuple(b)
+            if validate:
+                try:
+                    validate_placements(rec["bin"], rec["placements"])
+                except PlacementError as e:
+                    raise PlacementError(f"{where}: {e}") from None
+            out.append(rec)
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# input normalisation
+# ---------------------------------------------------------------------------------------
+def _as_boxes(obj) -> tuple[np.ndarray, np.ndarray]:
+    """(boxes (N,6) int [x,y,z,a,b,c], masses (N,) — NaN where unknown) from any input form."""
+    if isinstance(obj, Bin):
+        n = obj.n
+        return obj.boxes[:n].astype(np.int64), obj.mass[:n].astype(np.float64)
+    if isinstance(obj, np.ndarray):
+        arr = np.asarray(obj, dtype=np.int64).reshape(-1, 6)
+        return arr, np.full(len(arr), np.nan)
+    rows, masses = [], []
+    for p in obj:
+        if isinstance(p, dict):
+            rows.append(list(p["pos"]) + list(p["size"]))
+            masses.append(float(p["mass"]) if p.get("mass") is not None else np.nan)
+        elif hasattr(p, "pos") and hasattr(p, "size"):  # core.bin.Placement
+            rows.append(list(p.pos) + list(p.size))
+            masses.append(float(getattr(p, "mass", np.nan)))
+        else:
+            rows.append(list(p)[:6])
+            masses.append(np.nan)
+    return (np.array(rows, dtype=np.int64).reshape(-1, 6), np.array(masses, dtype=np.float64))
+
+
+def _z_on(boxes: np.ndarray, x: int, y: int, a: int, b: int) -> int:
+    """Resting height of footprint [x,x+a)×[y,y+b) on the boxes."""
+    if len(boxes) == 0:
+        return 0
+    ov = (np.minimum(boxes[:, 0] + boxes[:, 3], x + a) > np.maximum(boxes[:, 0], x)) & \
+         (np.minimum(boxes[:, 1] + boxes[:, 4], y + b) > np.maximum(boxes[:, 1], y))
+    return int((boxes[ov, 2] + boxes[ov, 5]).max()) if ov.any() else 0
+
+
+# ---------------------------------------------------------------------------------------
+# results
+# ---------------------------------------------------------------------------------------
+@dataclass
+class PhysicsResult:
+    """Outcome of :meth:`PhysicsChecker.check`. Displacements in cells, tilts in degrees.
+
+    ``step_*`` lists have one entry per placement simulated (the run stops at the first
+    unstable one). ``max_*`` cover all items over the whole run.
+    """
+
+    first_unstable: int | None
+    moved_item: int | None
+    max_displacement: float
+    max_tilt_deg: float
+    step_displacement: list[float] = field(default_factory=list)
+    step_tilt_deg: list[float] = field(default_factory=list)
+    step_steps: list[int] = field(default_factory=list)
+    step_seconds: list[float] = field(default_factory=list)
+
+    @property
+    def stable(self) -> bool:
+        return self.first_unstable is None
+
+    @property
+    def seconds(self) -> float:
+        return float(sum(self.step_seconds))
+
+
+@dataclass(frozen=True)
+class CandidateLabel:
+    """One candidate on a base scene: ``stable`` iff no item (base or candidate) moved beyond
+    tolerance. Base items are measured from their pre-settled poses, the candidate from its
+    intended pose. ``moved_item`` is the index that moved most (``n_base`` = the candidate)."""
+
+    stable: bool
+    moved_item: int | None
+    max_displacement: float
+    max_tilt_deg: float
+    steps: int
+    seconds: float
+
+
+# ---------------------------------------------------------------------------------------
+# the checker
+# ---------------------------------------------------------------------------------------
+def _import_pybullet():
+    """Import pybullet, swallowing the 'pybullet build time' line it prints on stderr."""
+    import sys
+
+    if "pybullet" in sys.modules:
+        return sys.modules["pybullet"]
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError, AttributeError):
+        import pybullet
+        return pybullet
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            try:
+                import pybullet
+            finally:
+                os.dup2(saved, 2)
+    finally:
+        os.close(saved)
+    return pybullet
+
+
+class PhysicsChecker:
+    """PyBullet stability checker on its own DIRECT client (close it, or use ``with``).
+
+    Units: ``cell_size`` metres per grid cell; ``density`` kg/m³ (an item of mass ``m`` in the
+    bin's units — volume in cells by default — weighs ``density·cell³·m`` kg); ``pos_tol`` in
+    cells; velocities for the rest test in cells/s and rad/s.
+
+    A settle stops early once every dynamic item is at rest (``rest_lin``/``rest_ang``) after
+    ``min_steps``, or as soon as one item exceeds a tolerance; poses are tested every
+    ``check_every`` steps and at the end.
+    """
+
+    def __init__(self, cell_size: float = 0.1, density: float = 200.0, friction: float = 0.5,
+                 time_step: float = 1 / 240, settle_steps: int = 120, pos_tol: float = 0.25,
+                 tilt_tol_deg: float = 5.0, walls: bool = False, solver_iterations: int = 50,
+                 maximal_coordinates: bool = False, margin: float = 1e-3,
+                 check_every: int = 8, min_steps: int = 32, rest_lin: float = 0.05,
+                 rest_ang: float = 0.02, presettle_steps: int | None = None,
+                 early_exit: bool = True, use_mass: bool = True, gravity: float = 9.81):
+        if cell_size <= 0 or density <= 0 or time_step <= 0 or settle_steps < 1:
+            raise ValueError("cell_size, density, time_step must be > 0 and settle_steps >= 1")
+        self.cell_size, self.density, self.friction = float(cell_size), float(density), \
+            float(friction)
+        self.time_step, self.settle_steps = float(time_step), int(settle_steps)
+        self.pos_tol, self.tilt_tol_deg = float(pos_tol), float(tilt_tol_deg)
+        self.walls, self.solver_iterations = bool(walls), int(solver_iterations)
+        self.maximal_coordinates, self.margin = bool(maximal_coordinates), float(margin)
+        self.check_every, self.min_steps = max(1, int(check_every)), int(min_steps)
+        self.rest_lin, self.rest_ang = float(rest_lin), float(rest_ang)
+        self.presettle_steps = self.settle_steps if presettle_steps is None \
+            else int(presettle_steps)
+        self.use_mass, self.gravity = bool(use_mass), float(gravity)
+        self.early_exit = bool(early_exit)
+        self._p = None
+        self._cid = -1
+        self._bodies: list[int] = []
+        self._shapes: dict[tuple, int] = {}
+        self._scene: Scene | None = None
+
+    # -- client ---------------------------------------------------------------------------
+    def _client(self):
+        if self._p is None:
+            self._p = _import_pybullet()
+        if self._cid < 0:
+            self._cid = self._p.connect(self._p.DIRECT)
+            if self._cid < 0:
+                raise RuntimeError("pybullet: could not open a DIRECT client")
+        return self._p, self._cid
+
+    def close(self) -> None:
+        """Disconnect the client (idempotent)."""
+        if self._cid >= 0 and self._p is not None:
+            try:
+                self._p.disconnect(physicsClientId=self._cid)
+            except Exception:  # already gone
+                pass
+        self._cid = -1
+        self._scene = None
+
+    def __enter__(self) -> "PhysicsChecker":
+        self._client()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    # -- scene building -----------------------------------------------------------------
+    def _reset(self, bin_size=None) -> None:
+        p, cid = self._client()
+        self._scene = None
+        p.resetSimulation(physicsClientId=cid)
+        p.setPhysicsEngineParameter(fixedTimeStep=self.time_step,
+                                    numSolverIterations=self.solver_iterations,
+                                    deterministicOverlappingPairs=1, physicsClientId=cid)
+        p.setGravity(0, 0, -self.gravity, physicsClientId=cid)
+        self._bodies = []
+        self._shapes = {}
+        floor = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid),
+                                  physicsClientId=cid)
+        p.changeDynamics(floor, -1, lateralFriction=self.friction, physicsClientId=cid)
+        if self.walls and bin_size is not None:
+            c = self.cell_size
+            L, W, H = (float(v) for v in bin_size)
+            t = 1.0  # wall thickness, cells
+            for cx, cy, hx, hy in ((-t / 2, W / 2, t / 2, W / 2 + t),
+                                   (L + t / 2, W / 2, t / 2, W / 2 + t),
+                                   (L / 2, -t / 2, L / 2 + t, t / 2),
+                                   (L / 2, W + t / 2, L / 2 + t, t / 2)):
+                s = p.createCollisionShape(p.GEOM_BOX, halfExtents=[hx * c, hy * c, H / 2 * c],
+                                           physicsClientId=cid)
+                w = p.createMultiBody(0, s, basePosition=[cx * c, cy * c, H / 2 * c],
+                                      physicsClientId=cid)
+                p.changeDynamics(w, -1, lateralFriction=self.friction, physicsClientId=cid)
+
+    def _mass_kg(self, box, mass) -> float:
+        m = float(mass) if (self.use_mass and mass is not None and np.isfinite(mass)) \
+            else float(box[3] * box[4] * box[5])
+        if m <= 0:
+            raise ValueError(f"item mass must be positive, got {mass}")
+        return self.density * self.cell_size ** 3 * m
+
+    def _shape(self, a, b, c) -> int:
+        key = (int(a), int(b), int(c))
+        s = self._shapes.get(key)
+        if s is None:
+            p, cid = self._client()
+            e, k = self.margin, self.cell_size
+            s = p.createCollisionShape(p.GEOM_BOX, halfExtents=[(a / 2 - e) * k, (b / 2 - e) * k,
+                                                                (c / 2 - e) * k],
+                                       physicsClientId=cid)
+            self._shapes[key] = s
+        return s
+
+    def _add(self, box, mass) -> int:
+        p, cid = self._client()
+        x, y, z, a, b, c = (float(v) for v in box)
+        k = self.cell_size
+        bid = p.createMultiBody(self._mass_kg(box, mass), self._shape(a, b, c),
+                                basePosition=[(x + a / 2) * k, (y + b / 2) * k, (z + c / 2) * k],
+                                useMaximalCoordinates=self.maximal_coordinates,
+                                physicsClientId=cid)
+        p.changeDynamics(bid, -1, lateralFriction=self.friction,
+                         activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING,
+                         physicsClientId=cid)
+        return bid
+
+    def _poses(self, bodies) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (cells) and body z-axes (unit vectors) of ``bodies``."""
+        p, cid = self._client()
+        pos = np.empty((len(bodies), 3))
+        zax = np.empty((len(bodies), 3))
+        for i, b in enumerate(bodies):
+            q_pos, (qx, qy, qz, qw) = p.getBasePositionAndOrientation(b, physicsClientId=cid)
+            pos[i] = q_pos
+            zax[i] = (2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy))
+        return pos / self.cell_size, zax
+
+    def _at_rest(self, bodies) -> bool:
+        p, cid = self._client()
+        vl, va = self.rest_lin * self.cell_size, self.rest_ang
+        for b in bodies:
+            v, w = p.getBaseVelocity(b, physicsClientId=cid)
+            if v[0] * v[0] + v[1] * v[1] + v[2] * v[2] > vl * vl or \
+                    w[0] * w[0] + w[1] * w[1] + w[2] * w[2] > va * va:
+                return False
+        return True
+
+    def _settle(self, bodies, ref_pos, ref_z, steps=None, early=None):
+        """Step until rest / violation / ``steps``; returns (disp, tilt, n_steps) arrays."""
+        p, cid = self._client()
+        steps = self.settle_steps if steps is None else int(steps)
+        early = self.early_exit if early is None else early
+        done = 0
+        while True:
+            n = min(self.check_every, steps - done)
+            for _ in range(n):
+                p.stepSimulation(physicsClientId=cid)
+            done += n
+            pos, zax = self._poses(bodies)
+            disp = np.linalg.norm(pos - ref_pos, axis=1)
+            cos = np.clip(np.einsum("ij,ij->i", zax, ref_z), -1.0, 1.0)
+            tilt = np.degrees(np.arccos(cos))
+            if done >= steps:
+                return disp, tilt, done
+            if early and ((disp > self.pos_tol).any() or (tilt > self.tilt_tol_deg).any()):
+                return disp, tilt, done
+            if early and done >= self.min_steps and self._at_rest(bodies):
+                return disp, tilt, done
+
+    def _violator(self, disp, tilt) -> int | None:
+        bad = (disp > self.pos_tol) | (tilt > self.tilt_tol_deg)
+        if not bad.any():
+            return None
+        score = np.where(bad, np.maximum(disp / self.pos_tol, tilt / self.tilt_tol_deg), -1)
+        return int(np.argmax(score))
+
+    # -- public API ---------------------------------------------------------------------
+    def check(self, placements, bin_size=None) -> PhysicsResult:
+        """Add the items one by one in order, settling after each; stop at the first unstable.
+
+        ``placements``: a :class:`Bin`, a list of placement dicts / ``Placement`` objects, or an
+        (N, 6) array of ``[x, y, z, a, b, c]``. Displacements are measured from each item's
+        intended (placed) pose. ``bin_size`` is needed only with ``walls``.
+        """
+        boxes, masses = _as_boxes(placements)
+        if bin_size is None and isinstance(placements, Bin):
+            bin_size = placements.size
+        self._reset(bin_size)
+        n = len(boxes)
+        ref_pos = np.empty((n, 3))
+        ref_pos[:, :2] = boxes[:, :2] + boxes[:, 3:5] / 2
+        ref_pos[:, 2] = boxes[:, 2] + boxes[:, 5] / 2
+        ref_z = np.tile([0.0, 0.0, 1.0], (n, 1))
+        res = PhysicsResult(None, None, 0.0, 0.0)
+        for i in range(n):
+            t0 = time.perf_counter()
+            self._bodies.append(self._add(boxes[i], masses[i]))
+            disp, tilt, steps = self._settle(self._bodies, ref_pos[:i + 1], ref_z[:i + 1])
+            res.step_seconds.append(time.perf_counter() - t0)
+            res.step_steps.append(int(steps))
+            res.step_displacement.append(float(disp.max()))
+            res.step_tilt_deg.append(float(tilt.max()))
+            res.max_displacement = max(res.max_displacement, float(disp.max()))
+            res.max_tilt_deg = max(res.max_tilt_deg, float(tilt.max()))
+            j = self._violator(disp, tilt)
+            if j is not None:
+                res.first_unstable, res.moved_item = i, j
+                break
+        return res
+
+    def scene(self, base, bin_size=None) -> "Scene":
+        """Build ``base`` once (items added in order, then pre-settled together) for labelling
+        many candidates with :meth:`Scene.label`. Replaces any earlier scene of this checker."""
+        return Scene(self, base, bin_size)
+
+    def check_state(self, bin_or_placements, extra_item=None, bin_size=None):
+        """Label one candidate on an (assumed stable) state; see :meth:`Scene.label`.
+
+        ``extra_item``: ``(item, o, x, y)`` (z from the state), a placement dict, a
+        ``Placement`` or ``[x, y, z, a, b, c]``. Without it, returns the base's own
+        :class:`CandidateLabel` (did the pre-settle keep every item within tolerance?).
+        """
+        sc = self.scene(bin_or_placements, bin_size)
+        if extra_item is None:
+            return sc.base_label
+        return sc.label(extra_item)
+
+
+class Scene:
+    """A base state built once on a checker's client; each :meth:`label` adds one candidate,
+    settles, removes it and restores the snapshot, so labels do not depend on their order."""
+
+    def __init__(self, checker: PhysicsChecker, base, bin_size=None):
+        self.checker = ck = checker
+        boxes, masses = _as_boxes(base)
+        if bin_size is None and isinstance(base, Bin):
+            bin_size = base.size
+        self.boxes, self.masses = boxes, masses
+        self.bin = base if isinstance(base, Bin) else None
+        t0 = time.perf_counter()
+        ck._reset(bin_size)
+        p, cid = ck._client()
+        for i in range(len(boxes)):
+            ck._bodies.append(ck._add(boxes[i], masses[i]))
+        self.bodies = list(ck._bodies)
+        n = len(boxes)
+        ref = np.empty((n, 3))
+        ref[:, :2] = boxes[:, :2] + boxes[:, 3:5] / 2
+        ref[:, 2] = boxes[:, 2] + boxes[:, 5] / 2
+        if n:
+            disp, tilt, steps = ck._settle(self.bodies, ref, np.tile([0.0, 0, 1], (n, 1)),
+                                           steps=ck.presettle_steps, early=False)
+            j = ck._violator(disp, tilt)
+            self.base_label = CandidateLabel(j is None, j, float(disp.max()), float(tilt.max()),
+                                             int(steps), time.perf_counter() - t0)
+        else:
+            self.base_label = CandidateLabel(True, None, 0.0, 0.0, 0, 0.0)
+        self.ref_pos, self.ref_z = ck._poses(self.bodies)
+        self._state = p.saveState(physicsClientId=cid)
+        ck._scene = self
+
+    def _candidate_box(self, cand) -> tuple[np.ndarray, float]:
+        if isinstance(cand, dict):
+            b, m = _as_boxes([cand])
+            return b[0], m[0]
+        if hasattr(cand, "pos") and hasattr(cand, "size"):
+            b, m = _as_boxes([cand])
+            return b[0], m[0]
+        cand = list(cand)
+        if len(cand) == 4 and np.ndim(cand[0]) == 1:  # (item, o, x, y)
+            item, o, x, y = cand
+            a, b, c = oriented(item, int(o))
+            if self.bin is not None:
+                z = self.bin.z_at(int(x), int(y), a, b)
+            else:
+                z = _z_on(self.boxes, int(x), int(y), a, b)
+            return np.array([int(x), int(y), z, a, b, c]), np.nan
+        return np.asarray(cand[:6], dtype=np.int64), np.nan
+
+    def label(self, cand, mass: float | None = None) -> CandidateLabel:
+        """Stable iff, after adding ``cand`` and settling, nothing moved beyond tolerance."""
+        ck = self.checker
+        if ck._scene is not self:
+            raise RuntimeError("this scene was replaced by a newer one on the same checker")
+        p, cid = ck._client()
+        t0 = time.perf_counter()
+        box, m = self._candidate_box(cand)
+        if mass is not None:
+            m = mass
+        bid = ck._add(box, m)
+        bodies = self.bodies + [bid]
+        ref_pos = np.vstack([self.ref_pos, [box[0] + box[3] / 2, box[1] + box[4] / 2,
+                                            box[2] + box[5] / 2]])
+        ref_z = np.vstack([self.ref_z, [0.0, 0.0, 1.0]])
+        try:
+            disp, tilt, steps = ck._settle(bodies, ref_pos, ref_z)
+        finally:
+            p.removeBody(bid, physicsClientId=cid)
+            p.restoreState(self._state, physicsClientId=cid)
+        j = ck._violator(disp, tilt)
+        return CandidateLabel(j is None, j, float(disp.max()), float(tilt.max()), int(steps),
+                              time.perf_counter() - t0)
+
+    def label_many(self, cands: Iterable) -> list[CandidateLabel]:
+        return [self.label(c) for c in cands]
+
+
+# ---------------------------------------------------------------------------------------
+# the mask rule
+# ---------------------------------------------------------------------------------------
+class PhysicsRule(Rule):
+    """Mask by simulation: every containment-feasible LP is labelled by a
+    :class:`PhysicsChecker` scene of the current bin. Slow by nature (small audits only)."""
+
+    name = "physics"
+
+    def __init__(self, **checker_options):
+        self.options = checker_options
+        self._checker: PhysicsChecker | None = None
+
+    @property
+    def checker(self) -> PhysicsChecker:
+        if self._checker is None:
+            self._checker = PhysicsChecker(**self.options)
+        return self._checker
+
+    def mask(self, bin, item, out=None, z_out=None):
+        out = none_rule().mask(bin, item, out, z_out)
+        idx = np.argwhere(out)
+        if len(idx) == 0:
+            return out
+        sc = self.checker.scene(bin)
+        for o, x, y in idx:
+            out[o, x, y] = sc.label((np.asarray(item), int(o), int(x), int(y))).stable
+        return out
+
+    def feasible(self, bin, item, o, x, y):
+        if not bin.fits(item, o, x, y):
+            return False
+        return self.checker.check_state(bin, (np.asarray(item), int(o), int(x), int(y))).stable
+
+    def close(self) -> None:
+        if self._checker is not None:
+            self._checker.close()
+
+    def __repr__(self) -> str:
+        return f"PhysicsRule({', '.join(f'{k}={v!r}' for k, v in self.options.items())})"
+
+
+register_rule("physics", PhysicsRule)
