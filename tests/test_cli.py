@@ -107,3 +107,27 @@ def test_demo(tmp_path):
     assert r.exit_code == 0, r.output
     assert (tmp_path / "demo_bin.png").stat().st_size > 1000
     assert "dblf" in r.output
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["evaluate", "--bogus"], "No such option"),
+    (["generate", "--kind", "rs", "--count", "0", "-o", "x.npz"], "--count"),
+    (["evaluate", "--save-placements", "/nonexistent/dir/p.jsonl"], "does not exist"),
+])
+def test_usage_errors_one_line(tmp_path, args, msg):
+    p = subprocess.run([sys.executable, "-m", "bpp3d.cli", *args], capture_output=True,
+                       text=True, cwd=tmp_path)
+    assert p.returncode == 2
+    err = p.stderr.strip().splitlines()
+    assert len(err) == 1 and msg in err[0], p.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_file_keeps_its_bin_size(tmp_path):
+    f = tmp_path / "r20.json"
+    datasets.save(datasets.generate("rs", 3, 20, 0), f)
+    js = tmp_path / "r.json"
+    assert run("evaluate", "--dataset", f, "--json", js).exit_code == 0
+    assert json.loads(js.read_text())["bin"] == [20, 20, 20]
+    r = run("evaluate", "--dataset", f, "--resolution", "10")
+    assert r.exit_code == 2 and "differs" in r.output

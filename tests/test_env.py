@@ -86,6 +86,13 @@ def test_stacking_respects_rule():
     assert obs["mask"][0, 1, 0] == 1  # beside the post on the floor
 
 
+def test_item_set_option():
+    env = OnlineBPPEnv(item_set="64")
+    for seed in range(5):
+        obs, _ = env.reset(seed=seed)
+        assert obs["items"].min() >= 2  # 64-type set: sides 2..5
+
+
 def test_fixed_set_source_and_seeding():
     ss = datasets.generate("cut2", 5, 10, 1)
     env = OnlineBPPEnv(sequences=ss)

@@ -22,11 +22,26 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
-def _dataset(name: str, resolution: int, nonunit: bool = False):
-    """A named test set (rs/cut1/cut2, 2000 sequences) or a sequence file."""
+def _out(path: Optional[Path]) -> None:
+    """Fail before any work when an output file cannot be written."""
+    if path is None:
+        return
+    parent = path.resolve().parent
+    if not parent.is_dir():
+        raise UserError(f"output folder {parent} does not exist")
+    if path.is_dir():
+        raise UserError(f"output {path} is a folder")
+
+
+def _dataset(name: str, resolution: Optional[int], nonunit: bool = False):
+    """A named test set (rs/cut1/cut2, 2000 sequences) or a sequence file.
+
+    A file keeps its own bin size unless ``--resolution`` is given (then they must agree).
+    """
     from bpp3d.core import datasets
 
     if name in datasets.KINDS:
+        resolution = 10 if resolution is None else resolution
         if resolution in (10, 100):
             return datasets.test_set(name, resolution, nonunit=nonunit)
         return datasets.generate(name, datasets.TEST_SET_COUNT, resolution,
@@ -35,7 +50,7 @@ def _dataset(name: str, resolution: int, nonunit: bool = False):
     if not p.exists():
         raise UserError(f"unknown dataset {name!r}: not one of {', '.join(datasets.KINDS)} "
                         f"and no such file")
-    return datasets.load(p, bin_size=(resolution,) * 3)
+    return datasets.load(p, bin_size=None if resolution is None else (resolution,) * 3)
 
 
 def _run(fn):
@@ -67,6 +82,7 @@ def generate(
     def go():
         from bpp3d.core import datasets
 
+        _out(output)
         ss = datasets.generate(kind, count, resolution, seed, nonunit=nonunit)
         datasets.save(ss, output)
         n = sum(len(s) for s in ss.sequences)
@@ -78,7 +94,8 @@ def generate(
 def evaluate(
     policy: str = typer.Option("dblf", "--policy", help="heuristic name, pretrained:NAME or PATH"),
     dataset: str = typer.Option("rs", "--dataset", help="rs | cut1 | cut2 | FILE"),
-    resolution: int = typer.Option(10, "--resolution"),
+    resolution: Optional[int] = typer.Option(
+        None, "--resolution", help="bin R×R×R (default 10; a file's own bin size)"),
     stability: str = typer.Option("centroid", "--stability", help="feasibility rule"),
     episodes: Optional[int] = typer.Option(None, "--episodes", min=1),
     seed: int = typer.Option(0, "--seed"),
@@ -99,6 +116,8 @@ def evaluate(
 
         get_policy(policy)
         get_rule(stability)
+        _out(save_placements)
+        _out(json_out)
         ss = _dataset(dataset, resolution, nonunit)
         n = len(ss) if episodes is None else min(episodes, len(ss))
         with Progress(transient=True, console=Console(stderr=True)) as prog:
@@ -134,6 +153,7 @@ def bench(
 
         from bpp3d import bench as B
 
+        _out(json_out)
         r = B.run(quick=quick)
         t = Table(title="feasibility mask, ms (median) — speed-up vs plain-Python reference")
         t.add_column("rule")
@@ -160,7 +180,7 @@ def audit_stability(
     rules: str = typer.Option("heuristic,centroid,stacking_tree,none", "--rules"),
     policy: str = typer.Option("dblf", "--policy"),
     dataset: str = typer.Option("rs", "--dataset"),
-    resolution: int = typer.Option(10, "--resolution"),
+    resolution: Optional[int] = typer.Option(None, "--resolution"),
     episodes: int = typer.Option(100, "--episodes", min=1),
     samples: int = typer.Option(2000, "--samples", min=0,
                                 help="physics-labelled candidates for the accuracy audit"),
@@ -185,6 +205,8 @@ def audit_stability(
         for r in names:
             get_rule(r)
         get_policy(policy)
+        _out(json_out)
+        _out(cases_out)
         ss = _dataset(dataset, resolution)
         n = min(episodes, len(ss))
         with Progress(transient=True, console=Console(stderr=True)) as prog:
@@ -231,7 +253,21 @@ def demo(
 
 
 def main() -> None:
-    app()
+    """Entry point: usage errors too become one line on stderr and exit code 2."""
+    from typer.exceptions import Abort, Exit, TyperException
+
+    try:
+        rc = app(standalone_mode=False)
+    except Abort:
+        typer.echo("error: aborted", err=True)
+        sys.exit(2)
+    except TyperException as e:
+        msg = e.format_message().strip().splitlines()
+        typer.echo(f"error: {msg[0] if msg else type(e).__name__} (see --help)", err=True)
+        sys.exit(2)
+    except Exit as e:
+        sys.exit(e.exit_code)
+    sys.exit(rc if isinstance(rc, int) else 0)
 
 
 if __name__ == "__main__":

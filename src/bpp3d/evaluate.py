@@ -50,6 +50,9 @@ def _run_chunk(args) -> list[EpisodeResult]:
     env = OnlineBPPEnv(bin_size=bin_size, stability=rule)
     from bpp3d.env.generator import sequence_with_volumes
 
+    if indices:  # warm-up: JIT dispatch and caches, so the first timed decision is not an outlier
+        seq, vol = sequence_with_volumes(seqset, indices[0])
+        run_episode(env, get_policy(policy_name, seed=seed), seq[:3], vol[:3])
     out = []
     for i in indices:
         policy = get_policy(policy_name, seed=seed + i)

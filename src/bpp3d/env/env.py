@@ -25,13 +25,19 @@ from bpp3d.stability.rules import get_rule
 
 
 class OnlineBPPEnv(gym.Env):
-    """Online 3D-BPP with a feasibility mask (sections 3.1–3.3)."""
+    """Online 3D-BPP with a feasibility mask (sections 3.1–3.3).
+
+    Options: ``bin_size`` (or ``resolution`` R for R×R×R), ``sequences`` (``rs``, ``cut1``,
+    ``cut2``, a file, or a :class:`~bpp3d.core.datasets.SequenceSet`), ``item_set`` ("125",
+    "64"), ``nonunit`` sizes, ``lookahead`` k, ``stability`` rule, ``reward_alpha``.
+    """
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
 
     def __init__(self, bin_size=(10, 10, 10), sequences="rs", lookahead: int = 1,
                  stability="centroid", reward_alpha: float = 10.0, nonunit: bool = False,
-                 render_mode: str | None = None, resolution: int | None = None):
+                 render_mode: str | None = None, resolution: int | None = None,
+                 item_set: str = "125"):
         if resolution is not None:
             bin_size = (resolution, resolution, resolution)
         self.L, self.W, self.H = check_bin_size(bin_size)
@@ -40,7 +46,7 @@ class OnlineBPPEnv(gym.Env):
         self.k = int(lookahead)
         self.rule = get_rule(stability)
         self.reward_fn = VolumeReward(reward_alpha)
-        self.generator = SequenceGenerator(sequences, (self.L, self.W, self.H), nonunit)
+        self.generator = SequenceGenerator(sequences, (self.L, self.W, self.H), nonunit, item_set)
         self.render_mode = render_mode
         side = max(self.L, self.W, self.H)
         self.observation_space = spaces.Dict({

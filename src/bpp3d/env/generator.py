@@ -18,6 +18,7 @@ class SequenceGenerator:
     source: object = "rs"
     bin_size: tuple[int, int, int] = (10, 10, 10)
     nonunit: bool = False
+    item_set: str = "125"
     sample: bool = True  # for a fixed set: sample a sequence (True) or go through in order
 
     def __post_init__(self):
@@ -30,7 +31,8 @@ class SequenceGenerator:
         elif isinstance(self.source, str) and self.source not in datasets.KINDS:
             self._set = datasets.load(self.source, bin_size=self.bin_size)
         if self._set is None:  # fail now, not at the first reset, on a bin the set cannot fill
-            datasets.generate(self.source, 1, self.bin_size, 0, nonunit=self.nonunit)
+            datasets.generate(self.source, 1, self.bin_size, 0, nonunit=self.nonunit,
+                              item_set=self.item_set)
         else:
             if tuple(self._set.bin_size) != tuple(self.bin_size):
                 raise ValueError(f"sequence set is for bin {tuple(self._set.bin_size)}, "
@@ -43,7 +45,8 @@ class SequenceGenerator:
 
         if self._set is None:
             seed = int(rng.integers(0, 2**63 - 1))
-            s = datasets.generate(self.source, 1, self.bin_size, seed, nonunit=self.nonunit)
+            s = datasets.generate(self.source, 1, self.bin_size, seed, nonunit=self.nonunit,
+                                  item_set=self.item_set)
             i = 0
         else:
             s = self._set
