@@ -175,6 +175,49 @@ def bench(
     _run(go)
 
 
+@app.command()
+def train(
+    dataset: str = typer.Option("rs", "--dataset", help="rs | cut1 | cut2"),
+    resolution: int = typer.Option(10, "--resolution"),
+    algo: str = typer.Option("acktr", "--algo", help="acktr | a2c"),
+    steps: int = typer.Option(1_000_000, "--steps", min=1),
+    envs: int = typer.Option(16, "--envs", min=1),
+    stability: str = typer.Option("stacking_tree", "--stability"),
+    lr: Optional[float] = typer.Option(None, "--lr", help="default: 0.25 acktr, 7e-4 a2c"),
+    seed: int = typer.Option(0, "--seed"),
+    eval_every: int = typer.Option(50_000, "--eval-every", min=1),
+    out: Path = typer.Option(..., "--out", help="run folder (checkpoints, TensorBoard logs)"),
+    resume: bool = typer.Option(False, "--resume"),
+):
+    """Train the decoupled actor-critic (section 3.3) on CPU."""
+    def go():
+        from rich.console import Console
+        from rich.progress import Progress
+
+        from bpp3d.agents.actor_critic.train import TrainConfig, train as run_train
+        from bpp3d.core import datasets
+        from bpp3d.stability.rules import get_rule
+
+        if dataset not in datasets.KINDS:
+            raise UserError(f"unknown dataset {dataset!r}; choose from {', '.join(datasets.KINDS)}")
+        if algo not in ("acktr", "a2c"):
+            raise UserError(f"unknown algorithm {algo!r}; choose acktr or a2c")
+        get_rule(stability)
+        datasets.generate(dataset, 1, resolution, 0)  # validates the resolution
+        cfg = TrainConfig(dataset=dataset, resolution=resolution, algo=algo, steps=steps,
+                          envs=envs, stability=stability, seed=seed, eval_every=eval_every,
+                          checkpoint_every=eval_every,
+                          lr=lr if lr is not None else (0.25 if algo == "acktr" else 7e-4))
+        console = Console(stderr=True)
+        with Progress(console=console) as prog:
+            task = prog.add_task(f"{algo} {dataset}-{resolution}", total=steps)
+            r = run_train(cfg, out, resume=resume, progress=lambda k: prog.advance(task, k),
+                          log=lambda m: prog.console.print(m))
+        typer.echo(f"best held-out utilization {100 * r['best_eval_utilization']:.1f}% "
+                   f"after {r['step']} steps; checkpoints in {out}")
+    _run(go)
+
+
 @app.command("audit-stability")
 def audit_stability(
     rules: str = typer.Option("heuristic,centroid,stacking_tree,none", "--rules"),

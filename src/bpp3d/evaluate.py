@@ -91,7 +91,7 @@ def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | Non
     items = np.array([r.items for r in results])
     dms = np.concatenate([np.asarray(r.decision_ms) for r in results]) if results else np.zeros(1)
     summary = {
-        "policy": policy,
+        "policy": policy if isinstance(policy, str) else getattr(policy, "name", "policy"),
         "dataset": getattr(seqset, "kind", "file"),
         "resolution": bin_size[0],
         "bin": list(bin_size),

@@ -282,7 +282,7 @@ class PhysicsChecker:
         self.maximal_coordinates, self.margin = bool(maximal_coordinates), float(margin)
         self.check_every, self.min_steps = max(1, int(check_every)), int(min_steps)
         self.rest_lin, self.rest_ang = float(rest_lin), float(rest_ang)
-        self.presettle_steps = self.settle_steps if presettle_steps is None \
+        self.presettle_steps = 2 * self.settle_steps if presettle_steps is None \
             else int(presettle_steps)
         self.use_mass, self.gravity = bool(use_mass), float(gravity)
         self.early_exit = bool(early_exit)
@@ -406,7 +406,7 @@ class PhysicsChecker:
                 return False
         return True
 
-    def _settle(self, bodies, ref_pos, ref_z, steps=None, early=None):
+    def _settle(self, bodies, ref_pos, ref_z, steps=None, early=None, stop_on_violation=True):
         """Step until rest / violation / ``steps``; returns (disp, tilt, n_steps) arrays."""
         p, cid = self._client()
         steps = self.settle_steps if steps is None else int(steps)
@@ -423,7 +423,8 @@ class PhysicsChecker:
             tilt = np.degrees(np.arccos(cos))
             if done >= steps:
                 return disp, tilt, done
-            if early and ((disp > self.pos_tol).any() or (tilt > self.tilt_tol_deg).any()):
+            if early and stop_on_violation and ((disp > self.pos_tol).any()
+                                                or (tilt > self.tilt_tol_deg).any()):
                 return disp, tilt, done
             if early and done >= self.min_steps and self._at_rest(bodies):
                 return disp, tilt, done
@@ -510,7 +511,8 @@ class Scene:
         ref[:, 2] = boxes[:, 2] + boxes[:, 5] / 2
         if n:
             disp, tilt, steps = ck._settle(self.bodies, ref, np.tile([0.0, 0, 1], (n, 1)),
-                                           steps=ck.presettle_steps, early=False)
+                                           steps=ck.presettle_steps, early=ck.early_exit,
+                                           stop_on_violation=False)
             j = ck._violator(disp, tilt)
             self.base_label = CandidateLabel(j is None, j, float(disp.max()), float(tilt.max()),
                                              int(steps), time.perf_counter() - t0)

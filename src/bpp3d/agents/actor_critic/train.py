@@ -1,0 +1,213 @@
+"""Training of the decoupled actor-critic (section 3.3), CleanRL-style: config, then one flat
+rollout/update loop.
+
+Loss (eq. 5–6): α·L_actor + β·L_critic + ω·E_inf − ψ·E_entropy with n-step returns (γ = 1).
+Optimizers: ``acktr`` (K-FAC natural gradient with a KL trust region, Wu et al. 2017),
+``a2c`` (RMSprop). Checkpoints are written atomically and load with
+``torch.load(weights_only=True)``; they carry their config.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bpp3d.agents.networks import ActorCritic, NetConfig, state_tensor
+from bpp3d.agents.vec import BatchEnv
+
+
+@dataclass
+class TrainConfig:
+    dataset: str = "rs"            # rs | cut1 | cut2: sequences drawn fresh every episode
+    resolution: int = 10
+    stability: str = "stacking_tree"
+    algo: str = "acktr"            # acktr | a2c
+    steps: int = 1_000_000         # environment steps in total
+    envs: int = 16
+    n_steps: int = 5               # n-step returns
+    gamma: float = 1.0
+    alpha: float = 1.0             # actor loss weight
+    beta: float = 0.5              # critic loss weight
+    omega: float = 0.01            # E_inf weight
+    psi: float = 0.01              # entropy weight
+    lr: float = 0.25               # ACKTR learning rate (a2c: 7e-4)
+    kl_clip: float = 1e-3
+    channels: int = 64
+    hidden: int = 256
+    conditional: bool = True
+    use_mask: bool = True
+    seed: int = 0
+    eval_every: int = 50_000       # env steps between evaluations
+    eval_episodes: int = 100
+    checkpoint_every: int = 50_000
+    threads: int = 1
+
+    def net(self) -> NetConfig:
+        R = self.resolution
+        return NetConfig(R, R, R, self.channels, self.hidden, self.conditional)
+
+
+def save_checkpoint(path: Path, model, optimizer, cfg: TrainConfig, state: dict) -> None:
+    """Atomic: write a temporary file next to ``path`` and rename it."""
+    tmp = path.with_suffix(".tmp")
+    torch.save({"config": asdict(cfg), "net": cfg.net().to_dict(), "model": model.state_dict(),
+                "optimizer": optimizer.state_dict(), "state": state}, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def make_optimizer(cfg: TrainConfig, model):
+    if cfg.algo == "acktr":
+        from bpp3d.agents.kfac import KFACOptimizer
+
+        return KFACOptimizer(model, lr=cfg.lr, kl_clip=cfg.kl_clip)
+    if cfg.algo == "a2c":
+        return torch.optim.RMSprop(model.parameters(), lr=cfg.lr, alpha=0.99, eps=1e-5)
+    raise ValueError(f"unknown algorithm {cfg.algo!r}; choose acktr or a2c")
+
+
+def evaluate_model(model, cfg: TrainConfig, seqset, episodes: int) -> dict:
+    """Greedy policy on held-out sequences under the training rule."""
+    from bpp3d.agents.policy import NetPolicy
+    from bpp3d.evaluate import evaluate
+
+    pol = NetPolicy(model, cfg.resolution)
+    res = evaluate(pol, seqset, rule=cfg.stability, episodes=episodes)
+    return res["summary"]
+
+
+def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=print) -> dict:
+    from bpp3d.core import datasets
+
+    torch.set_num_threads(cfg.threads)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / "checkpoint.pt"
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    model = ActorCritic(cfg.net())
+    optimizer = make_optimizer(cfg, model)
+    step, best = 0, -1.0
+    history: list[dict] = []
+    if resume and ckpt.exists():
+        ck = load_checkpoint(ckpt)
+        model.load_state_dict(ck["model"])
+        optimizer.load_state_dict(ck["optimizer"])
+        step, best, history = ck["state"]["step"], ck["state"]["best"], ck["state"]["history"]
+        torch.set_rng_state(ck["state"]["torch_rng"])
+        log(f"resumed from {ckpt} at step {step}")
+    R = cfg.resolution
+    envs = BatchEnv(cfg.envs, seed=cfg.seed + step, bin_size=(R, R, R), sequences=cfg.dataset,
+                    stability=cfg.stability)
+    val = datasets.generate(cfg.dataset, cfg.eval_episodes, R, 10_000 + cfg.seed)
+    writer = _writer(out)
+    B, T = cfg.envs, cfg.n_steps
+    next_eval = (step // cfg.eval_every + 1) * cfg.eval_every
+    next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+    t_start = time.time()
+    while step < cfg.steps:
+        # ---- rollout: T steps of B envs --------------------------------------------------
+        S, M, A, Rw, D = [], [], [], [], []
+        for _ in range(T):
+            hm, items, mask = envs.observations()
+            s = state_tensor(hm, items, mask, R)
+            m = torch.as_tensor(mask, dtype=torch.bool)
+            with torch.no_grad():
+                a = model(s, m, use_mask=cfg.use_mask)["action"]
+            r, d = envs.step(a.numpy())
+            S.append(s)
+            M.append(m)
+            A.append(a)
+            Rw.append(torch.as_tensor(r))
+            D.append(torch.as_tensor(d))
+        hm, items, mask = envs.observations()
+        with torch.no_grad():
+            ret = model.value(state_tensor(hm, items, mask, R))
+        returns = []
+        for t in reversed(range(T)):  # n-step returns, cut at episode ends
+            ret = Rw[t] + cfg.gamma * (1.0 - D[t]) * ret
+            returns.append(ret)
+        returns = torch.cat(returns[::-1])
+        s, m, a = torch.cat(S), torch.cat(M), torch.cat(A)
+
+        # ---- update (eq. 5–6) ----------------------------------------------------------------
+        o = model(s, m, action=a, use_mask=cfg.use_mask)
+        adv = returns - o["value"].detach()
+        l_actor = -(adv * o["logp"]).mean()
+        l_critic = (returns - o["value"]).pow(2).mean()
+        e_inf = o["e_inf"].mean()
+        ent = o["entropy"].mean()
+        loss = cfg.alpha * l_actor + cfg.beta * l_critic + cfg.omega * e_inf - cfg.psi * ent
+        if cfg.algo == "acktr":
+            # Fisher from the model's own predictive distributions (ACKTR, section 3.1):
+            # actions sampled from the policy, values perturbed by unit Gaussian noise.
+            with torch.no_grad():
+                a_f = model(s, m, use_mask=cfg.use_mask)["action"]
+            of = model(s, m, action=a_f, use_mask=cfg.use_mask)
+            v_noise = of["value"].detach() + torch.randn_like(of["value"])
+            fisher = -of["logp"].mean() - (of["value"] - v_noise).pow(2).mean()
+            optimizer.zero_grad()
+            with optimizer.fisher_stats():
+                fisher.backward()
+        optimizer.zero_grad()
+        loss.backward()
+        if cfg.algo == "a2c":
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 0.5)
+        optimizer.step()
+        step += B * T
+        if progress:
+            progress(B * T)
+
+        # ---- logging, evaluation, checkpoints ---------------------------------------------
+        utils, items_ = envs.pop_episodes()
+        if writer is not None:
+            writer.add_scalar("loss/actor", l_actor.item(), step)
+            writer.add_scalar("loss/critic", l_critic.item(), step)
+            writer.add_scalar("loss/e_inf", e_inf.item(), step)
+            writer.add_scalar("loss/entropy", ent.item(), step)
+            if utils:
+                writer.add_scalar("train/utilization", float(np.mean(utils)), step)
+                writer.add_scalar("train/items", float(np.mean(items_)), step)
+        if not all(math.isfinite(v.item()) for v in (l_actor, l_critic)):
+            raise FloatingPointError(f"non-finite loss at step {step}")
+        if step >= next_eval or step >= cfg.steps:
+            next_eval += cfg.eval_every
+            ev = evaluate_model(model, cfg, val, cfg.eval_episodes)
+            rec = {"step": step, "eval_utilization": ev["utilization_mean"],
+                   "eval_items": ev["items_mean"], "entropy": ent.item(),
+                   "e_inf": e_inf.item(), "minutes": (time.time() - t_start) / 60}
+            history.append(rec)
+            if writer is not None:
+                writer.add_scalar("eval/utilization", ev["utilization_mean"], step)
+            log(json.dumps(rec))
+            if ev["utilization_mean"] > best:
+                best = ev["utilization_mean"]
+                save_checkpoint(out / "best.pt", model, optimizer, cfg,
+                                _state(step, best, history))
+        if step >= next_ckpt or step >= cfg.steps:
+            next_ckpt += cfg.checkpoint_every
+            save_checkpoint(ckpt, model, optimizer, cfg, _state(step, best, history))
+    if writer is not None:
+        writer.close()
+    return {"step": step, "best_eval_utilization": best, "history": history}
+
+
+def _state(step, best, history) -> dict:
+    return {"step": step, "best": best, "history": history, "torch_rng": torch.get_rng_state()}
+
+
+def _writer(out: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(out / "tb"))

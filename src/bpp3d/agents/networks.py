@@ -1,0 +1,144 @@
+"""Actor-critic network of section 3.3: a CNN over the L×W×6 state, three decoupled actor heads
+(orientation, then x given o, then y given (o, x) — the ablation's "Cond."), one critic.
+
+State channels (fig. 2): height map / H, the item's l, w, h (each / its bin side) broadcast over
+the grid, and the two orientation masks. At high resolution the encoder downsamples early
+(strided convolutions to ≤ 25×25): a full-resolution 64-channel stack costs seconds per update
+on a CPU.
+
+Masking (section 3.3, "Loss function"): each head's probabilities of infeasible choices are set
+to ε (1e-20) before normalisation; the loss uses those distributions. Actions are *sampled*
+with infeasible probabilities exactly 0 (the ε-distribution differs by ≤ ε·|A| in total
+variation), so a sampled action is always feasible.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+@dataclass
+class NetConfig:
+    L: int = 10
+    W: int = 10
+    H: int = 10
+    channels: int = 64
+    hidden: int = 256
+    conditional: bool = True      # feed earlier heads' choices to later heads ("Cond.")
+    eps: float = 1e-20
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _stem(L: int, channels: int) -> tuple[nn.Module, int]:
+    """Strided convolutions bringing an L-wide grid down to ≤ 25 cells."""
+    layers, size, c_in = [], L, 6
+    while size > 25:
+        layers += [nn.Conv2d(c_in, channels, 4, stride=2, padding=1), nn.ReLU()]
+        c_in, size = channels, (size + 2 - 4) // 2 + 1
+    return nn.Sequential(*layers), size
+
+
+def state_tensor(heightmap, items, mask, H: int) -> torch.Tensor:
+    """(B, 6, L, W) float tensor from batched observations (numpy arrays)."""
+    hm = torch.as_tensor(np.asarray(heightmap), dtype=torch.float32)
+    B, L, W = hm.shape
+    it = torch.as_tensor(np.asarray(items)[:, 0, :], dtype=torch.float32)
+    scale = torch.tensor([L, W, H], dtype=torch.float32)
+    it = (it / scale).view(B, 3, 1, 1).expand(B, 3, L, W)
+    m = torch.as_tensor(np.asarray(mask), dtype=torch.float32)
+    return torch.cat([(hm / H).unsqueeze(1), it, m], dim=1)
+
+
+def masked_dist(logits: torch.Tensor, mask: torch.Tensor, eps: float):
+    """(probs with infeasible set to ε then normalised, raw softmax probs)."""
+    raw = torch.softmax(logits, dim=-1)
+    p = torch.where(mask, raw, torch.full_like(raw, eps))
+    return p / p.sum(-1, keepdim=True), raw
+
+
+class ActorCritic(nn.Module):
+    def __init__(self, cfg: NetConfig):
+        super().__init__()
+        self.cfg = cfg
+        c = cfg.channels
+        self.stem, _ = _stem(cfg.L, c)
+        c_in = c if len(self.stem) else 6
+        convs = nn.Sequential(
+            nn.Conv2d(c_in, c, 3, padding=1), nn.ReLU(),
+            nn.Conv2d(c, c, 3, padding=1), nn.ReLU(),
+            nn.Conv2d(c, 16, 1), nn.ReLU(), nn.Flatten())
+        with torch.no_grad():
+            n_flat = convs(self.stem(torch.zeros(1, 6, cfg.L, cfg.W))).shape[1]
+        self.trunk = nn.Sequential(convs, nn.Linear(n_flat, cfg.hidden), nn.ReLU())
+        hdim = cfg.hidden
+        L, W = cfg.L, cfg.W
+        cond = cfg.conditional
+        self.head_o = nn.Linear(hdim, 2)
+        self.head_x = nn.Linear(hdim + (2 if cond else 0), L)
+        self.head_y = nn.Linear(hdim + (2 + L if cond else 0), W)
+        self.critic = nn.Linear(hdim, 1)
+
+    def features(self, s: torch.Tensor) -> torch.Tensor:
+        return self.trunk(self.stem(s))
+
+    def value(self, s: torch.Tensor) -> torch.Tensor:
+        return self.critic(self.features(s)).squeeze(-1)
+
+    # -- decomposed heads ------------------------------------------------------------------
+    def forward(self, s: torch.Tensor, mask: torch.Tensor, action: torch.Tensor | None = None,
+                use_mask: bool = True, greedy: bool = False) -> dict:
+        """Sample (or score ``action``) with the three heads; returns actions, log-probs,
+        entropy over feasible choices, infeasible mass E_inf and the value."""
+        cfg = self.cfg
+        h = self.features(s)
+        v = self.critic(h).squeeze(-1)
+        B = s.shape[0]
+        mask = mask.bool()
+        m_o = mask.any(dim=(2, 3)) if use_mask else torch.ones(B, 2, dtype=torch.bool)
+        lo = self.head_o(h)
+        p_o, raw_o = masked_dist(lo, m_o, cfg.eps)
+        o = action[:, 0] if action is not None else _sample(p_o, m_o, greedy)
+        oh_o = F.one_hot(o, 2).float()
+        lx = self.head_x(torch.cat([h, oh_o], 1) if cfg.conditional else h)
+        mo = mask[torch.arange(B), o]                       # (B, L, W)
+        m_x = mo.any(dim=2) if use_mask else torch.ones(B, cfg.L, dtype=torch.bool)
+        p_x, raw_x = masked_dist(lx, m_x, cfg.eps)
+        x = action[:, 1] if action is not None else _sample(p_x, m_x, greedy)
+        oh_x = F.one_hot(x, cfg.L).float()
+        ly = self.head_y(torch.cat([h, oh_o, oh_x], 1) if cfg.conditional else h)
+        m_y = mo[torch.arange(B), x] if use_mask else torch.ones(B, cfg.W, dtype=torch.bool)
+        p_y, raw_y = masked_dist(ly, m_y, cfg.eps)
+        y = action[:, 2] if action is not None else _sample(p_y, m_y, greedy)
+        logp = (torch.log(p_o.gather(1, o[:, None])) + torch.log(p_x.gather(1, x[:, None]))
+                + torch.log(p_y.gather(1, y[:, None]))).squeeze(1)
+        ent = sum(_entropy(p, m) for p, m in ((p_o, m_o), (p_x, m_x), (p_y, m_y)))
+        # E_inf: raw probability the heads put on infeasible choices (section 3.3, eq. 6)
+        full_m_o = mask.any(dim=(2, 3))
+        full_m_x = mo.any(dim=2)
+        full_m_y = mo[torch.arange(B), x]
+        e_inf = ((raw_o * (~full_m_o)).sum(1) + (raw_x * (~full_m_x)).sum(1)
+                 + (raw_y * (~full_m_y)).sum(1))
+        return {"action": torch.stack([o, x, y], 1), "logp": logp, "entropy": ent,
+                "e_inf": e_inf, "value": v, "logits": (lo, lx, ly)}
+
+
+def _sample(p: torch.Tensor, m: torch.Tensor, greedy: bool) -> torch.Tensor:
+    q = torch.where(m, p, torch.zeros_like(p))
+    bad = q.sum(1) <= 0  # no feasible choice: fall back to the ε-distribution
+    if bad.any():
+        q = torch.where(bad[:, None], p, q)
+    if greedy:
+        return q.argmax(1)
+    return torch.multinomial(q, 1).squeeze(1)
+
+
+def _entropy(p: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """Entropy over feasible choices: Σ_{M=1} −p log p (section 3.3, eq. 6)."""
+    return -(torch.where(m, p * torch.log(p), torch.zeros_like(p))).sum(1)

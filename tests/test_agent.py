@@ -1,0 +1,103 @@
+"""Decoupled actor-critic: masking, log-probs, checkpoints, policy wrapper."""
+
+import numpy as np
+import pytest
+import torch
+
+from bpp3d.agents.networks import ActorCritic, NetConfig, state_tensor
+from bpp3d.agents.policy import NetPolicy
+from bpp3d.agents.registry import get_policy
+from bpp3d.core import datasets
+from bpp3d.env.env import OnlineBPPEnv
+from bpp3d.evaluate import evaluate
+
+from helpers import random_bin
+
+
+def batch(rng, B=32, R=10):
+    from bpp3d.stability.rules import get_rule
+
+    hm, it, mk = [], [], []
+    for _ in range(B):
+        b = random_bin(rng, n_items=int(rng.integers(0, 25)))
+        item = rng.integers(1, 6, 3)
+        m = get_rule("centroid").mask(b, item)
+        if not m.any():
+            item = np.array([1, 1, 1])
+            m = get_rule("centroid").mask(b, item)
+        hm.append(b.heightmap.copy())
+        it.append(item[None])
+        mk.append(m)
+    return np.stack(hm), np.stack(it), np.stack(mk)
+
+
+def test_masked_sampling_never_infeasible(rng):
+    torch.manual_seed(0)
+    net = ActorCritic(NetConfig())
+    for _ in range(3):
+        hm, it, mk = batch(rng)
+        s = state_tensor(hm, it, mk, 10)
+        m = torch.as_tensor(mk, dtype=torch.bool)
+        for _ in range(20):
+            a = net(s, m)["action"].numpy()
+            assert mk[np.arange(len(a)), a[:, 0], a[:, 1], a[:, 2]].all()
+
+
+def test_logp_of_given_action_matches_sampling(rng):
+    torch.manual_seed(1)
+    net = ActorCritic(NetConfig())
+    hm, it, mk = batch(rng, B=8)
+    s, m = state_tensor(hm, it, mk, 10), torch.as_tensor(mk, dtype=torch.bool)
+    out = net(s, m)
+    again = net(s, m, action=out["action"])
+    assert torch.allclose(out["logp"], again["logp"])
+    assert (out["e_inf"] >= 0).all() and (out["e_inf"] <= 3).all()
+    assert (out["entropy"] >= 0).all()
+
+
+def test_unconditional_and_unmasked_variants(rng):
+    hm, it, mk = batch(rng, B=4)
+    s, m = state_tensor(hm, it, mk, 10), torch.as_tensor(mk, dtype=torch.bool)
+    net = ActorCritic(NetConfig(conditional=False))
+    assert net(s, m)["action"].shape == (4, 3)
+    out = ActorCritic(NetConfig())(s, m, use_mask=False)
+    assert out["action"].shape == (4, 3)
+
+
+@pytest.mark.parametrize("R", [10, 30, 100])
+def test_network_sizes(R):
+    net = ActorCritic(NetConfig(R, R, R, channels=16, hidden=64))
+    s = torch.zeros(2, 6, R, R)
+    m = torch.ones(2, 2, R, R, dtype=torch.bool)
+    out = net(s, m)
+    assert out["action"][:, 1].max() < R and out["value"].shape == (2,)
+
+
+def test_checkpoint_roundtrip_and_policy(tmp_path):
+    from bpp3d.agents.actor_critic.train import TrainConfig, save_checkpoint
+
+    cfg = TrainConfig(algo="a2c", channels=16, hidden=32)
+    net = ActorCritic(cfg.net())
+    opt = torch.optim.RMSprop(net.parameters(), lr=1e-3)
+    f = tmp_path / "m.pt"
+    save_checkpoint(f, net, opt, cfg, {"step": 0})
+    ck = torch.load(f, weights_only=True)
+    assert ck["config"]["algo"] == "a2c" and ck["net"]["channels"] == 16
+    pol = get_policy(str(f))
+    env = OnlineBPPEnv()
+    obs, _ = env.reset(seed=0)
+    a = pol.act(obs)
+    assert obs["mask"][a] == 1
+    r = evaluate(pol, datasets.generate("rs", 3, 10, 0), episodes=3)["summary"]
+    assert r["episodes"] == 3 and r["utilization_mean"] > 0
+
+
+def test_bad_model_file(tmp_path):
+    f = tmp_path / "x.pt"
+    f.write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="cannot load model"):
+        get_policy(str(f))
+    with pytest.raises(ValueError, match="no model file"):
+        get_policy(str(tmp_path / "missing.pt"))
+    with pytest.raises(ValueError, match="no trained model"):
+        get_policy("pretrained:nope")
