@@ -19,7 +19,7 @@ from gymnasium import spaces
 
 from bpp3d.core.bin import Bin, check_bin_size
 from bpp3d.env.generator import SequenceGenerator, sequence_with_volumes
-from bpp3d.env.reward import VolumeReward
+from bpp3d.env.reward import PackingReward
 from bpp3d.env.types import State
 from bpp3d.stability.rules import get_rule
 
@@ -29,13 +29,15 @@ class OnlineBPPEnv(gym.Env):
 
     Options: ``bin_size`` (or ``resolution`` R for R×R×R), ``sequences`` (``rs``, ``cut1``,
     ``cut2``, a file, or a :class:`~bpp3d.core.datasets.SequenceSet`), ``item_set`` ("125",
-    "64"), ``nonunit`` sizes, ``lookahead`` k, ``stability`` rule, ``reward_alpha``.
+    "64"), ``nonunit`` sizes, ``lookahead`` k, ``stability`` rule, ``reward_alpha`` and
+    ``reward_beta`` (the collision-free term, arm entering from side ``entrance``).
     """
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
 
     def __init__(self, bin_size=(10, 10, 10), sequences="rs", lookahead: int = 1,
-                 stability="centroid", reward_alpha: float = 10.0, nonunit: bool = False,
+                 stability="centroid", reward_alpha: float = 10.0, reward_beta: float = 0.0,
+                 entrance: str = "+x", nonunit: bool = False,
                  render_mode: str | None = None, resolution: int | None = None,
                  item_set: str = "125"):
         if resolution is not None:
@@ -45,7 +47,7 @@ class OnlineBPPEnv(gym.Env):
             raise ValueError(f"lookahead must be ≥ 1, got {lookahead}")
         self.k = int(lookahead)
         self.rule = get_rule(stability)
-        self.reward_fn = VolumeReward(reward_alpha)
+        self.reward_fn = PackingReward(reward_alpha, reward_beta, entrance)
         self.generator = SequenceGenerator(sequences, (self.L, self.W, self.H), nonunit, item_set)
         self.render_mode = render_mode
         side = max(self.L, self.W, self.H)
@@ -115,7 +117,7 @@ class OnlineBPPEnv(gym.Env):
         vol = float(s.volumes[s.index])
         s.bin.place(item, o, x, y, volume=vol)
         s.index += 1
-        reward = self.reward_fn(vol, self._bin_volume)
+        reward = self.reward_fn(vol, s.bin.heightmap, self.H)
         terminated = not self._update_mask()
         return self._obs(), reward, terminated, False, self._info()
 

@@ -1,15 +1,59 @@
-"""Reward of section 3.3: r_n = α·l·w·h/(L·W·H) (+ β·V_safe/(L·W·H), see the agent)."""
+"""Reward of section 3.3: r_n = α·l·w·h/(L·W·H) + β·V_safe/(L·W·H).
+
+V_safe, the collision-free term: the robot arm enters the bin from one side, the entrance line
+(EL). A cell is a *safe* LP when the straight horizontal path from the EL to it, at the cell's
+own height, crosses no higher stack; V_safe is the empty volume above all safe cells,
+``Σ_safe (H − h[x, y])``. Packing far-to-near keeps the cells near the EL low and the far ones
+reachable, which is what the term rewards (α = 10, β = 0.1 in the paper; β = 0 is the ablation
+without it).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
+ENTRANCES = ("+x", "-x", "+y", "-y")  # the bin side the arm comes from
+
+
+def safe_cells(hm: np.ndarray, entrance: str = "+x") -> np.ndarray:
+    """Boolean (L, W): the path from the entrance side to the cell is unobstructed."""
+    if entrance not in ENTRANCES:
+        raise ValueError(f"unknown entrance {entrance!r}; choose from {', '.join(ENTRANCES)}")
+    a = hm if entrance[1] == "x" else hm.T
+    if entrance[0] == "+":
+        a = a[::-1]  # make the entrance the first row
+    # highest stack strictly between the entrance and each cell
+    before = np.maximum.accumulate(np.vstack([np.full((1, a.shape[1]), -1), a[:-1]]), axis=0)
+    ok = a >= before
+    if entrance[0] == "+":
+        ok = ok[::-1]
+    return ok if entrance[1] == "x" else ok.T
+
+
+def safe_volume(hm: np.ndarray, H: int, entrance: str = "+x") -> float:
+    """V_safe: empty volume above the safe cells."""
+    return float(((H - hm) * safe_cells(hm, entrance)).sum())
+
 
 @dataclass(frozen=True)
-class VolumeReward:
-    """Step-wise volumetric reward, α = 10 by default (section 3.3, 'Reward Shaping')."""
+class PackingReward:
+    """α·vol/(LWH) + β·V_safe/(LWH), V_safe measured after the placement."""
 
     alpha: float = 10.0
+    beta: float = 0.0
+    entrance: str = "+x"
 
-    def __call__(self, volume: float, bin_volume: float) -> float:
-        return self.alpha * volume / bin_volume
+    def __post_init__(self):
+        if self.entrance not in ENTRANCES:
+            raise ValueError(f"unknown entrance {self.entrance!r}; choose from "
+                             f"{', '.join(ENTRANCES)}")
+
+    def __call__(self, volume: float, heightmap: np.ndarray, H: int) -> float:
+        L, W = heightmap.shape
+        bin_volume = float(L * W * H)
+        r = self.alpha * volume / bin_volume
+        if self.beta:
+            r += self.beta * safe_volume(heightmap, H, self.entrance) / bin_volume
+        return r

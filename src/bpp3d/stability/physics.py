@@ -270,7 +270,7 @@ class PhysicsChecker:
                  tilt_tol_deg: float = 5.0, walls: bool = False, solver_iterations: int = 50,
                  maximal_coordinates: bool = False, margin: float = 1e-3,
                  check_every: int = 8, min_steps: int = 32, rest_lin: float = 0.05,
-                 rest_ang: float = 0.02, presettle_steps: int | None = None,
+                 rest_ang: float = 0.02, rest_checks: int = 2, presettle_steps: int | None = None,
                  early_exit: bool = True, use_mass: bool = True, gravity: float = 9.81):
         if cell_size <= 0 or density <= 0 or time_step <= 0 or settle_steps < 1:
             raise ValueError("cell_size, density, time_step must be > 0 and settle_steps >= 1")
@@ -282,6 +282,7 @@ class PhysicsChecker:
         self.maximal_coordinates, self.margin = bool(maximal_coordinates), float(margin)
         self.check_every, self.min_steps = max(1, int(check_every)), int(min_steps)
         self.rest_lin, self.rest_ang = float(rest_lin), float(rest_ang)
+        self.rest_checks = max(1, int(rest_checks))
         self.presettle_steps = 2 * self.settle_steps if presettle_steps is None \
             else int(presettle_steps)
         self.use_mass, self.gravity = bool(use_mass), float(gravity)
@@ -407,27 +408,35 @@ class PhysicsChecker:
         return True
 
     def _settle(self, bodies, ref_pos, ref_z, steps=None, early=None, stop_on_violation=True):
-        """Step until rest / violation / ``steps``; returns (disp, tilt, n_steps) arrays."""
+        """Step until rest / violation / ``steps``.
+
+        Returns per-body (max displacement, max tilt) over the sampled times, and steps run.
+        """
         p, cid = self._client()
         steps = self.settle_steps if steps is None else int(steps)
         early = self.early_exit if early is None else early
-        done = 0
+        done, calm = 0, 0
+        dmax = np.zeros(len(bodies))
+        tmax = np.zeros(len(bodies))
         while True:
             n = min(self.check_every, steps - done)
             for _ in range(n):
                 p.stepSimulation(physicsClientId=cid)
             done += n
             pos, zax = self._poses(bodies)
-            disp = np.linalg.norm(pos - ref_pos, axis=1)
+            np.maximum(dmax, np.linalg.norm(pos - ref_pos, axis=1), out=dmax)
             cos = np.clip(np.einsum("ij,ij->i", zax, ref_z), -1.0, 1.0)
-            tilt = np.degrees(np.arccos(cos))
-            if done >= steps:
-                return disp, tilt, done
-            if early and stop_on_violation and ((disp > self.pos_tol).any()
-                                                or (tilt > self.tilt_tol_deg).any()):
-                return disp, tilt, done
-            if early and done >= self.min_steps and self._at_rest(bodies):
-                return disp, tilt, done
+            np.maximum(tmax, np.degrees(np.arccos(cos)), out=tmax)
+            if done >= steps or not early:
+                if done >= steps:
+                    return dmax, tmax, done
+                continue
+            if stop_on_violation and ((dmax > self.pos_tol).any()
+                                      or (tmax > self.tilt_tol_deg).any()):
+                return dmax, tmax, done
+            calm = calm + 1 if self._at_rest(bodies) else 0
+            if done >= self.min_steps and calm >= self.rest_checks:
+                return dmax, tmax, done
 
     def _violator(self, disp, tilt) -> int | None:
         bad = (disp > self.pos_tol) | (tilt > self.tilt_tol_deg)

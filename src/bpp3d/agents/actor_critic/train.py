@@ -37,6 +37,8 @@ class TrainConfig:
     beta: float = 0.5              # critic loss weight
     omega: float = 0.01            # E_inf weight
     psi: float = 0.01              # entropy weight
+    reward_beta: float = 0.1       # collision-free reward weight (section 3.3); 0: ablation
+    entrance: str = "+x"
     lr: float = 0.25               # ACKTR learning rate (a2c: 7e-4)
     kl_clip: float = 1e-3
     channels: int = 64
@@ -107,7 +109,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
         log(f"resumed from {ckpt} at step {step}")
     R = cfg.resolution
     envs = BatchEnv(cfg.envs, seed=cfg.seed + step, bin_size=(R, R, R), sequences=cfg.dataset,
-                    stability=cfg.stability)
+                    stability=cfg.stability, reward_beta=cfg.reward_beta,
+                    entrance=cfg.entrance)
     val = datasets.generate(cfg.dataset, cfg.eval_episodes, R, 10_000 + cfg.seed)
     writer = _writer(out)
     B, T = cfg.envs, cfg.n_steps
