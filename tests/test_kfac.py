@@ -17,6 +17,15 @@ from bpp3d.agents.kfac import KFACOptimizer, conv_patches  # noqa: E402
 DT = torch.float64
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny problems: one intra-op thread is faster and immune to oversubscription."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _flat(lin: nn.Linear, w: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
     """Row-major vec of the homogeneous matrix [W, b]."""
     m = w.reshape(lin.out_features, -1)
@@ -64,12 +73,13 @@ def _explicit_fisher(lin, x, e):
     return J.T @ J / len(x)
 
 
-@pytest.mark.parametrize("mode", ["exact", "factored_pi", "factored"])
+@pytest.mark.parametrize("mode", ["exact", "factored_pi", "factored", "cholesky"])
 def test_linear_gaussian_natural_gradient_is_exact(mode):
     lin, x, e, y = _gaussian_design()
     lam = 1e-2
     opt = KFACOptimizer(lin, damping=lam, momentum=0.0, kl_clip=None, lr=0.1,
-                        factored_damping=mode != "exact", pi_correction=mode == "factored_pi")
+                        factored_damping=mode != "exact", pi_correction=mode != "factored",
+                        inverse="cholesky" if mode == "cholesky" else "eigh")
     Fx = _explicit_fisher(lin, x, e)
     xt = torch.cat([x, torch.ones(len(x), 1, dtype=DT)], 1)
     A = xt.T @ xt / len(x)
@@ -90,7 +100,7 @@ def test_linear_gaussian_natural_gradient_is_exact(mode):
     if mode == "exact":  # (A ⊗ G + λI)⁻¹ ∇ against the explicit Fisher
         want = torch.linalg.solve(Fx + lam * torch.eye(8, dtype=DT), grad)
     else:  # factored Tikhonov (A + π√λ) ⊗ (G + √λ/π) [MG15 §6.3]
-        pi = math.sqrt((A.trace() / 4) / (G.trace() / 2)) if mode == "factored_pi" else 1.0
+        pi = math.sqrt((A.trace() / 4) / (G.trace() / 2)) if mode != "factored" else 1.0
         Ad, Gd = A + pi * math.sqrt(lam) * I4, G + math.sqrt(lam) / pi * I2
         want = torch.linalg.solve(torch.kron(Gd, Ad), grad)
         gm = grad.reshape(2, 4)
@@ -108,7 +118,8 @@ def test_linear_gaussian_natural_gradient_is_exact(mode):
 def _brute_conv_A(conv: nn.Conv2d, x: torch.Tensor) -> tuple[torch.Tensor, int]:
     """Σ_n Σ_t ã ãᵀ / N with patches read out index by index (zero padding)."""
     N, C, H, W = x.shape
-    (kh, kw), (sh, sw), (ph, pw), (dh, dw) = conv.kernel_size, conv.stride, conv.padding, conv.dilation
+    (kh, kw), (sh, sw) = conv.kernel_size, conv.stride
+    (ph, pw), (dh, dw) = conv.padding, conv.dilation
     xp = torch.zeros(N, C, H + 2 * ph, W + 2 * pw, dtype=x.dtype)
     xp[:, :, ph:ph + H, pw:pw + W] = x
     Ho = (H + 2 * ph - dh * (kh - 1) - 1) // sh + 1
@@ -149,9 +160,10 @@ def test_conv_factors_match_brute_force():
 @pytest.mark.filterwarnings("ignore:Using padding='same'")
 @pytest.mark.parametrize("kw", [dict(padding="same", kernel_size=4, bias=False),
                                 dict(padding="valid", kernel_size=3, stride=2),
-                                dict(padding=2, kernel_size=3, dilation=2)])
-def test_conv_patch_layout_reconstructs_weight_gradient(kw):
-    """∇W = Σ_{n,t} ∂ℓ/∂s_{n,t} a_{n,t}ᵀ with the unfolded patches [GM16 eq. 9]."""
+                                dict(padding=2, kernel_size=3, dilation=2),
+                                dict(padding=(1, 0), kernel_size=(2, 3), stride=(1, 2))])
+def test_conv_patches_match_unfold_and_reconstruct_weight_gradient(kw):
+    """Patches equal ``F.unfold``'s, and ∇W = Σ_{n,t} ∂ℓ/∂s_{n,t} a_{n,t}ᵀ [GM16 eq. 9]."""
     torch.manual_seed(1)
     conv = nn.Conv2d(3, 4, **kw).to(DT)
     x = torch.randn(2, 3, 7, 6, dtype=DT)
@@ -159,9 +171,34 @@ def test_conv_patch_layout_reconstructs_weight_gradient(kw):
     R = torch.randn_like(out)
     (out * R).sum().backward()
     a, n, t = conv_patches(conv, x)
+    if kw["padding"] == "same":  # kernel 4: total padding 3, the extra one bottom/right
+        ref = F.unfold(F.pad(x, (1, 2, 1, 2)), 4)
+    else:
+        ref = F.unfold(x, conv.kernel_size, dilation=conv.dilation,
+                       padding=0 if kw["padding"] == "valid" else conv.padding, stride=conv.stride)
+    assert torch.equal(a, ref.transpose(1, 2).reshape(-1, ref.shape[1]))
     g = R.permute(0, 2, 3, 1).reshape(-1, 4)
     assert n == 2 and t == out.shape[2] * out.shape[3]
     assert torch.allclose((g.T @ a).reshape(conv.weight.shape), conv.weight.grad, atol=1e-10)
+
+
+@pytest.mark.parametrize("batch_averaged", [True, False])
+def test_linear_over_positions_normalisation(batch_averaged):
+    """Linear on (N, T, in): A = Σ_t ã ãᵀ / N, G = Σ_{n,t} Ds Dsᵀ / (N T), as for a conv."""
+    torch.manual_seed(4)
+    lin = nn.Linear(5, 2).to(DT)
+    opt = KFACOptimizer(lin)
+    N, T = 4, 3
+    x = torch.randn(N, T, 5, dtype=DT)
+    out = lin(x)
+    R = torch.randn_like(out)  # per-sample output gradients
+    with opt.fisher_stats(batch_averaged=batch_averaged):
+        ((out * R).sum() / (N if batch_averaged else 1)).backward()
+    A, G = opt.factors()[""]
+    xt = torch.cat([x, torch.ones(N, T, 1, dtype=DT)], 2).reshape(-1, 6)
+    assert torch.allclose(A, xt.T @ xt / N, atol=1e-12)
+    Ds = R.reshape(-1, 2)
+    assert torch.allclose(G, Ds.T @ Ds / (N * T), atol=1e-12)
 
 
 def test_inplace_activation_gives_same_factors():
@@ -373,7 +410,7 @@ def test_rank_deficient_factors_do_not_crash():
             opt.step()
     assert all(torch.isfinite(p).all() for p in model.parameters())
     s = opt.stats()
-    assert s["skipped_steps"] == 0 and s["cholesky_fallbacks"] == 0 and s["steps"] == 6
+    assert s["skipped_steps"] == 0 and s["inverse_fallbacks"] == 0 and s["steps"] == 6
 
 
 def test_eigh_failure_falls_back_to_cholesky_then_gradient(monkeypatch):
@@ -391,7 +428,7 @@ def test_eigh_failure_falls_back_to_cholesky_then_gradient(monkeypatch):
     (0.5 * (out - y).pow(2).sum(1).mean()).backward()
     d = opt.preconditioned_grads()
     s = opt.stats()
-    assert s["cholesky_fallbacks"] == 1 and s["eigh_retries"] == 2 * 4 and s["sgd_fallbacks"] == 0
+    assert s["inverse_fallbacks"] == 1 and s["eigh_retries"] == 2 * 4 and s["sgd_fallbacks"] == 0
     A, G = opt.factors()[""]
     pi = math.sqrt((A.trace() / 4) / (G.trace() / 2))
     gm = _flat(lin, lin.weight.grad, lin.bias.grad).reshape(2, 4)
@@ -412,7 +449,8 @@ def test_eigh_failure_falls_back_to_cholesky_then_gradient(monkeypatch):
     d = opt2.preconditioned_grads()
     assert torch.equal(d[lin.weight], lin.weight.grad) and torch.equal(d[lin.bias], lin.bias.grad)
     opt2.step()
-    assert opt2.stats()["sgd_fallbacks"] == 1 and opt2.stats()["skipped_steps"] == 0
+    s = opt2.stats()
+    assert s["inverse_fallbacks"] == 1 and s["sgd_fallbacks"] == 1 and s["skipped_steps"] == 0
 
 
 def test_unsupported_parameters_get_sgd_momentum():

@@ -54,10 +54,13 @@ Fallbacks (all counted in ``stats()``):
   SGD with momentum on the same lr; their direction ``∇ + wd·θ`` is scaled by the same ν, but
   does not enter ν (there is no curvature estimate for them).  So does a supported layer before
   it has Fisher statistics (``no_stats``; warns once).
-* Inversion: symmetrised float64 ``eigh``; on failure retried with growing jitter, then a
-  Cholesky inverse of the factored-damped factors (this layer uses factored damping until the
-  next refresh), then the plain gradient for the layer until the next refresh.  Eigenvalues are
-  clamped ≥ ``eig_floor``.
+* Inversion (every ``Tf`` steps, float64, on symmetrised factors): ``inverse="eigh"``
+  (default) — ``torch.linalg.eigh``, retried with growing jitter (``eigh_retries``), eigenvalues
+  clamped ≥ ``eig_floor``; if it still fails, Cholesky inverses of the factored-damped factors
+  (the layer uses factored damping until the next refresh); if that fails too, the plain
+  gradient for the layer until the next refresh.  ``inverse="cholesky"`` (factored damping
+  only) tries the Cholesky inverses first and eigh second: same result, ~6× cheaper for large
+  factors (e.g. 1601², the flattened-conv → Linear layer of a 10×10 actor-critic).
 * Non-finite values: a statistics update whose batch factors are not finite is dropped (factors
   kept); a step whose gradients, preconditioned gradients, ν or momentum buffers are not finite
   is skipped (parameters and buffers untouched, the step counter does not advance).
@@ -84,25 +87,43 @@ def _sym(m: torch.Tensor) -> torch.Tensor:
     return 0.5 * (m + m.T)
 
 
-def conv_patches(module: nn.Conv2d, x: torch.Tensor) -> tuple[torch.Tensor, int, int]:
-    """Unfolded input patches of a Conv2d, ``(N·|T|, C·kh·kw)``, with N and |T| [GM16 §3, ⟦A⟧]."""
+def _patches_kc(module: nn.Conv2d, x: torch.Tensor) -> tuple[torch.Tensor, int, int]:
+    """Input patches of a Conv2d as ``(N·|T|, kh·kw·C)``, kernel-offset-major: one strided slice
+    of the zero-padded, channels-last input per kernel offset (the same numbers as
+    ``F.unfold``, several times faster on CPU); returns (patches, N, |T|)."""
     if x.dim() == 3:
         x = x.unsqueeze(0)
+    (kh, kw), (sh, sw), (dh, dw) = module.kernel_size, module.stride, module.dilation
     padding = module.padding
-    if isinstance(padding, str):
-        if padding == "valid":
-            padding = (0, 0)
-        else:  # "same": total d·(k−1) per dim, the odd extra on the bottom/right (as PyTorch)
-            pads = []
-            for k, d in zip(reversed(module.kernel_size), reversed(module.dilation)):
-                total = d * (k - 1)
-                pads += [total // 2, total - total // 2]
-            x = F.pad(x, pads)
-            padding = (0, 0)
-    cols = F.unfold(x, module.kernel_size, dilation=module.dilation, padding=padding,
-                    stride=module.stride)  # (N, C·kh·kw, |T|)
-    n, d, t = cols.shape
-    return cols.transpose(1, 2).reshape(n * t, d), n, t
+    if padding == "valid":
+        pads = (0, 0, 0, 0)
+    elif padding == "same":  # total d·(k−1) per dim, the odd extra at the bottom/right (PyTorch)
+        th, tw = dh * (kh - 1), dw * (kw - 1)
+        pads = (tw // 2, tw - tw // 2, th // 2, th - th // 2)
+    else:
+        pads = (padding[1], padding[1], padding[0], padding[0])
+    xp = F.pad(x, pads).permute(0, 2, 3, 1)  # (N, Hp, Wp, C)
+    n, hp, wp, c = xp.shape
+    ho = (hp - dh * (kh - 1) - 1) // sh + 1
+    wo = (wp - dw * (kw - 1) - 1) // sw + 1
+    parts = [xp[:, i * dh: i * dh + sh * (ho - 1) + 1: sh, j * dw: j * dw + sw * (wo - 1) + 1: sw]
+             for i in range(kh) for j in range(kw)]
+    return torch.cat(parts, 3).reshape(n * ho * wo, kh * kw * c), n, ho * wo
+
+
+def _kc_to_ck(module: nn.Conv2d) -> torch.Tensor:
+    """Index mapping kernel-offset-major columns to the channel-major order of
+    ``F.unfold`` / ``weight.view(out, -1)``."""
+    k, c = module.kernel_size[0] * module.kernel_size[1], module.in_channels
+    return torch.arange(k * c).reshape(k, c).T.reshape(-1)
+
+
+def conv_patches(module: nn.Conv2d, x: torch.Tensor) -> tuple[torch.Tensor, int, int]:
+    """Unfolded input patches of a Conv2d, ``(N·|T|, C·kh·kw)`` in ``F.unfold`` order (matching
+    ``weight.view(out, -1)``) — the rows of KFC's expansion ⟦A⟧ [GM16 §2.2]; returns
+    (patches, N, |T|)."""
+    a, n, t = _patches_kc(module, x)
+    return a[:, _kc_to_ck(module).to(a.device)], n, t
 
 
 class _Layer:
@@ -115,10 +136,13 @@ class _Layer:
         self.weight: torch.Tensor = module.weight
         b = module.bias
         self.bias: torch.Tensor | None = b if (b is not None and b.requires_grad) else None
+        if self.conv:
+            perm = _kc_to_ck(module)
+            self.perm = perm if self.bias is None else torch.cat([perm, torch.tensor([len(perm)])])
         self.A: torch.Tensor | None = None  # float64 running factors
         self.G: torch.Tensor | None = None
         self.updates = 0
-        self.inv: tuple | None = None  # ("eig", QA, dA, QG, dG, pi) | ("inv", Ai, Gi) | ("sgd",)
+        self.inv: tuple | None = None  # ("eig", QA, dA, QG, dG) | ("inv", Ai, Gi) | ("sgd",)
         self.inv_step = -1
         self.stale = False
         self.handle = None
@@ -131,7 +155,7 @@ class _Layer:
     def accumulate(self, x: torch.Tensor, grad: torch.Tensor, batch_averaged: bool) -> None:
         m = self.module
         if self.conv:
-            a, n, t = conv_patches(m, x)
+            a, n, t = _patches_kc(m, x)
             if grad.dim() == 3:
                 grad = grad.unsqueeze(0)
             g = grad.reshape(n, grad.shape[1], -1).transpose(1, 2).reshape(-1, grad.shape[1])
@@ -140,10 +164,15 @@ class _Layer:
             a = x.reshape(-1, x.shape[-1])
             t = a.shape[0] // n
             g = grad.reshape(-1, grad.shape[-1])
-        if self.bias is not None:
-            a = torch.cat([a, a.new_ones(a.shape[0], 1)], 1)
         s = float(n) if batch_averaged else 1.0
         aa = (a.T @ a).to(torch.float64)
+        if self.bias is not None:  # homogeneous coordinate: border [Σ a; Σ aᵀ, N|T|]
+            col = a.sum(0).to(torch.float64)
+            aa = torch.cat([torch.cat([aa, col[:, None]], 1),
+                            torch.cat([col, col.new_tensor([float(a.shape[0])])])[None]], 0)
+        if self.conv:  # reorder the (small) factor rather than the patches
+            idx = self.perm.to(aa.device)
+            aa = aa[idx][:, idx]
         gg = (g.T @ g).to(torch.float64) * (s * s)
         self.acc_A = aa if self.acc_A is None else self.acc_A + aa
         self.acc_G = gg if self.acc_G is None else self.acc_G + gg
@@ -174,17 +203,28 @@ class _Layer:
 class KFACOptimizer(torch.optim.Optimizer):
     """K-FAC / ACKTR optimizer [MG15, GM16, Wu17]; see the module docstring for conventions.
 
-    Usage (ACKTR, [Wu17 §3.1]): a Fisher pass on a loss built from targets *sampled* from the
-    model's own predictive distribution, then the ordinary update::
+    Usage — an A2C update with the ACKTR Fisher [Wu17 §3.1]: the Fisher loss is the batch-mean
+    negative log-likelihood of targets *sampled* from the model's own predictive distribution
+    p(a, v | s) = π(a|s) · N(v; V(s), 1), so its gradients have the model Fisher as covariance::
 
-        opt = KFACOptimizer(model)                   # lr=0.25, momentum=0.9, kl_clip=1e-3, ...
-        out = model(x)
+        opt = KFACOptimizer(model)            # lr=0.25, momentum=0.9, kl_clip=1e-3, Tf=10, ...
+        logits, values = model(states)
+        dist = torch.distributions.Categorical(logits=logits)
+        with torch.no_grad():
+            a_s = dist.sample()                              # ã ~ π(·|s)
+            v_s = values + torch.randn_like(values)          # ṽ ~ N(V(s), 1)
+        fisher_loss = -dist.log_prob(a_s).mean() + 0.5 * (values - v_s).pow(2).mean()
         opt.zero_grad()
-        with opt.fisher_stats():                     # hooks record factors only in here
-            fisher_loss.backward(retain_graph=True)  # e.g. −log π(ã|s), ã ~ π(·|s)
-        opt.zero_grad()
+        with opt.fisher_stats():                  # the hooks record factors only in here
+            fisher_loss.backward(retain_graph=True)
+        adv = (returns - values).detach()
+        loss = (-(adv * dist.log_prob(actions)).mean() + 0.5 * (returns - values).pow(2).mean()
+                - 0.01 * dist.entropy().mean())
+        opt.zero_grad()                           # drop the Fisher pass's gradients
         loss.backward()
         opt.step()
+
+    (A separate forward pass for the Fisher loss works as well.)
 
     Statistics are recorded only when ``steps % Ts == 0``; inverses are refreshed when a layer
     has none yet or ``Tf`` steps after the last refresh.  Hyper-parameters live in
@@ -196,16 +236,19 @@ class KFACOptimizer(torch.optim.Optimizer):
                  stat_decay: float = 0.99, damping: float = 1e-2, kl_clip: float | None = 1e-3,
                  weight_decay: float = 0.0, Ts: int = 1, Tf: int = 10,
                  pi_correction: bool = True, factored_damping: bool = True,
-                 eig_floor: float = 0.0, eigh_retries: int = 3):
+                 inverse: str = "eigh", eig_floor: float = 0.0, eigh_retries: int = 3):
         if lr <= 0 or damping <= 0 or not 0 <= stat_decay < 1 or not 0 <= momentum < 1:
             raise ValueError("need lr > 0, damping > 0, 0 ≤ stat_decay < 1, 0 ≤ momentum < 1")
         if Ts < 1 or Tf < 1:
             raise ValueError("Ts and Tf must be ≥ 1")
+        if inverse not in ("eigh", "cholesky") or (inverse == "cholesky" and not factored_damping):
+            raise ValueError("inverse is 'eigh' or 'cholesky' (the latter needs factored_damping)")
         defaults = dict(lr=lr, momentum=momentum, stat_decay=stat_decay, damping=damping,
                         kl_clip=kl_clip, weight_decay=weight_decay, Ts=Ts, Tf=Tf)
         super().__init__(list(model.parameters()), defaults)
         self.pi_correction = pi_correction
         self.factored_damping = factored_damping
+        self.inverse = inverse
         self.eig_floor = eig_floor
         self.eigh_retries = eigh_retries
 
@@ -237,7 +280,7 @@ class KFACOptimizer(torch.optim.Optimizer):
         self._warned = False
         self._counters = dict(skipped_steps=0, skipped_nonfinite_grad=0,
                               skipped_nonfinite_update=0, skipped_stats=0, stats_updates=0,
-                              inversions=0, eigh_retries=0, cholesky_fallbacks=0,
+                              inversions=0, eigh_retries=0, inverse_fallbacks=0,
                               sgd_fallbacks=0, no_stats=0, clipped_steps=0)
         self._last_nu = 1.0
 
@@ -252,9 +295,12 @@ class KFACOptimizer(torch.optim.Optimizer):
         return {L.name: (L.A, L.G) for L in self._layers}
 
     def stats(self) -> dict:
-        """Counters: steps, skipped steps (by reason), dropped statistics updates, inversions,
-        eigh retries, Cholesky / plain-gradient fallbacks, layer-steps without statistics,
-        clipped steps, and the last trust-region scale ``last_nu``."""
+        """Counters: ``steps``; ``skipped_steps`` (= ``skipped_nonfinite_grad`` +
+        ``skipped_nonfinite_update``); ``skipped_stats`` (dropped layer statistics updates) and
+        ``stats_updates``; ``inversions`` (layer refreshes), ``eigh_retries`` (jittered
+        retries), ``inverse_fallbacks`` (primary inverse failed, the other one used),
+        ``sgd_fallbacks`` (both failed: plain gradient until the next refresh); ``no_stats``
+        (layer-steps without statistics); ``clipped_steps`` (ν < 1) and ``last_nu``."""
         return dict(steps=self.steps, last_nu=self._last_nu, **self._counters)
 
     def remove_hooks(self) -> None:
@@ -291,9 +337,9 @@ class KFACOptimizer(torch.optim.Optimizer):
         for L in self._layers:
             if L.acc_A is None:
                 continue
-            A = L.acc_A / L.n_A
-            G = L.acc_G / L.n_G
-            if not (torch.isfinite(A).all() and torch.isfinite(G).all()):
+            A = L.acc_A.div_(L.n_A)
+            G = L.acc_G.div_(L.n_G)
+            if not bool(torch.isfinite(A.sum() + G.sum())):  # a NaN/inf entry makes the sum so
                 self._counters["skipped_stats"] += 1
                 continue
             k = L.updates + 1
@@ -301,8 +347,8 @@ class KFACOptimizer(torch.optim.Optimizer):
             if L.A is None or decay == 0.0:
                 L.A, L.G = A, G
             else:
-                L.A = L.A.mul_(decay).add_(A, alpha=1 - decay)
-                L.G = L.G.mul_(decay).add_(G, alpha=1 - decay)
+                L.A.lerp_(A, 1.0 - decay)
+                L.G.lerp_(G, 1.0 - decay)
             L.updates = k
             self._counters["stats_updates"] += 1
 
@@ -349,22 +395,37 @@ class KFACOptimizer(torch.optim.Optimizer):
         return math.sqrt(ta / tg)
 
     def _invert(self, L: _Layer, damping: float) -> None:
+        """Refresh a layer's inverse: the primary method (``inverse``), then the other one,
+        then the plain gradient (each failure counted)."""
         dt = L.weight.dtype
         A, G = _sym(L.A), _sym(L.G)
         pi = self._pi(A, G)
-        self._counters["inversions"] += 1
-        ea, eg = self._eigh(A), self._eigh(G)
-        if ea is not None and eg is not None:
-            L.inv = ("eig", ea[1].to(dt), ea[0].to(dt), eg[1].to(dt), eg[0].to(dt), pi)
-            return
-        self._counters["cholesky_fallbacks"] += 1
         sq = math.sqrt(damping)
-        ai, gi = self._chol_inv(A, pi * sq), self._chol_inv(G, sq / pi)
-        if ai is not None and gi is not None:
-            L.inv = ("inv", ai.to(dt), gi.to(dt))
-        else:
-            self._counters["sgd_fallbacks"] += 1
-            L.inv = ("sgd",)
+        self._counters["inversions"] += 1
+
+        def by_eigh():
+            ea, eg = self._eigh(A), self._eigh(G)
+            if ea is None or eg is None:
+                return None
+            (da, qa), (dg, qg) = ea, eg
+            if not self.factored_damping:  # damping applied per step in the eigenbasis
+                return ("eig", qa.to(dt), da.to(dt), qg.to(dt), dg.to(dt))
+            ai = (qa / (da + pi * sq)) @ qa.T  # (A + π√λ I)⁻¹
+            gi = (qg / (dg + sq / pi)) @ qg.T  # (G + √λ/π I)⁻¹
+            return ("inv", _sym(ai).to(dt), _sym(gi).to(dt))
+
+        def by_cholesky():
+            ai, gi = self._chol_inv(A, pi * sq), self._chol_inv(G, sq / pi)
+            return None if ai is None or gi is None else ("inv", ai.to(dt), gi.to(dt))
+
+        methods = (by_eigh, by_cholesky) if self.inverse == "eigh" else (by_cholesky, by_eigh)
+        for i, method in enumerate(methods):
+            inv = method()
+            if inv is not None:
+                L.inv = inv
+                return
+            self._counters["inverse_fallbacks" if i == 0 else "sgd_fallbacks"] += 1
+        L.inv = ("sgd",)
 
     def _refresh(self) -> None:
         g = self.param_groups[0]
@@ -380,25 +441,20 @@ class KFACOptimizer(torch.optim.Optimizer):
         inv = L.inv
         if inv is None or inv[0] == "sgd":
             return None
-        if inv[0] == "inv":
+        if inv[0] == "inv":  # factored damping: (G + √λ/π)⁻¹ ∇W̃ (A + π√λ)⁻¹
             return inv[2] @ g @ inv[1]
-        _, qa, da, qg, dg, pi = inv
-        v = qg.T @ g @ qa
-        if self.factored_damping:
-            sq = math.sqrt(damping)
-            v = v / ((dg + sq / pi)[:, None] * (da + pi * sq)[None, :])
-        else:
-            v = v / (dg[:, None] * da[None, :] + damping)
+        _, qa, da, qg, dg = inv  # exact damping: Q_G [(Q_Gᵀ ∇W̃ Q_A) / (d_G d_Aᵀ + λ)] Q_Aᵀ
+        v = (qg.T @ g @ qa) / (dg[:, None] * da[None, :] + damping)
         return qg @ v @ qa.T
 
     # -- step ---------------------------------------------------------------------------------
-    def _directions(self) -> tuple[dict[torch.Tensor, torch.Tensor], torch.Tensor]:
+    def _directions(self) -> tuple[dict[torch.Tensor, torch.Tensor], float]:
         """Per-parameter update directions before ν / momentum, and Σ⟨Δ, ∇⟩ over K-FAC layers."""
         group = self.param_groups[0]
         wd, damping = float(group["weight_decay"]), float(group["damping"])
         self._refresh()
         dirs: dict[torch.Tensor, torch.Tensor] = {}
-        vg = torch.zeros((), dtype=torch.float64)
+        vgs: list[torch.Tensor] = []
         for L in self._layers:
             g = L.grad_matrix(wd)
             if g is None:
@@ -414,13 +470,13 @@ class KFACOptimizer(torch.optim.Optimizer):
             if nat is None:
                 nat = g
             else:
-                vg = vg + (nat * g).sum().to(torch.float64).cpu()
+                vgs.append((nat * g).sum().to(torch.float64))
             for p, d in L.split(nat):
                 dirs[p] = d
         for p in self.fallback_params:
             if p.grad is not None:
                 dirs[p] = p.grad + wd * p.detach() if wd else p.grad
-        return dirs, vg
+        return dirs, float(torch.stack([v.cpu() for v in vgs]).sum()) if vgs else 0.0
 
     @torch.no_grad()
     def preconditioned_grads(self) -> dict[torch.Tensor, torch.Tensor]:
@@ -447,16 +503,18 @@ class KFACOptimizer(torch.optim.Optimizer):
         if not bool(torch.stack([torch.isfinite(p.grad).all() for p in params]).all()):
             self._skip("skipped_nonfinite_grad")
             return loss
-        dirs, vg = self._directions()
+        dirs, vgf = self._directions()
         nu = 1.0
-        vgf = float(vg)
         if kl_clip and vgf > 0:
             nu = min(1.0, math.sqrt(2.0 * float(kl_clip) / (lr * lr * vgf)))
         new_bufs = {}
         for p, d in dirs.items():
             d = d * nu if nu != 1.0 else d
             buf = self.state[p].get("momentum_buffer") if mom else None
-            new_bufs[p] = d.clone() if buf is None else buf * mom + d
+            if not mom:
+                new_bufs[p] = d
+            else:  # clone: d may be p.grad itself
+                new_bufs[p] = d.clone() if buf is None else buf * mom + d
         finite = math.isfinite(nu) and math.isfinite(vgf) and bool(
             torch.stack([torch.isfinite(b).all() for b in new_bufs.values()]).all())
         if not finite:
@@ -498,6 +556,9 @@ class KFACOptimizer(torch.optim.Optimizer):
                 L.A = rec["A"].to(device=dev, dtype=torch.float64).clone()
                 L.G = rec["G"].to(device=dev, dtype=torch.float64).clone()
                 L.updates = int(rec["updates"])
+            else:
+                L.A = L.G = None
+                L.updates = 0
             L.inv, L.inv_step, L.stale = None, -1, False
             if rec is not None and int(rec["inv_step"]) >= 0:
                 # re-invert now: a checkpoint taken after ``step()`` holds the factors the last

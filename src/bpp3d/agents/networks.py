@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import math
+
 import numpy as np
 import torch
 import torch.nn as nn
@@ -58,10 +60,11 @@ def state_tensor(heightmap, items, mask, H: int) -> torch.Tensor:
 
 
 def masked_dist(logits: torch.Tensor, mask: torch.Tensor, eps: float):
-    """(probs with infeasible set to ε then normalised, raw softmax probs)."""
-    raw = torch.softmax(logits, dim=-1)
-    p = torch.where(mask, raw, torch.full_like(raw, eps))
-    return p / p.sum(-1, keepdim=True), raw
+    """Log-probabilities with infeasible choices set to ε before normalisation, and the raw
+    softmax. Computed in log space, so feasible choices never underflow to probability 0."""
+    lsm = torch.log_softmax(logits, dim=-1)
+    masked = torch.where(mask, lsm, torch.full_like(lsm, math.log(eps)))
+    return masked - torch.logsumexp(masked, dim=-1, keepdim=True), lsm.exp()
 
 
 class ActorCritic(nn.Module):
@@ -104,22 +107,22 @@ class ActorCritic(nn.Module):
         mask = mask.bool()
         m_o = mask.any(dim=(2, 3)) if use_mask else torch.ones(B, 2, dtype=torch.bool)
         lo = self.head_o(h)
-        p_o, raw_o = masked_dist(lo, m_o, cfg.eps)
-        o = action[:, 0] if action is not None else _sample(p_o, m_o, greedy)
+        lp_o, raw_o = masked_dist(lo, m_o, cfg.eps)
+        o = action[:, 0] if action is not None else _sample(lp_o, m_o, greedy)
         oh_o = F.one_hot(o, 2).float()
         lx = self.head_x(torch.cat([h, oh_o], 1) if cfg.conditional else h)
         mo = mask[torch.arange(B), o]                       # (B, L, W)
         m_x = mo.any(dim=2) if use_mask else torch.ones(B, cfg.L, dtype=torch.bool)
-        p_x, raw_x = masked_dist(lx, m_x, cfg.eps)
-        x = action[:, 1] if action is not None else _sample(p_x, m_x, greedy)
+        lp_x, raw_x = masked_dist(lx, m_x, cfg.eps)
+        x = action[:, 1] if action is not None else _sample(lp_x, m_x, greedy)
         oh_x = F.one_hot(x, cfg.L).float()
         ly = self.head_y(torch.cat([h, oh_o, oh_x], 1) if cfg.conditional else h)
         m_y = mo[torch.arange(B), x] if use_mask else torch.ones(B, cfg.W, dtype=torch.bool)
-        p_y, raw_y = masked_dist(ly, m_y, cfg.eps)
-        y = action[:, 2] if action is not None else _sample(p_y, m_y, greedy)
-        logp = (torch.log(p_o.gather(1, o[:, None])) + torch.log(p_x.gather(1, x[:, None]))
-                + torch.log(p_y.gather(1, y[:, None]))).squeeze(1)
-        ent = sum(_entropy(p, m) for p, m in ((p_o, m_o), (p_x, m_x), (p_y, m_y)))
+        lp_y, raw_y = masked_dist(ly, m_y, cfg.eps)
+        y = action[:, 2] if action is not None else _sample(lp_y, m_y, greedy)
+        logp = (lp_o.gather(1, o[:, None]) + lp_x.gather(1, x[:, None])
+                + lp_y.gather(1, y[:, None])).squeeze(1)
+        ent = sum(_entropy(lp, m) for lp, m in ((lp_o, m_o), (lp_x, m_x), (lp_y, m_y)))
         # E_inf: raw probability the heads put on infeasible choices (section 3.3, eq. 6)
         full_m_o = mask.any(dim=(2, 3))
         full_m_x = mo.any(dim=2)
@@ -130,16 +133,16 @@ class ActorCritic(nn.Module):
                 "e_inf": e_inf, "value": v, "logits": (lo, lx, ly)}
 
 
-def _sample(p: torch.Tensor, m: torch.Tensor, greedy: bool) -> torch.Tensor:
-    q = torch.where(m, p, torch.zeros_like(p))
-    bad = q.sum(1) <= 0  # no feasible choice: fall back to the ε-distribution
-    if bad.any():
-        q = torch.where(bad[:, None], p, q)
+def _sample(logp: torch.Tensor, m: torch.Tensor, greedy: bool) -> torch.Tensor:
+    """Sample (or take the mode) among feasible choices only; rows with none use all."""
+    none = ~m.any(1, keepdim=True)
+    allowed = m | none
+    lg = torch.where(allowed, logp, torch.full_like(logp, -math.inf))
     if greedy:
-        return q.argmax(1)
-    return torch.multinomial(q, 1).squeeze(1)
+        return lg.argmax(1)
+    return torch.distributions.Categorical(logits=lg).sample()
 
 
-def _entropy(p: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+def _entropy(logp: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     """Entropy over feasible choices: Σ_{M=1} −p log p (section 3.3, eq. 6)."""
-    return -(torch.where(m, p * torch.log(p), torch.zeros_like(p))).sum(1)
+    return -(torch.where(m, logp.exp() * logp, torch.zeros_like(logp))).sum(1)

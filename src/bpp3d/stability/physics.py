@@ -23,7 +23,6 @@ import math
 import os
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -198,6 +197,7 @@ class PhysicsResult:
     moved_item: int | None
     max_displacement: float
     max_tilt_deg: float
+    moved_items: tuple[int, ...] = ()
     step_displacement: list[float] = field(default_factory=list)
     step_tilt_deg: list[float] = field(default_factory=list)
     step_steps: list[int] = field(default_factory=list)
@@ -216,7 +216,8 @@ class PhysicsResult:
 class CandidateLabel:
     """One candidate on a base scene: ``stable`` iff no item (base or candidate) moved beyond
     tolerance. Base items are measured from their pre-settled poses, the candidate from its
-    intended pose. ``moved_item`` is the index that moved most (``n_base`` = the candidate)."""
+    intended pose. ``moved_item`` is the worst offender and ``moved_items`` all items beyond
+    tolerance (index ``n_base`` = the candidate)."""
 
     stable: bool
     moved_item: int | None
@@ -224,6 +225,7 @@ class CandidateLabel:
     max_tilt_deg: float
     steps: int
     seconds: float
+    moved_items: tuple[int, ...] = ()
 
 
 # ---------------------------------------------------------------------------------------
@@ -258,15 +260,23 @@ class PhysicsChecker:
 
     Units: ``cell_size`` metres per grid cell; ``density`` kg/m³ (an item of mass ``m`` in the
     bin's units — volume in cells by default — weighs ``density·cell³·m`` kg); ``pos_tol`` in
-    cells; velocities for the rest test in cells/s and rad/s.
+    cells; velocities for the rest test in cells/s and rad/s. Boxes are shrunk by ``margin``
+    cells per side so that touching boxes do not start interpenetrating.
 
-    A settle stops early once every dynamic item is at rest (``rest_lin``/``rest_ang``) after
-    ``min_steps``, or as soon as one item exceeds a tolerance; poses are tested every
-    ``check_every`` steps and at the end.
+    Each settle runs at most ``settle_steps`` (default 480 = 2 s at 240 Hz: boxes balanced on
+    a support edge need 1-2 s to tip in Bullet) and stops early once an item exceeds a
+    tolerance, or once every item is at rest (``rest_lin``/``rest_ang``) at ``rest_checks``
+    consecutive samples after ``min_steps``; poses are sampled every ``check_every`` steps and
+    the tolerances apply to the maximum over the samples. Stopping at rest also keeps
+    Bullet's slow creep of stacks on narrow supports (~0.01 cell/s) from piling up.
+
+    Defaults are pybullet's own (btMultiBody, 50 solver iterations, 240 Hz). Tolerances
+    ``pos_tol=0.25`` cells and ``tilt_tol_deg=5`` sit in a wide gap: stable items move
+    < 0.1 cell and < 1° over 4 s, items that tip move > 0.4 cell (mostly far more).
     """
 
     def __init__(self, cell_size: float = 0.1, density: float = 200.0, friction: float = 0.5,
-                 time_step: float = 1 / 240, settle_steps: int = 120, pos_tol: float = 0.25,
+                 time_step: float = 1 / 240, settle_steps: int = 480, pos_tol: float = 0.25,
                  tilt_tol_deg: float = 5.0, walls: bool = False, solver_iterations: int = 50,
                  maximal_coordinates: bool = False, margin: float = 1e-3,
                  check_every: int = 8, min_steps: int = 32, rest_lin: float = 0.05,
@@ -283,7 +293,7 @@ class PhysicsChecker:
         self.check_every, self.min_steps = max(1, int(check_every)), int(min_steps)
         self.rest_lin, self.rest_ang = float(rest_lin), float(rest_ang)
         self.rest_checks = max(1, int(rest_checks))
-        self.presettle_steps = 2 * self.settle_steps if presettle_steps is None \
+        self.presettle_steps = self.settle_steps if presettle_steps is None \
             else int(presettle_steps)
         self.use_mass, self.gravity = bool(use_mass), float(gravity)
         self.early_exit = bool(early_exit)
@@ -340,7 +350,9 @@ class PhysicsChecker:
         floor = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid),
                                   physicsClientId=cid)
         p.changeDynamics(floor, -1, lateralFriction=self.friction, physicsClientId=cid)
-        if self.walls and bin_size is not None:
+        if self.walls:
+            if bin_size is None:
+                raise ValueError("walls=True needs the bin size (pass bin_size= or a Bin)")
             c = self.cell_size
             L, W, H = (float(v) for v in bin_size)
             t = 1.0  # wall thickness, cells
@@ -438,12 +450,13 @@ class PhysicsChecker:
             if done >= self.min_steps and calm >= self.rest_checks:
                 return dmax, tmax, done
 
-    def _violator(self, disp, tilt) -> int | None:
+    def _violators(self, disp, tilt) -> tuple[int | None, tuple[int, ...]]:
+        """(worst item, all items) beyond tolerance."""
         bad = (disp > self.pos_tol) | (tilt > self.tilt_tol_deg)
         if not bad.any():
-            return None
+            return None, ()
         score = np.where(bad, np.maximum(disp / self.pos_tol, tilt / self.tilt_tol_deg), -1)
-        return int(np.argmax(score))
+        return int(np.argmax(score)), tuple(int(i) for i in np.flatnonzero(bad))
 
     # -- public API ---------------------------------------------------------------------
     def check(self, placements, bin_size=None) -> PhysicsResult:
@@ -473,9 +486,9 @@ class PhysicsChecker:
             res.step_tilt_deg.append(float(tilt.max()))
             res.max_displacement = max(res.max_displacement, float(disp.max()))
             res.max_tilt_deg = max(res.max_tilt_deg, float(tilt.max()))
-            j = self._violator(disp, tilt)
+            j, moved = self._violators(disp, tilt)
             if j is not None:
-                res.first_unstable, res.moved_item = i, j
+                res.first_unstable, res.moved_item, res.moved_items = i, j, moved
                 break
         return res
 
@@ -499,7 +512,12 @@ class PhysicsChecker:
 
 class Scene:
     """A base state built once on a checker's client; each :meth:`label` adds one candidate,
-    settles, removes it and restores the snapshot, so labels do not depend on their order."""
+    settles, removes it and restores the snapshot, so labels do not depend on their order.
+
+    The base items are dynamic (a candidate's weight can tip them). They are added, then
+    settled together for up to ``presettle_steps``; ``base_label`` says whether that kept
+    them within tolerance of their intended poses (if not, labels on this base are suspect).
+    """
 
     def __init__(self, checker: PhysicsChecker, base, bin_size=None):
         self.checker = ck = checker
@@ -508,55 +526,69 @@ class Scene:
             bin_size = base.size
         self.boxes, self.masses = boxes, masses
         self.bin = base if isinstance(base, Bin) else None
+        self.bin_size = None if bin_size is None else tuple(int(v) for v in bin_size)
+        self.n_base = n = len(boxes)
         t0 = time.perf_counter()
-        ck._reset(bin_size)
+        ck._reset(self.bin_size)
         p, cid = ck._client()
-        for i in range(len(boxes)):
+        for i in range(n):
             ck._bodies.append(ck._add(boxes[i], masses[i]))
         self.bodies = list(ck._bodies)
-        n = len(boxes)
-        ref = np.empty((n, 3))
-        ref[:, :2] = boxes[:, :2] + boxes[:, 3:5] / 2
-        ref[:, 2] = boxes[:, 2] + boxes[:, 5] / 2
         if n:
+            ref = np.empty((n, 3))
+            ref[:, :2] = boxes[:, :2] + boxes[:, 3:5] / 2
+            ref[:, 2] = boxes[:, 2] + boxes[:, 5] / 2
             disp, tilt, steps = ck._settle(self.bodies, ref, np.tile([0.0, 0, 1], (n, 1)),
-                                           steps=ck.presettle_steps, early=ck.early_exit,
-                                           stop_on_violation=False)
-            j = ck._violator(disp, tilt)
+                                           steps=ck.presettle_steps, stop_on_violation=False)
+            j, moved = ck._violators(disp, tilt)
             self.base_label = CandidateLabel(j is None, j, float(disp.max()), float(tilt.max()),
-                                             int(steps), time.perf_counter() - t0)
+                                             int(steps), time.perf_counter() - t0, moved)
         else:
             self.base_label = CandidateLabel(True, None, 0.0, 0.0, 0, 0.0)
         self.ref_pos, self.ref_z = ck._poses(self.bodies)
         self._state = p.saveState(physicsClientId=cid)
         ck._scene = self
 
-    def _candidate_box(self, cand) -> tuple[np.ndarray, float]:
-        if isinstance(cand, dict):
-            b, m = _as_boxes([cand])
-            return b[0], m[0]
-        if hasattr(cand, "pos") and hasattr(cand, "size"):
+    def candidate_box(self, cand) -> tuple[np.ndarray, float]:
+        """``[x, y, z, a, b, c]`` and mass (NaN: by volume) of a candidate in any accepted form."""
+        if isinstance(cand, dict) or (hasattr(cand, "pos") and hasattr(cand, "size")):
             b, m = _as_boxes([cand])
             return b[0], m[0]
         cand = list(cand)
         if len(cand) == 4 and np.ndim(cand[0]) == 1:  # (item, o, x, y)
             item, o, x, y = cand
             a, b, c = oriented(item, int(o))
-            if self.bin is not None:
-                z = self.bin.z_at(int(x), int(y), a, b)
-            else:
-                z = _z_on(self.boxes, int(x), int(y), a, b)
-            return np.array([int(x), int(y), z, a, b, c]), np.nan
+            x, y = int(x), int(y)
+            z = self.bin.z_at(x, y, a, b) if self.bin is not None else _z_on(self.boxes, x, y, a, b)
+            return np.array([x, y, z, a, b, c], dtype=np.int64), np.nan
         return np.asarray(cand[:6], dtype=np.int64), np.nan
 
+    def _check_candidate(self, box) -> None:
+        lo, sz = box[:3], box[3:]
+        if (sz <= 0).any() or (lo < 0).any() or (
+                self.bin_size is not None and (lo + sz > np.asarray(self.bin_size)).any()):
+            raise ValueError(f"candidate {box.tolist()} is empty or leaves the bin "
+                             f"{self.bin_size}")
+        if self.n_base:
+            b = self.boxes
+            ov = (np.minimum(b[:, :3] + b[:, 3:], lo + sz) > np.maximum(b[:, :3], lo)).all(axis=1)
+            if ov.any():
+                raise ValueError(f"candidate {box.tolist()} overlaps base item "
+                                 f"{int(np.flatnonzero(ov)[0])}")
+
     def label(self, cand, mass: float | None = None) -> CandidateLabel:
-        """Stable iff, after adding ``cand`` and settling, nothing moved beyond tolerance."""
+        """Stable iff, after adding ``cand`` and settling, nothing moved beyond tolerance.
+
+        ``cand``: ``(item, o, x, y)`` (z from the base), a placement dict, a ``Placement`` or
+        ``[x, y, z, a, b, c]``; ``mass`` overrides its mass (bin units).
+        """
         ck = self.checker
         if ck._scene is not self:
             raise RuntimeError("this scene was replaced by a newer one on the same checker")
         p, cid = ck._client()
         t0 = time.perf_counter()
-        box, m = self._candidate_box(cand)
+        box, m = self.candidate_box(cand)
+        self._check_candidate(box)
         if mass is not None:
             m = mass
         bid = ck._add(box, m)
@@ -569,9 +601,9 @@ class Scene:
         finally:
             p.removeBody(bid, physicsClientId=cid)
             p.restoreState(self._state, physicsClientId=cid)
-        j = ck._violator(disp, tilt)
+        j, moved = ck._violators(disp, tilt)
         return CandidateLabel(j is None, j, float(disp.max()), float(tilt.max()), int(steps),
-                              time.perf_counter() - t0)
+                              time.perf_counter() - t0, moved)
 
     def label_many(self, cands: Iterable) -> list[CandidateLabel]:
         return [self.label(c) for c in cands]
