@@ -163,7 +163,7 @@ def test_conv_factors_match_brute_force():
                                 dict(padding=2, kernel_size=3, dilation=2),
                                 dict(padding=(1, 0), kernel_size=(2, 3), stride=(1, 2))])
 def test_conv_patches_match_unfold_and_reconstruct_weight_gradient(kw):
-    """Patches equal ``F.unfold``'s, and ∇W = Σ_{n,t} ∂ℓ/∂s_{n,t} a_{n,t}ᵀ [GM16 eq. 9]."""
+    """Patches equal ``F.unfold``'s, and ∇W = Σ_{n,t} ∂ℓ/∂s_{n,t} a_{n,t}ᵀ [GM16]."""
     torch.manual_seed(1)
     conv = nn.Conv2d(3, 4, **kw).to(DT)
     x = torch.randn(2, 3, 7, 6, dtype=DT)

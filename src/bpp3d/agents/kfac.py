@@ -11,7 +11,7 @@ References
 
 Per layer with weight ``W`` (out × in; a Conv2d weight is viewed as out × (C·kh·kw)) and, when it
 has a trainable bias, the homogeneous form ``W̃ = [W, b]`` with inputs ``ã = [a; 1]``, the Fisher
-block is approximated by a Kronecker product [MG15 §3, eq. 1]
+block is approximated by a Kronecker product [MG15 §3]
 
     F ≈ A ⊗ G,   A = E[ã ãᵀ],   G = E[Ds Dsᵀ],
 
@@ -23,23 +23,30 @@ plain (N, in) Linear input):
     A = (1/N) Σ_n Σ_t ã_{n,t} ã_{n,t}ᵀ              (sum over positions, mean over the batch)
     G = (1/(N|T|)) Σ_n Σ_t Ds_{n,t} Ds_{n,t}ᵀ        (mean over batch and positions)
 
-which is the KFC estimator Ω̂ ⊗ Γ̂ under the IAD, SH and SUD assumptions [GM16 §3.1–3.3,
-eq. 17/20/22]: ``ã_{n,t}`` are the unfolded patches (``F.unfold`` with the layer's kernel size,
-stride, padding and dilation; channel-major, matching ``weight.view(out, -1)``) of the "expansion
-operator" ⟦A⟧.  ``fisher_stats()`` assumes the Fisher loss is a *batch mean* (ACKTR) and
-rescales the recorded output gradients by N to get per-sample ``Ds``; pass
-``batch_averaged=False`` for a batch-summed loss.  Factors are exponential running averages with
-``decay_k = min(stat_decay, 1 − 1/k)`` at the k-th statistics update [MG15 §5], so the first
-update sets them exactly; they are kept in float64.
+which is the KFC estimator Ω̂ ⊗ Γ̂ under its assumptions of independent activations and
+derivatives, spatial homogeneity and spatially uncorrelated derivatives (IAD, SH, SUD) [GM16 §3]:
+``ã_{n,t}`` are the rows of the expansion ⟦A⟧, the input patches as ``F.unfold`` gives them with
+the layer's kernel size, stride, padding and dilation (channel-major, matching
+``weight.view(out, -1)``; extracted with strided slices, which is faster on CPU).  A weight
+gradient is ``Σ_{n,t} Ds_{n,t} ã_{n,t}ᵀ`` in this layout.
+
+``fisher_stats()`` assumes the Fisher loss is a *batch mean* (as in ACKTR) and rescales the
+recorded output gradients by N to get per-sample ``Ds``; pass ``batch_averaged=False`` for a
+batch-summed loss.  Factors are exponential running averages with ``decay_k = min(stat_decay,
+1 − 1/k)`` at the k-th statistics update [MG15 §5], so the first update sets them exactly; they
+are kept in float64.  If a module runs several times in one forward, every call inside the
+Fisher backward contributes (its own input paired with its own output gradient) and the counts
+N, N|T| add up.
 
 Damping (``damping`` = λ, the Tikhonov coefficient of the whole Fisher block):
 
-* ``factored_damping=True`` (default) — factored Tikhonov [MG15 §6.3, eq. 15]:
+* ``factored_damping=True`` (default) — factored Tikhonov [MG15 §6.3]:
   ``(A + π√λ I) ⊗ (G + (√λ/π) I)`` with ``π = sqrt((tr A / dim A) / (tr G / dim G))``
   (``pi_correction=True``, default) or π = 1.  The preconditioned gradient of a layer is then
-  ``(G + √λ/π I)⁻¹ ∇W̃ (A + π√λ I)⁻¹``.
-* ``factored_damping=False`` — exact Tikhonov on the Kronecker product, ``(A ⊗ G + λ I)⁻¹``,
-  applied in the factors' eigenbasis [Wu17 §3.1 / MG15 appendix B]:
+  ``(G + √λ/π I)⁻¹ ∇W̃ (A + π√λ I)⁻¹``; the two damped inverses are formed at each refresh.
+* ``factored_damping=False`` — exact Tikhonov on the Kronecker product, ``(A ⊗ G + λ I)⁻¹``
+  (the alternative [MG15 §6.3] contrasts with the factored one), applied every step in the
+  factors' eigenbasis ``A = Q_A diag(d_A) Q_Aᵀ``, ``G = Q_G diag(d_G) Q_Gᵀ``:
   ``Q_G [(Q_Gᵀ ∇W̃ Q_A) / (d_G d_Aᵀ + λ)] Q_Aᵀ``.
 
 Step [Wu17 §3.1]: with Δ the preconditioned gradients (weight decay added to the raw gradient
@@ -120,7 +127,7 @@ def _kc_to_ck(module: nn.Conv2d) -> torch.Tensor:
 
 def conv_patches(module: nn.Conv2d, x: torch.Tensor) -> tuple[torch.Tensor, int, int]:
     """Unfolded input patches of a Conv2d, ``(N·|T|, C·kh·kw)`` in ``F.unfold`` order (matching
-    ``weight.view(out, -1)``) — the rows of KFC's expansion ⟦A⟧ [GM16 §2.2]; returns
+    ``weight.view(out, -1)``) — the rows of KFC's expansion ⟦A⟧ [GM16]; returns
     (patches, N, |T|)."""
     a, n, t = _patches_kc(module, x)
     return a[:, _kc_to_ck(module).to(a.device)], n, t

@@ -261,7 +261,11 @@ class PhysicsChecker:
     Units: ``cell_size`` metres per grid cell; ``density`` kg/m³ (an item of mass ``m`` in the
     bin's units — volume in cells by default — weighs ``density·cell³·m`` kg); ``pos_tol`` in
     cells; velocities for the rest test in cells/s and rad/s. Boxes are shrunk by ``margin``
-    cells per side so that touching boxes do not start interpenetrating.
+    cells per side so that touching boxes do not start interpenetrating, and horizontally by
+    ``edge_margin`` (default 0.05 cell): real cartons have rounded edges, so a box whose
+    centroid is exactly over a support edge — an unstable equilibrium an ideal simulation may
+    keep indefinitely — tips, as it does at the first nudge in a real cell. Heights are not
+    shrunk (that would open gaps and let stacks drop).
 
     Each settle runs at most ``settle_steps`` (default 480 = 2 s at 240 Hz: boxes balanced on
     a support edge need 1-2 s to tip in Bullet) and stops early once an item exceeds a
@@ -279,7 +283,7 @@ class PhysicsChecker:
                  time_step: float = 1 / 240, settle_steps: int = 480, pos_tol: float = 0.25,
                  tilt_tol_deg: float = 5.0, walls: bool = False, solver_iterations: int = 50,
                  maximal_coordinates: bool = False, margin: float = 1e-3,
-                 check_every: int = 8, min_steps: int = 32, rest_lin: float = 0.05,
+                 edge_margin: float = 0.05, check_every: int = 8, min_steps: int = 32, rest_lin: float = 0.05,
                  rest_ang: float = 0.02, rest_checks: int = 2, presettle_steps: int | None = None,
                  early_exit: bool = True, use_mass: bool = True, gravity: float = 9.81):
         if cell_size <= 0 or density <= 0 or time_step <= 0 or settle_steps < 1:
@@ -290,6 +294,9 @@ class PhysicsChecker:
         self.pos_tol, self.tilt_tol_deg = float(pos_tol), float(tilt_tol_deg)
         self.walls, self.solver_iterations = bool(walls), int(solver_iterations)
         self.maximal_coordinates, self.margin = bool(maximal_coordinates), float(margin)
+        if not 0 <= edge_margin < 0.5:
+            raise ValueError("edge_margin must be in [0, 0.5) cells")
+        self.edge_margin = max(float(edge_margin), self.margin)
         self.check_every, self.min_steps = max(1, int(check_every)), int(min_steps)
         self.rest_lin, self.rest_ang = float(rest_lin), float(rest_ang)
         self.rest_checks = max(1, int(rest_checks))
@@ -378,8 +385,8 @@ class PhysicsChecker:
         s = self._shapes.get(key)
         if s is None:
             p, cid = self._client()
-            e, k = self.margin, self.cell_size
-            s = p.createCollisionShape(p.GEOM_BOX, halfExtents=[(a / 2 - e) * k, (b / 2 - e) * k,
+            e, h, k = self.margin, self.edge_margin, self.cell_size
+            s = p.createCollisionShape(p.GEOM_BOX, halfExtents=[(a / 2 - h) * k, (b / 2 - h) * k,
                                                                 (c / 2 - e) * k],
                                        physicsClientId=cid)
             self._shapes[key] = s
