@@ -125,3 +125,12 @@ def test_item_bigger_than_bin_has_empty_mask():
     assert compute_mask(Bin(), (11, 2, 2), "none")[0].sum() == 0
     assert compute_mask(Bin(), (11, 2, 2), "none")[1].sum() == 0
     assert compute_mask(Bin(), (2, 2, 11), "none").sum() == 0
+
+
+def test_rule_options_in_name():
+    r = get_rule("stacking_tree:margin=0.25")
+    assert r.margin == 0.25
+    assert list(get_rule("heuristic:r4=0.5,r3=0.85,r_any=0.95").params) == [0.5, 0.85, 0.95]
+    for bad in ("centroid:margin", "centroid:margin=abc", "centroid:size=3"):
+        with pytest.raises(ValueError, match="rule"):
+            get_rule(bad)

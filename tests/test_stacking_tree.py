@@ -172,13 +172,16 @@ def test_incremental_with_undo_equals_rebuild(seed, ops):
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.integers(0, 2**32 - 1), st.sampled_from([10, 20]))
-def test_mask_iff_placement_keeps_stack_stable(seed, R):
+@given(st.integers(0, 2**32 - 1), st.sampled_from([10, 20]),
+       st.sampled_from(["stacking_tree", "stacking_tree:tilt_deg=5",
+                        "stacking_tree:margin=0.3"]))
+def test_mask_iff_placement_keeps_stack_stable(seed, R, spec):
     rng = np.random.default_rng(seed)
-    b = random_bin(rng, size=(R, R, R), n_items=int(rng.integers(5, 30)), rule="stacking_tree")
-    assert TREE.tree_of(b).stable
+    rule = get_rule(spec)
+    b = random_bin(rng, size=(R, R, R), n_items=int(rng.integers(5, 30)), rule=rule)
+    assert rule.tree_of(b).stable
     item = rng.integers(1, 6, 3) * (R // 10)
-    m = TREE.mask(b, item)
+    m = rule.mask(b, item)
     mc = CENTROID.mask(b, item)
     assert not (m & ~mc).any(), "the tree only removes LPs the centroid screen kept"
     cand = np.argwhere(mc)
@@ -186,6 +189,17 @@ def test_mask_iff_placement_keeps_stack_stable(seed, R):
         c = b.copy()
         c.place(item, o, x, y)
         assert bool(m[o, x, y]) == c.tree.stable, (o, x, y)
+
+
+def test_tilt_margin_grows_with_height():
+    rule = get_rule("stacking_tree", tilt_deg=5)  # margin = tan 5° · (z + h/2) ≈ 0.087 per cell
+    low, high = Bin(), Bin()
+    low.place((3, 2, 1), 0, 0, 0)
+    high.place((3, 2, 8), 0, 0, 0)
+    # a 5-long item reaching 2 cells past its support: centroid 0.5 cell inside the edge
+    assert rule.feasible(low, (5, 2, 1), 0, 0, 0)       # centroid at height 1.5: margin 0.13
+    assert not rule.feasible(high, (5, 2, 1), 0, 0, 0)  # height 8.5: margin 0.74 > 0.5
+    assert TREE.feasible(high, (5, 2, 1), 0, 0, 0)      # the paper's test accepts it
 
 
 def test_rule_registered_and_env_runs():

@@ -242,7 +242,12 @@ def audit_stability(
         from bpp3d.evaluate import write_atomic
         from bpp3d.stability.rules import get_rule
 
-        names = [r.strip() for r in rules.split(",") if r.strip()]
+        names: list[str] = []
+        for tok in (t.strip() for t in rules.split(",")):
+            if tok and "=" in tok and ":" not in tok and names:
+                names[-1] += "," + tok  # more options of the previous rule (NAME:k=v,k=v)
+            elif tok:
+                names.append(tok)
         if not names:
             raise UserError("--rules is empty")
         for r in names:

@@ -106,21 +106,28 @@ class StackingTreeRule(KernelRule):
     The bin's :class:`~bpp3d.stability.stacking_tree.StackingTree` is built on first use and
     then kept up to date by ``Bin.place``/``undo``/``copy``. The new item's mass defaults to
     its volume (uniform density); ``mass_coef`` scales it (virtual items, section 3.4).
+    ``margin`` (cells) and ``tilt_deg`` (a lean the stack beneath must tolerate) make the
+    hull test stricter than the paper's.
     """
 
-    def __init__(self, mass_coef: float = 1.0, margin: float = STRICT):
+    def __init__(self, mass_coef: float = 1.0, margin: float = STRICT, tilt_deg: float = 0.0):
         if margin < 0:
             raise ValueError(f"margin must be ≥ 0, got {margin}")
+        if not 0 <= tilt_deg < 45:
+            raise ValueError(f"tilt_deg must be in [0, 45), got {tilt_deg}")
         super().__init__(K.RULE_CENTROID, np.array([margin, 0.0, 0.0]), "stacking_tree")
         self.mass_coef = float(mass_coef)
         self.margin = float(margin)
+        self.tilt_deg = float(tilt_deg)
+        self.tilt = float(np.tan(np.radians(tilt_deg)))
 
     def tree_of(self, bin: Bin):
         """The bin's stacking tree, built (or rebuilt for another margin) when needed."""
         from bpp3d.stability.stacking_tree import StackingTree
 
-        if bin.tree is None or bin.tree.n != bin.n or bin.tree.margin != self.margin:
-            bin.tree = StackingTree.build(bin, self.margin)
+        t = bin.tree
+        if t is None or t.n != bin.n or t.margin != self.margin or t.tilt != self.tilt:
+            bin.tree = StackingTree.build(bin, self.margin, self.tilt)
         return bin.tree
 
     def mask(self, bin, item, out=None, z_out=None, mass=None):
@@ -144,7 +151,7 @@ class StackingTreeRule(KernelRule):
             a, b = (l, w) if o == 0 else (w, l)
             tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m, out[o], z_out[o],
                           t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
-                          t.e_rect, t.e_F, self.margin)
+                          t.e_rect, t.e_F, self.margin, self.tilt)
         return out
 
     def feasible(self, bin, item, o, x, y):
@@ -188,13 +195,31 @@ def register_rule(name: str, factory: Callable[..., Rule]) -> None:
 
 
 def get_rule(rule: str | Rule | None = None, **options) -> Rule:
-    """A rule by name (or pass an instance through). Unknown names raise ``ValueError``."""
+    """A rule by name (or pass an instance through). Unknown names raise ``ValueError``.
+
+    Options may ride along in the name: ``"stacking_tree:margin=0.25"``,
+    ``"heuristic:r4=0.5,r3=0.85,r_any=0.95"``.
+    """
     if isinstance(rule, Rule):
         return rule
     name = DEFAULT_RULE if rule is None else rule
+    if ":" in name:
+        name, _, spec = name.partition(":")
+        for kv in filter(None, spec.split(",")):
+            k, eq, v = kv.partition("=")
+            try:
+                if not eq:
+                    raise ValueError
+                options[k.strip()] = float(v)
+            except ValueError:
+                raise ValueError(f"bad rule option {kv!r} in {rule!r}; use NAME:key=value,...") \
+                    from None
     if name not in RULES:
         raise ValueError(f"unknown stability rule {name!r}; choose from {', '.join(sorted(RULES))}")
-    return RULES[name](**options)
+    try:
+        return RULES[name](**options)
+    except TypeError as e:
+        raise ValueError(f"bad options for rule {name!r}: {e}") from None
 
 
 def compute_mask(bin: Bin, item, rule: str | Rule | None = None) -> np.ndarray:

@@ -6,7 +6,8 @@ moment ``Q_i = Σ F·p``, p the contact centre the load acts at) and the force `
 passes down each support edge. Its *group* has mass ``G_i = m_i + L_i`` and XY centroid
 ``g_i = (m_i c_i + Q_i) / G_i`` (eq. 1). It is stable when it stands on the floor or ``g_i``
 lies strictly inside the convex hull of its contact rectangles (by ``margin`` cells; 0 admits
-the boundary, an unstable equilibrium).
+the boundary, an unstable equilibrium). ``tilt`` (tan of an angle) widens an item's margin to
+``tilt·(z + h/2)``: its centroid must stay supported if the stack beneath leans by that angle.
 
 Placing item ``n`` sends its mass to its supports — all of it to a single support; by the
 lever rule between two (eq. 2–3); among more, by least squares over the C(k,2) pairwise lever
@@ -104,7 +105,7 @@ def _covers_footprint(x, y, a, b, rects, k) -> bool:
 @nb.njit(cache=True)
 def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect, e_F,
               sup, rects, F0, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb,
-              commit, log_items, log_edges, log_F, margin):
+              commit, log_items, log_edges, log_F, margin, tilt):
     """Push a new item's forces ``F0`` (to supports ``sup[:k]``) down the active tree.
 
     Returns (stable, n_logged_items, n_logged_edges). With ``commit`` the loads and edge
@@ -158,7 +159,8 @@ def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
         gx = (m * cxs + newQx) / G
         gy = (m * cys + newQy) / G
         e0 = e_start[s]
-        if not K.inside_contact(gx, gy, e_rect[e0:e0 + ks], ks, margin, pts):
+        ms = max(margin, tilt * (boxes[s, 2] + 0.5 * boxes[s, 5]))
+        if not K.inside_contact(gx, gy, e_rect[e0:e0 + ks], ks, ms, pts):
             stable = False
             if not commit:
                 # clear what is left before returning
@@ -193,7 +195,7 @@ def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
 
 @nb.njit(cache=True)
 def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, load, moment,
-                  e_start, e_cnt, e_dst, e_rect, e_F, margin):
+                  e_start, e_cnt, e_dst, e_rect, e_F, margin, tilt):
     """Refine a centroid-screened mask (one orientation) with the stacking tree, in place."""
     L, W = hm.shape
     if a > L or b > W or h > H:
@@ -223,7 +225,15 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
                 count += 1
                 continue
             k = K.contact_rects(x, y, a, b, z, boxes, n, order, tops_sorted, sup, rects)
-            all_robust = margin <= 0.5  # robust items hold any load only for margin ≤ ½ cell
+            cx = x + 0.5 * a
+            cy = y + 0.5 * b
+            if tilt > 0.0:  # the new item itself, with its height-dependent margin
+                if not K.inside_contact(cx, cy, rects, k, max(margin, tilt * (z + 0.5 * h)),
+                                        pts):
+                    mask[x, y] = 0
+                    continue
+            # robust items hold any load only while every margin below is ≤ ½ cell
+            all_robust = margin <= 0.5 and tilt * z <= 0.5
             for e in range(k):
                 if not robust[sup[e]]:
                     all_robust = False
@@ -231,15 +241,13 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
             if all_robust:
                 count += 1
                 continue
-            cx = x + 0.5 * a
-            cy = y + 0.5 * b
             for e in range(k):
                 pxb[e] = 0.5 * (rects[e, 0] + rects[e, 2])
                 pyb[e] = 0.5 * (rects[e, 1] + rects[e, 3])
             distribute(cx, cy, m_new, pxb, pyb, k, F0)
             ok, _, _ = propagate(n, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
                                  e_F, sup, rects, F0, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb,
-                                 False, dummy_i, dummy_e, dummy_f, margin)
+                                 False, dummy_i, dummy_e, dummy_f, margin, tilt)
             if ok:
                 count += 1
             else:
@@ -249,7 +257,7 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
 
 @nb.njit(cache=True)
 def add_item(i, boxes, mass, load, moment, robust, e_start, e_cnt, e_dst, e_rect, e_F,
-             n_edges, log_items, log_edges, log_F, margin):
+             n_edges, log_items, log_edges, log_F, margin, tilt):
     """Register box ``i`` (its supports among boxes < i) and commit its mass flow.
 
     Edge arrays must have room for ``i`` more edges past ``n_edges``.
@@ -285,7 +293,8 @@ def add_item(i, boxes, mass, load, moment, robust, e_start, e_cnt, e_dst, e_rect
     pts = np.empty((4 * cap + 4, 2))
     cx = x + 0.5 * a
     cy = y + 0.5 * b
-    self_ok = k > 0 and K.inside_contact(cx, cy, rects, k, margin, pts)
+    self_ok = k > 0 and K.inside_contact(cx, cy, rects, k,
+                                         max(margin, tilt * (z + 0.5 * boxes[i, 5])), pts)
     pxb = np.empty(cap)
     pyb = np.empty(cap)
     F0 = np.empty(cap)
@@ -303,7 +312,7 @@ def add_item(i, boxes, mass, load, moment, robust, e_start, e_cnt, e_dst, e_rect
     dirty = np.zeros(cap, dtype=np.bool_)
     ok, nli, nle = propagate(i, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect, e_F,
                              sup, rects, F0, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb,
-                             True, log_items, log_edges, log_F, margin)
+                             True, log_items, log_edges, log_F, margin, tilt)
     return n_edges + k, ok and self_ok, nli, nle
 
 
@@ -314,10 +323,11 @@ class StackingTree:
     """Loads and support edges of a bin's boxes, updated incrementally on place/undo."""
 
     __slots__ = ("load", "moment", "robust", "e_start", "e_cnt", "e_dst", "e_rect", "e_F",
-                 "n_edges", "n", "stable", "margin", "_undo")
+                 "n_edges", "n", "stable", "margin", "tilt", "_undo")
 
-    def __init__(self, cap: int = 64, margin: float = 1e-6):
+    def __init__(self, cap: int = 64, margin: float = 1e-6, tilt: float = 0.0):
         self.margin = float(margin)
+        self.tilt = float(tilt)
         self.load = np.zeros(cap)
         self.moment = np.zeros((cap, 2))
         self.robust = np.zeros(cap, dtype=np.bool_)
@@ -333,9 +343,9 @@ class StackingTree:
         self._undo: list = []
 
     @classmethod
-    def build(cls, bin, margin: float = 1e-6) -> "StackingTree":
+    def build(cls, bin, margin: float = 1e-6, tilt: float = 0.0) -> "StackingTree":
         """From scratch: replay the bin's placements in order."""
-        t = cls(max(64, bin.boxes.shape[0]), margin)
+        t = cls(max(64, bin.boxes.shape[0]), margin, tilt)
         for i in range(bin.n):
             t.add(bin, i)
         return t
@@ -368,7 +378,7 @@ class StackingTree:
         n_edges, ok, nli, nle = add_item(
             i, bin.boxes, bin.mass, self.load, self.moment, self.robust, self.e_start,
             self.e_cnt, self.e_dst, self.e_rect, self.e_F, self.n_edges, log_items, log_edges,
-            log_F, self.margin)
+            log_F, self.margin, self.tilt)
         self._undo.append((self.n_edges, self.stable, log_items[:nli].copy(),
                            log_edges[:nle].copy(), log_F[:nle].copy()))
         self.n_edges = n_edges
@@ -391,7 +401,8 @@ class StackingTree:
         c = StackingTree.__new__(StackingTree)
         for name in ("load", "moment", "robust", "e_start", "e_cnt", "e_dst", "e_rect", "e_F"):
             setattr(c, name, getattr(self, name).copy())
-        c.n_edges, c.n, c.stable, c.margin = self.n_edges, self.n, self.stable, self.margin
+        c.n_edges, c.n, c.stable = self.n_edges, self.n, self.stable
+        c.margin, c.tilt = self.margin, self.tilt
         c._undo = list(self._undo)
         return c
 

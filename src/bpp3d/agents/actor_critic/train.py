@@ -118,6 +118,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
     next_eval = (step // cfg.eval_every + 1) * cfg.eval_every
     next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     t_start = time.time()
+    skipped = 0
     while step < cfg.steps:
         # ---- rollout: T steps of B envs --------------------------------------------------
         S, M, A, Rw, D = [], [], [], [], []
@@ -164,9 +165,15 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
                 fisher.backward()
         optimizer.zero_grad()
         loss.backward()
-        if cfg.algo == "a2c":
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 0.5)
-        optimizer.step()
+        grads_ok = all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())
+        if math.isfinite(loss.item()) and grads_ok:
+            if cfg.algo == "a2c":
+                torch.nn.utils.clip_grad_norm_(model.parameters(), 0.5)
+            optimizer.step()
+        else:  # never let one bad batch poison the weights
+            skipped += 1
+            if skipped > 100:
+                raise FloatingPointError(f"{skipped} non-finite updates by step {step}")
         step += B * T
         if progress:
             progress(B * T)
@@ -181,8 +188,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
             if utils:
                 writer.add_scalar("train/utilization", float(np.mean(utils)), step)
                 writer.add_scalar("train/items", float(np.mean(items_)), step)
-        if not all(math.isfinite(v.item()) for v in (l_actor, l_critic)):
-            raise FloatingPointError(f"non-finite loss at step {step}")
+            writer.add_scalar("train/skipped_updates", skipped, step)
         if step >= next_eval or step >= cfg.steps:
             next_eval += cfg.eval_every
             ev = evaluate_model(model, cfg, val, cfg.eval_episodes)
