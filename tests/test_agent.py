@@ -101,3 +101,17 @@ def test_bad_model_file(tmp_path):
         get_policy(str(tmp_path / "missing.pt"))
     with pytest.raises(ValueError, match="no trained model"):
         get_policy("pretrained:nope")
+
+
+def test_short_training_beats_random(tmp_path):
+    from bpp3d.agents.actor_critic.train import TrainConfig, train
+
+    cfg = TrainConfig(algo="a2c", lr=7e-4, steps=16_000, eval_every=16_000,
+                      checkpoint_every=16_000, eval_episodes=30, stability="centroid",
+                      channels=32, hidden=128, seed=0)
+    r = train(cfg, tmp_path / "run", log=lambda m: None)
+    ss = datasets.generate("rs", 30, 10, 10_000)  # the run's held-out sequences
+    rand = evaluate("random", ss, rule="centroid", episodes=30)["summary"]["utilization_mean"]
+    assert r["best_eval_utilization"] > rand + 0.08, (r["best_eval_utilization"], rand)
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert ck["state"]["step"] == 16_000 and ck["config"]["algo"] == "a2c"

@@ -95,6 +95,10 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
     torch.set_num_threads(cfg.threads)
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.pt"
+    if resume and ckpt.exists():  # continue the run as it was configured; only `steps` moves
+        saved = load_checkpoint(ckpt)["config"]
+        saved["steps"] = cfg.steps
+        cfg = TrainConfig(**{k: v for k, v in saved.items() if k in TrainConfig.__annotations__})
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     model = ActorCritic(cfg.net())
