@@ -61,7 +61,7 @@ def _run(fn):
         return fn()
     except typer.Exit:
         raise
-    except (UserError, DatasetError, ValueError, FileNotFoundError, IsADirectoryError,
+    except (UserError, DatasetError, OSError, ValueError, FileNotFoundError, IsADirectoryError,
             PermissionError) as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         _fail(msg)
@@ -215,6 +215,59 @@ def train(
                           log=lambda m: prog.console.print(m))
         typer.echo(f"best held-out utilization {100 * r['best_eval_utilization']:.1f}% "
                    f"after {r['step']} steps; checkpoints in {out}")
+    _run(go)
+
+
+@app.command("physics-check")
+def physics_check(
+    placements: Path = typer.Argument(..., help="a --save-placements JSONL file"),
+    index: Optional[int] = typer.Option(None, "--index", min=0, help="only this bin (0-based)"),
+    walls: bool = typer.Option(False, "--walls", help="simulate the bin's walls too"),
+    json_out: Optional[Path] = typer.Option(None, "--json"),
+):
+    """Replay packed bins in PyBullet; report the first placement after which anything moved.
+
+    The file is checked first (boxes outside the bin, overlapping or floating: exit 2).
+    """
+    def go():
+        from rich.console import Console
+        from rich.table import Table
+
+        from bpp3d.evaluate import write_atomic
+        from bpp3d.stability.physics import PhysicsChecker, load_placements_jsonl
+
+        _out(json_out)
+        if not placements.is_file():
+            raise UserError(f"no placements file {placements}")
+        recs = load_placements_jsonl(placements)
+        if not recs:
+            raise UserError(f"empty placements file {placements}")
+        if index is not None:
+            if index >= len(recs):
+                raise UserError(f"--index {index}: the file has {len(recs)} bins")
+            recs = [recs[index]]
+        rows = []
+        with PhysicsChecker(walls=walls) as ck:
+            for i, rec in enumerate(recs):
+                r = ck.check(rec["placements"], bin_size=rec["bin"])
+                rows.append({"bin": index if index is not None else i,
+                             "placements": len(rec["placements"]),
+                             "first_unstable": r.first_unstable, "moved_item": r.moved_item,
+                             "max_displacement": r.max_displacement,
+                             "max_tilt_deg": r.max_tilt_deg, "seconds": r.seconds})
+        t = Table(title=f"physics check · {placements}")
+        for c in ("bin", "boxes", "first unstable placement", "moved item", "seconds"):
+            t.add_column(c, justify="right")
+        for r in rows:
+            t.add_row(str(r["bin"]), str(r["placements"]),
+                      "stable" if r["first_unstable"] is None else str(r["first_unstable"]),
+                      "-" if r["moved_item"] is None else str(r["moved_item"]),
+                      f"{r['seconds']:.2f}")
+        Console().print(t)
+        stable = sum(r["first_unstable"] is None for r in rows)
+        typer.echo(f"{stable} of {len(rows)} bins stable")
+        if json_out is not None:
+            write_atomic(str(json_out), json.dumps({"bins": rows}, indent=2) + "\n")
     _run(go)
 
 

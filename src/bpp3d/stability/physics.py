@@ -658,4 +658,4 @@ class PhysicsRule(Rule):
         return f"PhysicsRule({', '.join(f'{k}={v!r}' for k, v in self.options.items())})"
 
 
-register_rule("physics", PhysicsRule)
+register_rule("physics", PhysicsRule)  # (also reachable lazily through rules.get_rule)

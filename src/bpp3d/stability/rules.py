@@ -186,6 +186,19 @@ RULES: dict[str, Callable[..., Rule]] = {
     "stacking_tree": StackingTreeRule,
 }
 
+
+def _physics_rule(**options) -> Rule:
+    """The ``physics`` rule, imported on first use (pybullet is an optional dependency)."""
+    try:
+        from bpp3d.stability.physics import PhysicsRule
+    except ImportError as e:  # pragma: no cover - only without the [physics] extra
+        raise ValueError(f"rule 'physics' needs pybullet (pip install bpp3d[physics]): {e}") \
+            from None
+    return PhysicsRule(**options)
+
+
+RULES["physics"] = _physics_rule
+
 DEFAULT_RULE = "centroid"
 
 
