@@ -69,8 +69,8 @@ class KernelRule(Rule):
             out = np.zeros((2, L, W), dtype=np.uint8)
         if z_out is None:
             z_out = np.empty((2, L, W), dtype=np.int32)
-        K.full_mask(bin.heightmap, bin.boxes, bin.n, int(item[0]), int(item[1]), int(item[2]), bin.H, self.kind, self.params,
-                    out, z_out)
+        K.full_mask(bin.heightmap, bin.boxes, bin.n, int(item[0]), int(item[1]), int(item[2]),
+                    bin.H, self.kind, self.params, out, z_out)
         return out
 
     def feasible(self, bin, item, o, x, y):
@@ -133,14 +133,10 @@ class StackingTreeRule(KernelRule):
     def mask(self, bin, item, out=None, z_out=None, mass=None):
         from bpp3d.stability.stacking_tree import tree_mask_one
 
-        L, W = bin.L, bin.W
-        if out is None:
-            out = np.zeros((2, L, W), dtype=np.uint8)
         if z_out is None:
-            z_out = np.empty((2, L, W), dtype=np.int32)
+            z_out = np.empty((2, bin.L, bin.W), dtype=np.int32)
+        out = super().mask(bin, item, out, z_out)  # the centroid screen, then the tree
         l, w, h = int(item[0]), int(item[1]), int(item[2])
-        K.full_mask(bin.heightmap, bin.boxes, bin.n, l, w, h, bin.H, K.RULE_CENTROID,
-                    self.params, out, z_out)
         t = self.tree_of(bin)
         m = float(l * w * h) if mass is None else float(mass)
         m *= self.mass_coef
