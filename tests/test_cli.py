@@ -131,3 +131,30 @@ def test_file_keeps_its_bin_size(tmp_path):
     assert json.loads(js.read_text())["bin"] == [20, 20, 20]
     r = run("evaluate", "--dataset", f, "--resolution", "10")
     assert r.exit_code == 2 and "differs" in r.output
+
+
+def test_train_smoke_and_resume(tmp_path):
+    out = tmp_path / "run"
+    args = ["train", "--algo", "a2c", "--steps", "800", "--envs", "4", "--eval-every", "400",
+            "--no-cond", "--reward-beta", "0", "--out", out]
+    r = run(*args)
+    assert r.exit_code == 0, r.output
+    assert (out / "checkpoint.pt").exists() and (out / "best.pt").exists()
+    assert any((out / "tb").iterdir())  # TensorBoard events
+    r = run(*args[:4], "1200", *args[5:], "--resume")
+    assert r.exit_code == 0 and "1200 steps" in r.output
+    import torch
+
+    ck = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert ck["config"]["conditional"] is False and ck["state"]["step"] == 1200
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["train", "--dataset", "zz", "--out", "r"], "unknown dataset"),
+    (["train", "--algo", "sgd", "--out", "r"], "unknown algorithm"),
+    (["train", "--resolution", "7", "--out", "r"], "divisible by 10"),
+])
+def test_train_bad_input(tmp_path, args, msg):
+    os.chdir(tmp_path)
+    r = run(*args)
+    assert r.exit_code == 2 and msg in r.output

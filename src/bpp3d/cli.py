@@ -186,6 +186,13 @@ def train(
     lr: Optional[float] = typer.Option(None, "--lr", help="default: 0.25 acktr, 7e-4 a2c"),
     seed: int = typer.Option(0, "--seed"),
     eval_every: int = typer.Option(50_000, "--eval-every", min=1),
+    reward_beta: float = typer.Option(0.1, "--reward-beta",
+                                      help="collision-free reward weight; 0 = ablation"),
+    entrance: str = typer.Option("+x", "--entrance", help="side the arm enters: ±x, ±y"),
+    no_mask: bool = typer.Option(False, "--no-mask", help="ablation: heads ignore the mask"),
+    no_einf: bool = typer.Option(False, "--no-einf", help="ablation: ω = 0"),
+    no_entropy: bool = typer.Option(False, "--no-entropy", help="ablation: ψ = 0"),
+    no_cond: bool = typer.Option(False, "--no-cond", help="ablation: unconditioned heads"),
     out: Path = typer.Option(..., "--out", help="run folder (checkpoints, TensorBoard logs)"),
     resume: bool = typer.Option(False, "--resume"),
 ):
@@ -206,7 +213,9 @@ def train(
         datasets.generate(dataset, 1, resolution, 0)  # validates the resolution
         cfg = TrainConfig(dataset=dataset, resolution=resolution, algo=algo, steps=steps,
                           envs=envs, stability=stability, seed=seed, eval_every=eval_every,
-                          checkpoint_every=eval_every,
+                          checkpoint_every=eval_every, reward_beta=reward_beta,
+                          entrance=entrance, use_mask=not no_mask, conditional=not no_cond,
+                          omega=0.0 if no_einf else 0.01, psi=0.0 if no_entropy else 0.01,
                           lr=lr if lr is not None else (0.25 if algo == "acktr" else 7e-4))
         console = Console(stderr=True)
         with Progress(console=console) as prog:
