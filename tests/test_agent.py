@@ -115,3 +115,19 @@ def test_short_training_beats_random(tmp_path):
     assert r["best_eval_utilization"] > rand + 0.08, (r["best_eval_utilization"], rand)
     ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     assert ck["state"]["step"] == 16_000 and ck["config"]["algo"] == "a2c"
+
+
+@pytest.mark.parametrize("algo", ["a2c", "acktr"])
+def test_resume_continues_identically(tmp_path, algo):
+    from bpp3d.agents.actor_critic.train import TrainConfig, train
+
+    def cfg(steps):
+        return TrainConfig(algo=algo, lr=7e-4 if algo == "a2c" else 0.25, steps=steps, envs=4,
+                           eval_every=400, checkpoint_every=400, eval_episodes=2,
+                           channels=8, hidden=16, stability="centroid")
+    train(cfg(1200), tmp_path / "full", log=lambda m: None)
+    train(cfg(400), tmp_path / "part", log=lambda m: None)
+    train(cfg(1200), tmp_path / "part", resume=True, log=lambda m: None)
+    a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)

@@ -41,6 +41,7 @@ class TrainConfig:
     entrance: str = "+x"
     lr: float = 0.25               # ACKTR learning rate (a2c: 7e-4)
     kl_clip: float = 1e-3
+    fisher: str = "raw"            # acktr: Fisher of the raw heads ("raw") or masked ("masked")
     channels: int = 64
     hidden: int = 256
     conditional: bool = True
@@ -113,9 +114,11 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
         torch.set_rng_state(ck["state"]["torch_rng"])
         log(f"resumed from {ckpt} at step {step}")
     R = cfg.resolution
-    envs = BatchEnv(cfg.envs, seed=cfg.seed + step, bin_size=(R, R, R), sequences=cfg.dataset,
-                    stability=cfg.stability, reward_beta=cfg.reward_beta,
-                    entrance=cfg.entrance)
+    envs = _load_envs(out / "envs.pkl", step) if resume else None
+    if envs is None:
+        envs = BatchEnv(cfg.envs, seed=cfg.seed + step, bin_size=(R, R, R),
+                        sequences=cfg.dataset, stability=cfg.stability,
+                        reward_beta=cfg.reward_beta, entrance=cfg.entrance)
     val = datasets.generate(cfg.dataset, cfg.eval_episodes, R, 10_000 + cfg.seed)
     writer = _writer(out)
     B, T = cfg.envs, cfg.n_steps
@@ -158,10 +161,13 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
         loss = cfg.alpha * l_actor + cfg.beta * l_critic + cfg.omega * e_inf - cfg.psi * ent
         if cfg.algo == "acktr":
             # Fisher from the model's own predictive distributions (ACKTR, section 3.1):
-            # actions sampled from the policy, values from N(V(s), 1).
+            # actions sampled from the heads' raw softmax (the masked ε-distribution has no
+            # curvature along infeasible logits, where E_inf pushes; its natural gradient
+            # there is 1/damping), values from N(V(s), 1).
+            raw_fisher = cfg.fisher == "raw"
             with torch.no_grad():
-                a_f = model(s, m, use_mask=cfg.use_mask)["action"]
-            of = model(s, m, action=a_f, use_mask=cfg.use_mask)
+                a_f = model(s, m, use_mask=cfg.use_mask and not raw_fisher)["action"]
+            of = model(s, m, action=a_f, use_mask=cfg.use_mask and not raw_fisher)
             v_noise = of["value"].detach() + torch.randn_like(of["value"])
             fisher = -of["logp"].mean() + 0.5 * (of["value"] - v_noise).pow(2).mean()
             optimizer.zero_grad()
@@ -210,9 +216,31 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
         if step >= next_ckpt or step >= cfg.steps:
             next_ckpt += cfg.checkpoint_every
             save_checkpoint(ckpt, model, optimizer, cfg, _state(step, best, history))
+            _save_envs(out / "envs.pkl", envs, step)
     if writer is not None:
         writer.close()
     return {"step": step, "best_eval_utilization": best, "history": history}
+
+
+def _save_envs(path: Path, envs: BatchEnv, step: int) -> None:
+    """The rollout envs mid-episode (bins, sequences, RNGs), so a resumed run continues exactly
+    as an uninterrupted one. A plain pickle beside the weights_only checkpoint."""
+    import pickle
+
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as f:
+        pickle.dump({"step": step, "envs": envs}, f)
+    os.replace(tmp, path)
+
+
+def _load_envs(path: Path, step: int) -> BatchEnv | None:
+    import pickle
+
+    if not path.exists():
+        return None
+    with open(path, "rb") as f:
+        d = pickle.load(f)
+    return d["envs"] if d.get("step") == step else None
 
 
 def _state(step, best, history) -> dict:
