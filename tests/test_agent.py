@@ -131,3 +131,18 @@ def test_resume_continues_identically(tmp_path, algo):
     a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)["model"]
     b = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=True)["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_unified_action_space(rng):
+    torch.manual_seed(2)
+    net = ActorCritic(NetConfig(action_space="unified"))
+    hm, it, mk = batch(rng, B=16)
+    s, m = state_tensor(hm, it, mk, 10), torch.as_tensor(mk, dtype=torch.bool)
+    for _ in range(10):
+        out = net(s, m)
+        a = out["action"].numpy()
+        assert mk[np.arange(len(a)), a[:, 0], a[:, 1], a[:, 2]].all()
+    again = net(s, m, action=out["action"])
+    assert torch.allclose(out["logp"], again["logp"])
+    with pytest.raises(ValueError, match="action space"):
+        ActorCritic(NetConfig(action_space="polar"))

@@ -193,6 +193,8 @@ def train(
     no_einf: bool = typer.Option(False, "--no-einf", help="ablation: ω = 0"),
     no_entropy: bool = typer.Option(False, "--no-entropy", help="ablation: ψ = 0"),
     no_cond: bool = typer.Option(False, "--no-cond", help="ablation: unconditioned heads"),
+    action_space: str = typer.Option("decomposed", "--action-space",
+                                     help="decomposed (3 heads) | unified (one 2·L·W head)"),
     out: Path = typer.Option(..., "--out", help="run folder (checkpoints, TensorBoard logs)"),
     resume: bool = typer.Option(False, "--resume"),
 ):
@@ -209,6 +211,9 @@ def train(
             raise UserError(f"unknown dataset {dataset!r}; choose from {', '.join(datasets.KINDS)}")
         if algo not in ("acktr", "a2c"):
             raise UserError(f"unknown algorithm {algo!r}; choose acktr or a2c")
+        if action_space not in ("decomposed", "unified"):
+            raise UserError(f"unknown action space {action_space!r}; choose decomposed or "
+                            "unified")
         get_rule(stability)
         datasets.generate(dataset, 1, resolution, 0)  # validates the resolution
         cfg = TrainConfig(dataset=dataset, resolution=resolution, algo=algo, steps=steps,
@@ -216,6 +221,7 @@ def train(
                           checkpoint_every=eval_every, reward_beta=reward_beta,
                           entrance=entrance, use_mask=not no_mask, conditional=not no_cond,
                           omega=0.0 if no_einf else 0.01, psi=0.0 if no_entropy else 0.01,
+                          action_space=action_space,
                           lr=lr if lr is not None else (0.25 if algo == "acktr" else 7e-4))
         console = Console(stderr=True)
         with Progress(console=console) as prog:

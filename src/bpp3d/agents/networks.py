@@ -33,6 +33,7 @@ class NetConfig:
     hidden: int = 256
     conditional: bool = True      # feed earlier heads' choices to later heads ("Cond.")
     eps: float = 1e-20
+    action_space: str = "decomposed"  # decomposed (3 heads) | unified (one head over 2·L·W)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -84,9 +85,15 @@ class ActorCritic(nn.Module):
         hdim = cfg.hidden
         L, W = cfg.L, cfg.W
         cond = cfg.conditional
-        self.head_o = nn.Linear(hdim, 2)
-        self.head_x = nn.Linear(hdim + (2 if cond else 0), L)
-        self.head_y = nn.Linear(hdim + (2 + L if cond else 0), W)
+        if cfg.action_space == "decomposed":
+            self.head_o = nn.Linear(hdim, 2)
+            self.head_x = nn.Linear(hdim + (2 if cond else 0), L)
+            self.head_y = nn.Linear(hdim + (2 + L if cond else 0), W)
+        elif cfg.action_space == "unified":  # Zhao et al. 2020: a = x + L·y + L·W·o
+            self.head_u = nn.Linear(hdim, 2 * L * W)
+        else:
+            raise ValueError(f"unknown action space {cfg.action_space!r}; "
+                             "choose decomposed or unified")
         self.critic = nn.Linear(hdim, 1)
 
     def features(self, s: torch.Tensor) -> torch.Tensor:
@@ -105,6 +112,8 @@ class ActorCritic(nn.Module):
         v = self.critic(h).squeeze(-1)
         B = s.shape[0]
         mask = mask.bool()
+        if cfg.action_space == "unified":
+            return self._unified(h, v, mask, action, use_mask, greedy)
         m_o = mask.any(dim=(2, 3)) if use_mask else torch.ones(B, 2, dtype=torch.bool)
         lo = self.head_o(h)
         lp_o, raw_o = masked_dist(lo, m_o, cfg.eps)
@@ -131,6 +140,24 @@ class ActorCritic(nn.Module):
                  + (raw_y * (~full_m_y)).sum(1))
         return {"action": torch.stack([o, x, y], 1), "logp": logp, "entropy": ent,
                 "e_inf": e_inf, "value": v, "logits": (lo, lx, ly)}
+
+    def _unified(self, h, v, mask, action, use_mask, greedy) -> dict:
+        """One head over all 2·L·W actions, index ``x + L·y + L·W·o``, under the joint mask."""
+        cfg = self.cfg
+        L, W = cfg.L, cfg.W
+        B = h.shape[0]
+        flat = mask.reshape(B, 2, L, W).permute(0, 1, 3, 2).reshape(B, -1)  # (o, y, x) order
+        m = flat if use_mask else torch.ones_like(flat)
+        lp, raw = masked_dist(self.head_u(h), m, cfg.eps)
+        if action is None:
+            idx = _sample(lp, m, greedy)
+            act = torch.stack([idx // (L * W), idx % L, (idx // L) % W], 1)
+        else:
+            act = action
+            idx = act[:, 1] + L * act[:, 2] + L * W * act[:, 0]
+        return {"action": act, "logp": lp.gather(1, idx[:, None]).squeeze(1),
+                "entropy": _entropy(lp, m), "e_inf": (raw * (~flat)).sum(1), "value": v,
+                "logits": (lp,)}
 
 
 def _sample(logp: torch.Tensor, m: torch.Tensor, greedy: bool) -> torch.Tensor:

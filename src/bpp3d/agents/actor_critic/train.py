@@ -45,6 +45,7 @@ class TrainConfig:
     channels: int = 64
     hidden: int = 256
     conditional: bool = True
+    action_space: str = "decomposed"  # decomposed | unified (the 2020 method)
     use_mask: bool = True
     seed: int = 0
     eval_every: int = 50_000       # env steps between evaluations
@@ -54,7 +55,8 @@ class TrainConfig:
 
     def net(self) -> NetConfig:
         R = self.resolution
-        return NetConfig(R, R, R, self.channels, self.hidden, self.conditional)
+        return NetConfig(R, R, R, self.channels, self.hidden, self.conditional,
+                         action_space=self.action_space)
 
 
 def save_checkpoint(path: Path, model, optimizer, cfg: TrainConfig, state: dict) -> None:
