@@ -117,12 +117,13 @@ def test_short_training_beats_random(tmp_path):
     assert ck["state"]["step"] == 16_000 and ck["config"]["algo"] == "a2c"
 
 
-@pytest.mark.parametrize("algo", ["a2c", "acktr"])
+@pytest.mark.parametrize("algo", ["a2c", "acktr", "ppo"])
 def test_resume_continues_identically(tmp_path, algo):
     from bpp3d.agents.actor_critic.train import TrainConfig, train
 
     def cfg(steps):
-        return TrainConfig(algo=algo, lr=7e-4 if algo == "a2c" else 0.25, steps=steps, envs=4,
+        return TrainConfig(algo=algo, lr={"a2c": 7e-4, "acktr": 0.25, "ppo": 2.5e-4}[algo],
+                           steps=steps, envs=4,
                            eval_every=400, checkpoint_every=400, eval_episodes=2,
                            channels=8, hidden=16, stability="centroid")
     train(cfg(1200), tmp_path / "full", log=lambda m: None)

@@ -179,11 +179,13 @@ def bench(
 def train(
     dataset: str = typer.Option("rs", "--dataset", help="rs | cut1 | cut2"),
     resolution: int = typer.Option(10, "--resolution"),
-    algo: str = typer.Option("acktr", "--algo", help="acktr | a2c"),
+    algo: str = typer.Option("acktr", "--algo", help="acktr | a2c | ppo"),
+    n_steps: int = typer.Option(5, "--n-steps", min=1, help="rollout length (PPO: e.g. 32)"),
     steps: int = typer.Option(1_000_000, "--steps", min=1),
     envs: int = typer.Option(16, "--envs", min=1),
     stability: str = typer.Option("stacking_tree", "--stability"),
-    lr: Optional[float] = typer.Option(None, "--lr", help="default: 0.25 acktr, 7e-4 a2c"),
+    lr: Optional[float] = typer.Option(None, "--lr",
+                                       help="default: 0.25 acktr, 7e-4 a2c, 2.5e-4 ppo"),
     seed: int = typer.Option(0, "--seed"),
     eval_every: int = typer.Option(50_000, "--eval-every", min=1),
     reward_beta: float = typer.Option(0.1, "--reward-beta",
@@ -209,8 +211,8 @@ def train(
 
         if dataset not in datasets.KINDS:
             raise UserError(f"unknown dataset {dataset!r}; choose from {', '.join(datasets.KINDS)}")
-        if algo not in ("acktr", "a2c"):
-            raise UserError(f"unknown algorithm {algo!r}; choose acktr or a2c")
+        if algo not in ("acktr", "a2c", "ppo"):
+            raise UserError(f"unknown algorithm {algo!r}; choose acktr, a2c or ppo")
         if action_space not in ("decomposed", "unified"):
             raise UserError(f"unknown action space {action_space!r}; choose decomposed or "
                             "unified")
@@ -222,7 +224,9 @@ def train(
                           entrance=entrance, use_mask=not no_mask, conditional=not no_cond,
                           omega=0.0 if no_einf else 0.01, psi=0.0 if no_entropy else 0.01,
                           action_space=action_space,
-                          lr=lr if lr is not None else (0.25 if algo == "acktr" else 7e-4))
+                          n_steps=n_steps,
+                          lr=lr if lr is not None else {"acktr": 0.25, "a2c": 7e-4,
+                                                        "ppo": 2.5e-4}[algo])
         console = Console(stderr=True)
         with Progress(console=console) as prog:
             task = prog.add_task(f"{algo} {dataset}-{resolution}", total=steps)

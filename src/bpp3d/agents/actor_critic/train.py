@@ -3,7 +3,7 @@ rollout/update loop.
 
 Loss (eq. 5–6): α·L_actor + β·L_critic + ω·E_inf − ψ·E_entropy with n-step returns (γ = 1).
 Optimizers: ``acktr`` (K-FAC natural gradient with a KL trust region, Wu et al. 2017),
-``a2c`` (RMSprop). Checkpoints are written atomically and load with
+``a2c`` (RMSprop), ``ppo`` (clipped surrogate, Adam; use a longer ``n_steps``). Checkpoints are written atomically and load with
 ``torch.load(weights_only=True)``; they carry their config.
 """
 
@@ -28,7 +28,7 @@ class TrainConfig:
     dataset: str = "rs"            # rs | cut1 | cut2: sequences drawn fresh every episode
     resolution: int = 10
     stability: str = "stacking_tree"
-    algo: str = "acktr"            # acktr | a2c
+    algo: str = "acktr"            # acktr | a2c | ppo
     steps: int = 1_000_000         # environment steps in total
     envs: int = 16
     n_steps: int = 5               # n-step returns
@@ -41,6 +41,9 @@ class TrainConfig:
     entrance: str = "+x"
     lr: float = 0.25               # ACKTR learning rate (a2c: 7e-4)
     kl_clip: float = 1e-3
+    ppo_epochs: int = 4
+    ppo_minibatches: int = 4
+    ppo_clip: float = 0.2
     fisher: str = "raw"            # acktr: Fisher of the raw heads ("raw") or masked ("masked")
     channels: int = 64
     hidden: int = 256
@@ -79,7 +82,9 @@ def make_optimizer(cfg: TrainConfig, model):
         return KFACOptimizer(model, lr=cfg.lr, kl_clip=cfg.kl_clip, inverse="cholesky")
     if cfg.algo == "a2c":
         return torch.optim.RMSprop(model.parameters(), lr=cfg.lr, alpha=0.99, eps=1e-5)
-    raise ValueError(f"unknown algorithm {cfg.algo!r}; choose acktr or a2c")
+    if cfg.algo == "ppo":
+        return torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=1e-5)
+    raise ValueError(f"unknown algorithm {cfg.algo!r}; choose acktr, a2c or ppo")
 
 
 def evaluate_model(model, cfg: TrainConfig, seqset, episodes: int) -> dict:
@@ -154,38 +159,11 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
         s, m, a = torch.cat(S), torch.cat(M), torch.cat(A)
 
         # ---- update (eq. 5–6) ----------------------------------------------------------------
-        o = model(s, m, action=a, use_mask=cfg.use_mask)
-        adv = returns - o["value"].detach()
-        l_actor = -(adv * o["logp"]).mean()
-        l_critic = (returns - o["value"]).pow(2).mean()
-        e_inf = o["e_inf"].mean()
-        ent = o["entropy"].mean()
-        loss = cfg.alpha * l_actor + cfg.beta * l_critic + cfg.omega * e_inf - cfg.psi * ent
-        if cfg.algo == "acktr":
-            # Fisher from the model's own predictive distributions (ACKTR, section 3.1):
-            # actions sampled from the heads' raw softmax (the masked ε-distribution has no
-            # curvature along infeasible logits, where E_inf pushes; its natural gradient
-            # there is 1/damping), values from N(V(s), 1).
-            raw_fisher = cfg.fisher == "raw"
-            with torch.no_grad():
-                a_f = model(s, m, use_mask=cfg.use_mask and not raw_fisher)["action"]
-            of = model(s, m, action=a_f, use_mask=cfg.use_mask and not raw_fisher)
-            v_noise = of["value"].detach() + torch.randn_like(of["value"])
-            fisher = -of["logp"].mean() + 0.5 * (of["value"] - v_noise).pow(2).mean()
-            optimizer.zero_grad()
-            with optimizer.fisher_stats():
-                fisher.backward()
-        optimizer.zero_grad()
-        loss.backward()
-        grads_ok = all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())
-        if math.isfinite(loss.item()) and grads_ok:
-            if cfg.algo == "a2c":
-                torch.nn.utils.clip_grad_norm_(model.parameters(), 0.5)
-            optimizer.step()
-        else:  # never let one bad batch poison the weights
-            skipped += 1
-            if skipped > 100:
-                raise FloatingPointError(f"{skipped} non-finite updates by step {step}")
+        update = _ppo_update if cfg.algo == "ppo" else _ac_update
+        l_actor, l_critic, e_inf, ent, n_bad = update(cfg, model, optimizer, s, m, a, returns)
+        skipped += n_bad  # non-finite updates are skipped, never applied
+        if skipped > 100:
+            raise FloatingPointError(f"{skipped} non-finite updates by step {step}")
         step += B * T
         if progress:
             progress(B * T)
@@ -222,6 +200,71 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
     if writer is not None:
         writer.close()
     return {"step": step, "best_eval_utilization": best, "history": history}
+
+
+def _ac_update(cfg: TrainConfig, model, optimizer, s, m, a, returns):
+    """A2C / ACKTR: one gradient step of eq. 5 on the whole rollout."""
+    o = model(s, m, action=a, use_mask=cfg.use_mask)
+    adv = returns - o["value"].detach()
+    l_actor = -(adv * o["logp"]).mean()
+    l_critic = (returns - o["value"]).pow(2).mean()
+    e_inf = o["e_inf"].mean()
+    ent = o["entropy"].mean()
+    loss = cfg.alpha * l_actor + cfg.beta * l_critic + cfg.omega * e_inf - cfg.psi * ent
+    if cfg.algo == "acktr":
+        # Fisher from the model's own predictive distributions (ACKTR, section 3.1): actions
+        # sampled from the heads' raw softmax (the masked ε-distribution has no curvature
+        # along infeasible logits, where E_inf pushes; its natural gradient there would be
+        # 1/damping), values from N(V(s), 1).
+        raw_fisher = cfg.fisher == "raw"
+        with torch.no_grad():
+            a_f = model(s, m, use_mask=cfg.use_mask and not raw_fisher)["action"]
+        of = model(s, m, action=a_f, use_mask=cfg.use_mask and not raw_fisher)
+        v_noise = of["value"].detach() + torch.randn_like(of["value"])
+        fisher = -of["logp"].mean() + 0.5 * (of["value"] - v_noise).pow(2).mean()
+        optimizer.zero_grad()
+        with optimizer.fisher_stats():
+            fisher.backward()
+    optimizer.zero_grad()
+    loss.backward()
+    grads_ok = all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())
+    if not (math.isfinite(loss.item()) and grads_ok):
+        return l_actor, l_critic, e_inf, ent, 1
+    if cfg.algo == "a2c":
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 0.5)
+    optimizer.step()
+    return l_actor, l_critic, e_inf, ent, 0
+
+
+def _ppo_update(cfg: TrainConfig, model, optimizer, s, m, a, returns):
+    """PPO (Schulman et al. 2017): clipped surrogate over ``ppo_epochs`` passes of minibatches,
+    plus the same critic, E_inf and entropy terms as eq. 5."""
+    with torch.no_grad():
+        old = model(s, m, action=a, use_mask=cfg.use_mask)
+    old_logp = old["logp"]
+    adv_all = returns - old["value"]
+    n = len(returns)
+    mb = max(1, n // cfg.ppo_minibatches)
+    bad = 0
+    for _ in range(cfg.ppo_epochs):
+        for idx in torch.randperm(n).split(mb):
+            o = model(s[idx], m[idx], action=a[idx], use_mask=cfg.use_mask)
+            adv = adv_all[idx]
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8) if len(idx) > 1 else adv
+            ratio = torch.exp(o["logp"] - old_logp[idx])
+            l_actor = -torch.min(ratio * adv, ratio.clamp(1 - cfg.ppo_clip, 1 + cfg.ppo_clip)
+                                 * adv).mean()
+            l_critic = (returns[idx] - o["value"]).pow(2).mean()
+            e_inf, ent = o["e_inf"].mean(), o["entropy"].mean()
+            loss = cfg.alpha * l_actor + cfg.beta * l_critic + cfg.omega * e_inf - cfg.psi * ent
+            optimizer.zero_grad()
+            loss.backward()
+            if not math.isfinite(loss.item()):
+                bad += 1
+                continue
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 0.5)
+            optimizer.step()
+    return l_actor, l_critic, e_inf, ent, bad
 
 
 def _save_envs(path: Path, envs: BatchEnv, step: int) -> None:
