@@ -147,3 +147,29 @@ def test_unified_action_space(rng):
     assert torch.allclose(out["logp"], again["logp"])
     with pytest.raises(ValueError, match="action space"):
         ActorCritic(NetConfig(action_space="polar"))
+
+
+def test_continuous_action_space(rng):
+    torch.manual_seed(3)
+    net = ActorCritic(NetConfig(action_space="continuous"))
+    hm, it, mk = batch(rng, B=16)
+    s, m = state_tensor(hm, it, mk, 10), torch.as_tensor(mk, dtype=torch.bool)
+    for _ in range(10):
+        out = net(s, m)
+        a = out["action"].numpy()
+        assert mk[np.arange(len(a)), a[:, 0], a[:, 1], a[:, 2]].all()  # projected: feasible
+    again = net(s, m, action=out["raw_action"])
+    assert torch.allclose(out["logp"], again["logp"])
+    assert (again["action"] == out["action"]).all()
+    assert ((out["e_inf"] >= 0) & (out["e_inf"] <= 1 + 1e-6)).all()
+
+
+@pytest.mark.parametrize("space", ["unified", "continuous"])
+def test_training_runs_with_other_action_spaces(tmp_path, space):
+    from bpp3d.agents.actor_critic.train import TrainConfig, train
+
+    cfg = TrainConfig(algo="a2c", lr=7e-4, steps=400, envs=4, eval_every=400,
+                      checkpoint_every=400, eval_episodes=2, channels=8, hidden=16,
+                      action_space=space)
+    r = train(cfg, tmp_path / space, log=lambda m: None)
+    assert r["step"] == 400 and 0 < r["best_eval_utilization"] <= 1

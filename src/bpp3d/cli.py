@@ -196,7 +196,7 @@ def train(
     no_entropy: bool = typer.Option(False, "--no-entropy", help="ablation: ψ = 0"),
     no_cond: bool = typer.Option(False, "--no-cond", help="ablation: unconditioned heads"),
     action_space: str = typer.Option("decomposed", "--action-space",
-                                     help="decomposed (3 heads) | unified (one 2·L·W head)"),
+                                     help="decomposed | unified (one 2·L·W head) | continuous"),
     out: Path = typer.Option(..., "--out", help="run folder (checkpoints, TensorBoard logs)"),
     resume: bool = typer.Option(False, "--resume"),
 ):
@@ -213,9 +213,9 @@ def train(
             raise UserError(f"unknown dataset {dataset!r}; choose from {', '.join(datasets.KINDS)}")
         if algo not in ("acktr", "a2c", "ppo"):
             raise UserError(f"unknown algorithm {algo!r}; choose acktr, a2c or ppo")
-        if action_space not in ("decomposed", "unified"):
-            raise UserError(f"unknown action space {action_space!r}; choose decomposed or "
-                            "unified")
+        if action_space not in ("decomposed", "unified", "continuous"):
+            raise UserError(f"unknown action space {action_space!r}; choose decomposed, "
+                            "unified or continuous")
         get_rule(stability)
         datasets.generate(dataset, 1, resolution, 0)  # validates the resolution
         cfg = TrainConfig(dataset=dataset, resolution=resolution, algo=algo, steps=steps,

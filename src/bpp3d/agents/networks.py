@@ -33,7 +33,7 @@ class NetConfig:
     hidden: int = 256
     conditional: bool = True      # feed earlier heads' choices to later heads ("Cond.")
     eps: float = 1e-20
-    action_space: str = "decomposed"  # decomposed (3 heads) | unified (one head over 2·L·W)
+    action_space: str = "decomposed"  # decomposed | unified (one 2·L·W head) | continuous
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -91,9 +91,12 @@ class ActorCritic(nn.Module):
             self.head_y = nn.Linear(hdim + (2 + L if cond else 0), W)
         elif cfg.action_space == "unified":  # Zhao et al. 2020: a = x + L·y + L·W·o
             self.head_u = nn.Linear(hdim, 2 * L * W)
+        elif cfg.action_space == "continuous":  # one output in [0, 1], projected to the grid
+            self.head_mu = nn.Linear(hdim, 1)
+            self.log_std = nn.Parameter(torch.zeros(1))
         else:
             raise ValueError(f"unknown action space {cfg.action_space!r}; "
-                             "choose decomposed or unified")
+                             "choose decomposed, unified or continuous")
         self.critic = nn.Linear(hdim, 1)
 
     def features(self, s: torch.Tensor) -> torch.Tensor:
@@ -114,6 +117,8 @@ class ActorCritic(nn.Module):
         mask = mask.bool()
         if cfg.action_space == "unified":
             return self._unified(h, v, mask, action, use_mask, greedy)
+        if cfg.action_space == "continuous":
+            return self._continuous(h, v, mask, action, use_mask, greedy)
         m_o = mask.any(dim=(2, 3)) if use_mask else torch.ones(B, 2, dtype=torch.bool)
         lo = self.head_o(h)
         lp_o, raw_o = masked_dist(lo, m_o, cfg.eps)
@@ -138,7 +143,8 @@ class ActorCritic(nn.Module):
         full_m_y = mo[torch.arange(B), x]
         e_inf = ((raw_o * (~full_m_o)).sum(1) + (raw_x * (~full_m_x)).sum(1)
                  + (raw_y * (~full_m_y)).sum(1))
-        return {"action": torch.stack([o, x, y], 1), "logp": logp, "entropy": ent,
+        act = torch.stack([o, x, y], 1)
+        return {"action": act, "raw_action": act, "logp": logp, "entropy": ent,
                 "e_inf": e_inf, "value": v, "logits": (lo, lx, ly)}
 
     def _unified(self, h, v, mask, action, use_mask, greedy) -> dict:
@@ -155,9 +161,39 @@ class ActorCritic(nn.Module):
         else:
             act = action
             idx = act[:, 1] + L * act[:, 2] + L * W * act[:, 0]
-        return {"action": act, "logp": lp.gather(1, idx[:, None]).squeeze(1),
+        return {"action": act, "raw_action": act, "logp": lp.gather(1, idx[:, None]).squeeze(1),
                 "entropy": _entropy(lp, m), "e_inf": (raw * (~flat)).sum(1), "value": v,
                 "logits": (lp,)}
+
+    def _continuous(self, h, v, mask, action, use_mask, greedy) -> dict:
+        """One Gaussian output z; u = sigmoid(z) ∈ (0, 1) picks the unified index
+        ``round(u·(2LW−1))``, projected to the nearest feasible index under the mask.
+        ``raw_action`` is z (what the log-probability is of); E_inf is the probability that
+        u falls in an infeasible index's interval (before projection)."""
+        cfg = self.cfg
+        L, W = cfg.L, cfg.W
+        B, N = h.shape[0], 2 * L * W
+        flat = mask.reshape(B, 2, L, W).permute(0, 1, 3, 2).reshape(B, -1)
+        mu = self.head_mu(h).squeeze(-1)
+        std = self.log_std.exp().expand_as(mu)
+        dist = torch.distributions.Normal(mu, std)
+        if action is None:
+            z = mu if greedy else dist.sample()
+        else:
+            z = action.reshape(B).to(mu.dtype)
+        pos = torch.sigmoid(z.detach()) * (N - 1)
+        allowed = flat if use_mask else torch.ones_like(flat)
+        allowed = allowed | ~allowed.any(1, keepdim=True)
+        grid = torch.arange(N, dtype=pos.dtype)
+        dist_to = (grid[None, :] - pos[:, None]).abs() + (~allowed) * (4.0 * N)
+        idx = dist_to.argmin(1)
+        act = torch.stack([idx // (L * W), idx % L, (idx // L) % W], 1)
+        edges = torch.logit(((grid[:-1] + 0.5) / (N - 1)).clamp(1e-6, 1 - 1e-6))
+        cdf = 0.5 * (1 + torch.erf((edges[None, :] - mu[:, None]) / (std[:, None] * math.sqrt(2))))
+        p_bin = torch.diff(cdf, dim=1, prepend=torch.zeros(B, 1), append=torch.ones(B, 1))
+        return {"action": act, "raw_action": z[:, None], "logp": dist.log_prob(z),
+                "entropy": dist.entropy(), "e_inf": (p_bin * (~flat)).sum(1), "value": v,
+                "logits": (mu,)}
 
 
 def _sample(logp: torch.Tensor, m: torch.Tensor, greedy: bool) -> torch.Tensor:

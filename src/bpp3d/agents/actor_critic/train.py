@@ -48,7 +48,7 @@ class TrainConfig:
     channels: int = 64
     hidden: int = 256
     conditional: bool = True
-    action_space: str = "decomposed"  # decomposed | unified (the 2020 method)
+    action_space: str = "decomposed"  # decomposed | unified (the 2020 method) | continuous
     use_mask: bool = True
     seed: int = 0
     eval_every: int = 50_000       # env steps between evaluations
@@ -141,8 +141,9 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
             s = state_tensor(hm, items, mask, R)
             m = torch.as_tensor(mask, dtype=torch.bool)
             with torch.no_grad():
-                a = model(s, m, use_mask=cfg.use_mask)["action"]
-            r, d = envs.step(a.numpy())
+                out_t = model(s, m, use_mask=cfg.use_mask)
+            r, d = envs.step(out_t["action"].numpy())
+            a = out_t["raw_action"]  # what log-probabilities are re-evaluated on
             S.append(s)
             M.append(m)
             A.append(a)
@@ -218,7 +219,7 @@ def _ac_update(cfg: TrainConfig, model, optimizer, s, m, a, returns):
         # 1/damping), values from N(V(s), 1).
         raw_fisher = cfg.fisher == "raw"
         with torch.no_grad():
-            a_f = model(s, m, use_mask=cfg.use_mask and not raw_fisher)["action"]
+            a_f = model(s, m, use_mask=cfg.use_mask and not raw_fisher)["raw_action"]
         of = model(s, m, action=a_f, use_mask=cfg.use_mask and not raw_fisher)
         v_noise = of["value"].detach() + torch.randn_like(of["value"])
         fisher = -of["logp"].mean() + 0.5 * (of["value"] - v_noise).pow(2).mean()
