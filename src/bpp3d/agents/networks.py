@@ -189,7 +189,8 @@ class ActorCritic(nn.Module):
         idx = dist_to.argmin(1)
         act = torch.stack([idx // (L * W), idx % L, (idx // L) % W], 1)
         edges = torch.logit(((grid[:-1] + 0.5) / (N - 1)).clamp(1e-6, 1 - 1e-6))
-        cdf = 0.5 * (1 + torch.erf((edges[None, :] - mu[:, None]) / (std[:, None] * math.sqrt(2))))
+        cdf = 0.5 * (1 + torch.erf((edges[None, :] - mu[:, None])
+                                   / (std[:, None] * math.sqrt(2))))  # Normal CDF at edges
         p_bin = torch.diff(cdf, dim=1, prepend=torch.zeros(B, 1), append=torch.ones(B, 1))
         return {"action": act, "raw_action": z[:, None], "logp": dist.log_prob(z),
                 "entropy": dist.entropy(), "e_inf": (p_bin * (~flat)).sum(1), "value": v,
