@@ -176,9 +176,10 @@ def run_audit(rules, policy: str, seqset, episodes: int, samples: int, seed: int
     out: dict = {"policy": policy, "dataset": getattr(seqset, "kind", "file"),
                  "bin": [int(v) for v in seqset.bin_size], "episodes": episodes,
                  "rules": {}}
-    with PhysicsChecker() as ck:
+    with PhysicsChecker.for_bin(int(seqset.bin_size[0])) as ck:
         out["physics"] = {k: getattr(ck, k) for k in ("cell_size", "pos_tol", "tilt_tol_deg",
-                                                       "settle_steps", "time_step", "friction")}
+                                                       "edge_margin", "settle_steps",
+                                                       "time_step", "friction")}
         for rule in rules:
             r = packing_audit(rule, policy, seqset, episodes, ck, seed, progress)
             r.update({"estimator_" + k: v for k, v in estimator_time_us(rule, seqset).items()})

@@ -246,7 +246,8 @@ def physics_check(
 ):
     """Replay packed bins in PyBullet; report the first placement after which anything moved.
 
-    The file is checked first (boxes outside the bin, overlapping or floating: exit 2).
+    The file is checked first (boxes outside the bin, overlapping or floating: exit 2). A bin's
+    x side is taken as 1 m (the paper's pallet), whatever its resolution.
     """
     def go():
         from rich.console import Console
@@ -266,8 +267,8 @@ def physics_check(
                 raise UserError(f"--index {index}: the file has {len(recs)} bins")
             recs = [recs[index]]
         rows = []
-        with PhysicsChecker(walls=walls) as ck:
-            for i, rec in enumerate(recs):
+        for i, rec in enumerate(recs):
+            with PhysicsChecker.for_bin(rec["bin"][0], walls=walls) as ck:
                 r = ck.check(rec["placements"], bin_size=rec["bin"])
                 rows.append({"bin": index if index is not None else i,
                              "placements": len(rec["placements"]),

@@ -310,6 +310,16 @@ class PhysicsChecker:
         self._shapes: dict[tuple, int] = {}
         self._scene: Scene | None = None
 
+    @classmethod
+    def for_bin(cls, side_cells: int, side_m: float = 1.0, **kw) -> "PhysicsChecker":
+        """A checker for a bin ``side_cells`` wide spanning ``side_m`` metres (the paper's
+        pallet: 1 m): the tolerances and the edge margin keep their physical size (2.5 cm,
+        5 mm — the defaults' values at 10 cells per metre) at any resolution."""
+        cell = side_m / side_cells
+        kw.setdefault("pos_tol", 0.025 / cell)
+        kw.setdefault("edge_margin", min(0.49, 0.005 / cell))
+        return cls(cell_size=cell, **kw)
+
     # -- client ---------------------------------------------------------------------------
     def _client(self):
         if self._p is None:
