@@ -5,7 +5,6 @@ import pytest
 import torch
 
 from bpp3d.agents.networks import ActorCritic, NetConfig, state_tensor
-from bpp3d.agents.policy import NetPolicy
 from bpp3d.agents.registry import get_policy
 from bpp3d.core import datasets
 from bpp3d.env.env import OnlineBPPEnv
@@ -134,34 +133,25 @@ def test_resume_continues_identically(tmp_path, algo):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_unified_action_space(rng):
+@pytest.mark.parametrize("space", ["unified", "continuous"])
+def test_other_action_spaces_sample_feasible(rng, space):
     torch.manual_seed(2)
-    net = ActorCritic(NetConfig(action_space="unified"))
+    net = ActorCritic(NetConfig(action_space=space))
     hm, it, mk = batch(rng, B=16)
     s, m = state_tensor(hm, it, mk, 10), torch.as_tensor(mk, dtype=torch.bool)
     for _ in range(10):
         out = net(s, m)
         a = out["action"].numpy()
         assert mk[np.arange(len(a)), a[:, 0], a[:, 1], a[:, 2]].all()
-    again = net(s, m, action=out["action"])
-    assert torch.allclose(out["logp"], again["logp"])
-    with pytest.raises(ValueError, match="action space"):
-        ActorCritic(NetConfig(action_space="polar"))
-
-
-def test_continuous_action_space(rng):
-    torch.manual_seed(3)
-    net = ActorCritic(NetConfig(action_space="continuous"))
-    hm, it, mk = batch(rng, B=16)
-    s, m = state_tensor(hm, it, mk, 10), torch.as_tensor(mk, dtype=torch.bool)
-    for _ in range(10):
-        out = net(s, m)
-        a = out["action"].numpy()
-        assert mk[np.arange(len(a)), a[:, 0], a[:, 1], a[:, 2]].all()  # projected: feasible
     again = net(s, m, action=out["raw_action"])
     assert torch.allclose(out["logp"], again["logp"])
     assert (again["action"] == out["action"]).all()
     assert ((out["e_inf"] >= 0) & (out["e_inf"] <= 1 + 1e-6)).all()
+
+
+def test_unknown_action_space():
+    with pytest.raises(ValueError, match="action space"):
+        ActorCritic(NetConfig(action_space="polar"))
 
 
 @pytest.mark.parametrize("space", ["unified", "continuous"])

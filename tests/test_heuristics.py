@@ -1,6 +1,5 @@
 """Heuristic baselines: feasible actions only, known choices, evaluation determinism."""
 
-import numpy as np
 import pytest
 
 from bpp3d.agents.heuristics import HEURISTICS

@@ -7,8 +7,6 @@ the results of a serial run.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 
@@ -16,6 +14,7 @@ import numpy as np
 
 from bpp3d.agents.registry import get_policy
 from bpp3d.env.env import OnlineBPPEnv
+from bpp3d.io import write_text_atomic
 
 
 @dataclass
@@ -109,17 +108,8 @@ def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | Non
 
 
 def write_atomic(path: str, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file and rename: never a partial file."""
-    d = os.path.dirname(os.path.abspath(path)) or "."
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=d)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    """Write ``text`` to ``path`` atomically: never a partial file."""
+    write_text_atomic(path, text)
 
 
 def placements_jsonl(results: list[EpisodeResult], bin_size) -> str:

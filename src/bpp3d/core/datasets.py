@@ -18,16 +18,16 @@ only in order.
 
 from __future__ import annotations
 
-import io
 import json
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Iterator
 
 import numpy as np
+
+from bpp3d.io import atomic_write
 
 from .items import get_spec, item_set_units, units_to_grid
 
@@ -383,24 +383,6 @@ def _one_line(e: BaseException) -> str:
     return f"{type(e).__name__}: {s[0]}" if s else type(e).__name__
 
 
-def _atomic_write(path: Path, write: Callable[[io.BufferedWriter], None]) -> None:
-    """Write via a temp file in the same directory, then ``os.replace``."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
 def _concat(seqset: SequenceSet) -> tuple[np.ndarray, np.ndarray]:
     lens = [len(s) for s in seqset.sequences]
     offsets = np.zeros(len(lens) + 1, dtype=np.int64)
@@ -479,7 +461,7 @@ def save(seqset: SequenceSet, path) -> None:
     }
     if ext not in writers:
         raise DatasetError(f"unsupported dataset format {ext!r} for {path} (expected .npz, .json, .csv, .pt)")
-    _atomic_write(path, writers[ext])
+    atomic_write(path, writers[ext])
 
 
 def save_pt(seqset: SequenceSet, path, sentinel: bool = False) -> None:
@@ -487,7 +469,7 @@ def save_pt(seqset: SequenceSet, path, sentinel: bool = False) -> None:
     sequences, each a list of [l, w, h]; ``sentinel=True`` appends the bin size
     [L, W, H] to every sequence (dropped again by :func:`load`)."""
     validate_items(seqset)
-    _atomic_write(Path(path), lambda f: _write_pt(seqset, f, sentinel))
+    atomic_write(Path(path), lambda f: _write_pt(seqset, f, sentinel))
 
 
 def _as_items(obj, path, si) -> np.ndarray:

@@ -211,6 +211,20 @@ def support_stats(
 
 
 @nb.njit(cache=True)
+def heuristic_supported(hm: np.ndarray, x: int, y: int, a: int, b: int, z: int,
+                        boxes: np.ndarray, order: np.ndarray, tops_sorted: np.ndarray,
+                        params: np.ndarray) -> bool:
+    """Zhao 2020's rule for one LP at height ``z > 0``: supported share of the bottom ≥
+    params[0] with all 4 corners, ≥ params[1] with 3, or ≥ params[2]."""
+    ratio = support_stats(x, y, a, b, z, boxes, order, tops_sorted) / (a * b)
+    corners = ((hm[x, y] == z) + (hm[x + a - 1, y] == z) + (hm[x, y + b - 1] == z)
+               + (hm[x + a - 1, y + b - 1] == z))
+    return ((ratio >= params[0] - 1e-12 and corners == 4)
+            or (ratio >= params[1] - 1e-12 and corners >= 3)
+            or ratio >= params[2] - 1e-12)
+
+
+@nb.njit(cache=True)
 def mask_one(
     hm: np.ndarray, boxes: np.ndarray, n: int, a: int, b: int, h: int, H: int,
     rule: int, params: np.ndarray, mask: np.ndarray, zout: np.ndarray,
@@ -234,7 +248,6 @@ def mask_one(
     mx = L - a + 1
     my = W - b + 1
     count = 0
-    ab = a * b
     for x in range(mx):
         for y in range(my):
             zz = z[x, y]
@@ -244,22 +257,8 @@ def mask_one(
             ok = True
             if zz > 0:
                 if rule == RULE_HEURISTIC:
-                    area = support_stats(x, y, a, b, zz, boxes, order, tops_sorted)
-                    ratio = area / ab
-                    corners = 0
-                    if hm[x, y] == zz:
-                        corners += 1
-                    if hm[x + a - 1, y] == zz:
-                        corners += 1
-                    if hm[x, y + b - 1] == zz:
-                        corners += 1
-                    if hm[x + a - 1, y + b - 1] == zz:
-                        corners += 1
-                    ok = (
-                        (ratio >= params[0] - 1e-12 and corners == 4)
-                        or (ratio >= params[1] - 1e-12 and corners >= 3)
-                        or ratio >= params[2] - 1e-12
-                    )
+                    ok = heuristic_supported(hm, x, y, a, b, zz, boxes, order, tops_sorted,
+                                             params)
                 elif rule == RULE_CENTROID:
                     ok = centroid_supported(x, y, a, b, zz, boxes, n, order, tops_sorted,
                                             sup, rects, pts, params[0])

@@ -60,22 +60,16 @@ def rgb_array(bin) -> np.ndarray:
 
 def save_png(bin_size, placements, path, title: str | None = None) -> None:
     """Write a PNG picture of a packed bin (atomically)."""
-    import os
-    import tempfile
-
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
+    from bpp3d.io import atomic_write
+
     ax = draw(bin_size, placements, title=title)
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=d)
-    os.close(fd)
     try:
-        ax.figure.savefig(tmp, dpi=110, bbox_inches="tight")
-        os.replace(tmp, path)
+        atomic_write(path, lambda f: ax.figure.savefig(f, format="png", dpi=110,
+                                                      bbox_inches="tight"))
     finally:
         plt.close(ax.figure)
-        if os.path.exists(tmp):
-            os.remove(tmp)

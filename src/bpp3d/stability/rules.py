@@ -89,15 +89,8 @@ class KernelRule(Rule):
             rects = np.empty((bin.n + 1, 4))
             return bool(K.centroid_supported(x, y, a, b, z, bin.boxes, bin.n, order, tops, sup,
                                              rects, pts, float(self.params[0])))
-        area = K.support_stats(x, y, a, b, z, bin.boxes, order, tops)
-        hm = bin.heightmap
-        corners = sum(int(hm[i, j] == z) for i, j in
-                      ((x, y), (x + a - 1, y), (x, y + b - 1), (x + a - 1, y + b - 1)))
-        r = area / (a * b)
-        p = self.params
-        e = 1e-12
-        return bool((r >= p[0] - e and corners == 4) or (r >= p[1] - e and corners >= 3)
-                    or r >= p[2] - e)
+        return bool(K.heuristic_supported(bin.heightmap, x, y, a, b, z, bin.boxes, order, tops,
+                                          self.params))
 
 
 class StackingTreeRule(KernelRule):

@@ -11,9 +11,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +20,7 @@ import torch
 
 from bpp3d.agents.networks import ActorCritic, NetConfig, state_tensor
 from bpp3d.agents.vec import BatchEnv
+from bpp3d.io import atomic_write
 
 
 @dataclass
@@ -63,11 +63,10 @@ class TrainConfig:
 
 
 def save_checkpoint(path: Path, model, optimizer, cfg: TrainConfig, state: dict) -> None:
-    """Atomic: write a temporary file next to ``path`` and rename it."""
-    tmp = path.with_suffix(".tmp")
-    torch.save({"config": asdict(cfg), "net": cfg.net().to_dict(), "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(), "state": state}, tmp)
-    os.replace(tmp, path)
+    """Atomic: never a partial checkpoint, even if the run is killed while writing."""
+    ck = {"config": asdict(cfg), "net": cfg.net().to_dict(), "model": model.state_dict(),
+          "optimizer": optimizer.state_dict(), "state": state}
+    atomic_write(path, lambda f: torch.save(ck, f))
 
 
 def load_checkpoint(path) -> dict:
@@ -273,10 +272,7 @@ def _save_envs(path: Path, envs: BatchEnv, step: int) -> None:
     as an uninterrupted one. A plain pickle beside the weights_only checkpoint."""
     import pickle
 
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "wb") as f:
-        pickle.dump({"step": step, "envs": envs}, f)
-    os.replace(tmp, path)
+    atomic_write(path, lambda f: pickle.dump({"step": step, "envs": envs}, f))
 
 
 def _load_envs(path: Path, step: int) -> BatchEnv | None:
