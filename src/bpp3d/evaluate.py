@@ -44,12 +44,17 @@ def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False) -> Ep
     return EpisodeResult(env.state.bin.utilization, env.state.bin.n, times, placements)
 
 
+_WARMED: set = set()
+
+
 def _run_chunk(args) -> list[EpisodeResult]:
     policy_name, seqset, indices, bin_size, rule, seed, record = args
     env = OnlineBPPEnv(bin_size=bin_size, stability=rule)
     from bpp3d.env.generator import sequence_with_volumes
 
-    if indices:  # warm-up: JIT dispatch and caches, so the first timed decision is not an outlier
+    key = (policy_name if isinstance(policy_name, str) else id(policy_name), bin_size, rule)
+    if indices and key not in _WARMED:  # once per process: JIT dispatch and caches, so the
+        _WARMED.add(key)                # first timed decision is not an outlier
         seq, vol = sequence_with_volumes(seqset, indices[0])
         run_episode(env, get_policy(policy_name, seed=seed), seq[:3], vol[:3])
     out = []
