@@ -110,3 +110,13 @@ def test_physics_rule_by_name():
     r = get_rule("physics")
     assert r.feasible(b, (4, 2, 1), 0, 0, 0) and not r.feasible(b, (7, 2, 1), 0, 0, 0)
     r.close()
+
+
+def test_env_with_physics_rule():
+    from bpp3d.env.env import OnlineBPPEnv
+
+    env = OnlineBPPEnv(stability="physics")
+    obs, _ = env.reset(options={"sequence": [[3, 2, 2], [7, 2, 1], [4, 2, 1]]})
+    obs, *_ = env.step((0, 0, 0))
+    assert obs["mask"][0, 0, 0] == 0  # the 7-long plank would tip over the 3-long post
+    env.rule.close()

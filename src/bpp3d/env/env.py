@@ -57,7 +57,6 @@ class OnlineBPPEnv(gym.Env):
             "mask": spaces.Box(0, 1, (2, self.L, self.W), dtype=np.uint8),
         })
         self.action_space = spaces.MultiDiscrete([2, self.L, self.W])
-        self._bin_volume = float(self.L * self.W * self.H)
         self._z = np.empty((2, self.L, self.W), dtype=np.int32)
         self.state: State | None = None
         self.mask_ms = 0.0  # time of the last mask computation, part of a decision's cost
@@ -69,7 +68,8 @@ class OnlineBPPEnv(gym.Env):
             s.mask[:] = 0
             return 0
         t0 = time.perf_counter()
-        self.rule.mask(s.bin, s.sequence[s.index], s.mask, self._z)
+        self.rule.mask(s.bin, s.sequence[s.index], s.mask, self._z,
+                       mass=float(s.volumes[s.index]))  # uniform density: mass = true volume
         self.mask_ms = (time.perf_counter() - t0) * 1e3
         return int(s.mask.any())
 
@@ -85,7 +85,9 @@ class OnlineBPPEnv(gym.Env):
 
     # -- Gymnasium API -------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """Start an episode; ``options={"sequence": items}`` packs a given sequence."""
+        """Start an episode; ``options={"sequence": items[, "volumes": true volumes]}`` packs a
+        given sequence, ``{"seqset": S, "index": i}`` sequence i of a set; otherwise the
+        generator draws one."""
         super().reset(seed=seed)
         options = options or {}
         if "sequence" in options:

@@ -645,14 +645,14 @@ class PhysicsRule(Rule):
             self._checker = PhysicsChecker(**self.options)
         return self._checker
 
-    def mask(self, bin, item, out=None, z_out=None):
+    def mask(self, bin, item, out=None, z_out=None, mass=None):
         out = none_rule().mask(bin, item, out, z_out)
         idx = np.argwhere(out)
         if len(idx) == 0:
             return out
         sc = self.checker.scene(bin)
         for o, x, y in idx:
-            out[o, x, y] = sc.label((np.asarray(item), int(o), int(x), int(y))).stable
+            out[o, x, y] = sc.label((np.asarray(item), int(o), int(x), int(y)), mass=mass).stable
         return out
 
     def feasible(self, bin, item, o, x, y):
