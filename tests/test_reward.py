@@ -35,10 +35,20 @@ def test_entrance_y_is_transpose():
 
 
 def test_env_reward_with_beta():
-    env = OnlineBPPEnv(reward_beta=0.1)
+    env = OnlineBPPEnv(reward_beta=0.1, safe_lps="cells")
     env.reset(options={"sequence": [[2, 2, 2]]})
     _, r, *_ = env.step((0, 0, 0))
     hm = env.state.bin.heightmap
     assert r == pytest.approx(10 * 8 / 1000 + 0.1 * safe_volume(hm, 10) / 1000)
+    # default: only the next item's feasible LPs count; none after the last item
+    env = OnlineBPPEnv(reward_beta=0.1)
+    env.reset(options={"sequence": [[2, 2, 2], [5, 5, 5]]})
+    obs, r, *_ = env.step((0, 0, 0))
+    feas = obs["mask"].any(axis=0).astype(bool)
+    assert r == pytest.approx(10 * 8 / 1000 + 0.1 * safe_volume(obs["heightmap"], 10, "+x", feas)
+                              / 1000)
+    assert safe_volume(obs["heightmap"], 10, "+x", feas) < safe_volume(obs["heightmap"], 10)
+    _, r, *_ = env.step((0, 5, 5))
+    assert r == pytest.approx(10 * 125 / 1000)
     with pytest.raises(ValueError, match="entrance"):
         OnlineBPPEnv(entrance="top")

@@ -37,7 +37,7 @@ class OnlineBPPEnv(gym.Env):
 
     def __init__(self, bin_size=(10, 10, 10), sequences="rs", lookahead: int = 1,
                  stability="centroid", reward_alpha: float = 10.0, reward_beta: float = 0.0,
-                 entrance: str = "+x", nonunit: bool = False,
+                 entrance: str = "+x", safe_lps: str = "feasible", nonunit: bool = False,
                  render_mode: str | None = None, resolution: int | None = None,
                  item_set: str = "125"):
         if resolution is not None:
@@ -47,7 +47,7 @@ class OnlineBPPEnv(gym.Env):
             raise ValueError(f"lookahead must be ≥ 1, got {lookahead}")
         self.k = int(lookahead)
         self.rule = get_rule(stability)
-        self.reward_fn = PackingReward(reward_alpha, reward_beta, entrance)
+        self.reward_fn = PackingReward(reward_alpha, reward_beta, entrance, safe_lps)
         self.generator = SequenceGenerator(sequences, (self.L, self.W, self.H), nonunit, item_set)
         self.render_mode = render_mode
         side = max(self.L, self.W, self.H)
@@ -119,8 +119,8 @@ class OnlineBPPEnv(gym.Env):
         vol = float(s.volumes[s.index])
         s.bin.place(item, o, x, y, volume=vol)
         s.index += 1
-        reward = self.reward_fn(vol, s.bin.heightmap, self.H)
         terminated = not self._update_mask()
+        reward = self.reward_fn(vol, s.bin.heightmap, self.H, s.mask)
         return self._obs(), reward, terminated, False, self._info()
 
     def action_masks(self) -> np.ndarray:

@@ -39,6 +39,7 @@ class TrainConfig:
     psi: float = 0.01              # entropy weight
     reward_beta: float = 0.1       # collision-free reward weight (section 3.3); 0: ablation
     entrance: str = "+x"
+    safe_lps: str = "feasible"     # V_safe over the next item's feasible LPs, or all "cells"
     lr: float = 0.25               # ACKTR learning rate (a2c: 7e-4)
     kl_clip: float = 1e-3
     ppo_epochs: int = 4
@@ -124,7 +125,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
     if envs is None:
         envs = BatchEnv(cfg.envs, seed=cfg.seed + step, bin_size=(R, R, R),
                         sequences=cfg.dataset, stability=cfg.stability,
-                        reward_beta=cfg.reward_beta, entrance=cfg.entrance)
+                        reward_beta=cfg.reward_beta, entrance=cfg.entrance,
+                        safe_lps=cfg.safe_lps)
     val = datasets.generate(cfg.dataset, cfg.eval_episodes, R, 10_000 + cfg.seed)
     writer = _writer(out)
     B, T = cfg.envs, cfg.n_steps
