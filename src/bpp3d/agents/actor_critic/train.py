@@ -282,9 +282,12 @@ def _load_envs(path: Path, step: int) -> BatchEnv | None:
 
     if not path.exists():
         return None
-    with open(path, "rb") as f:
-        d = pickle.load(f)
-    return d["envs"] if d.get("step") == step else None
+    try:
+        with open(path, "rb") as f:
+            d = pickle.load(f)
+    except Exception:  # written by another version of bpp3d: start fresh episodes instead
+        return None
+    return d["envs"] if isinstance(d, dict) and d.get("step") == step else None
 
 
 def _state(step, best, history) -> dict:
