@@ -100,6 +100,8 @@ def test_bench_json(tmp_path):
     assert set(b["mask_ms"]) >= {"none", "heuristic", "centroid"}
     assert set(b["mask_ms"]["heuristic"]) == {"10", "100"}
     assert b["env_steps_per_s"]["10"] > 0
+    assert set(b["bin_ops_us"]["10"]) == {"copy", "place_undo", "copy_with_tree",
+                                         "place_undo_with_tree"}
 
 
 def test_demo(tmp_path):

@@ -69,6 +69,27 @@ def mask_times(rules=("none", "heuristic", "centroid", "stacking_tree"), resolut
     return out
 
 
+def bin_ops_us(resolutions=(10, 100)) -> dict:
+    """µs for Bin.copy() and for one place+undo on the bench scene, without and with the
+    stacking tree attached (lookahead search does thousands of these per decision)."""
+    from bpp3d.stability.rules import get_rule
+
+    out: dict = {}
+    for R in resolutions:
+        b = bench_scene(R)
+        b.tree = None
+        item = np.array([2, 2, 1]) * (R // 10)
+        x, y = 0, 0
+        d = {"copy": _median_time(b.copy, 200) * 1e6,
+             "place_undo": _median_time(lambda: (b.place(item, 0, x, y), b.undo()), 200) * 1e6}
+        get_rule("stacking_tree").tree_of(b)
+        d["copy_with_tree"] = _median_time(b.copy, 200) * 1e6
+        d["place_undo_with_tree"] = _median_time(lambda: (b.place(item, 0, x, y), b.undo()),
+                                                 200) * 1e6
+        out[str(R)] = d
+    return out
+
+
 def env_steps_per_s(resolution: int, seconds: float = 2.0, stability="centroid") -> float:
     from bpp3d.env.env import OnlineBPPEnv
 
@@ -92,6 +113,7 @@ def run(quick: bool = False) -> dict:
     res = mask_times(reference_resolutions=(10,) if quick else (10, 100))
     secs = 0.5 if quick else 2.0
     res["env_steps_per_s"] = {str(R): env_steps_per_s(R, secs) for R in (10, 100)}
+    res["bin_ops_us"] = bin_ops_us()
     res["speedup_vs_reference"] = {
         rule: {R: res["reference_mask_ms"][rule][R] / v for R, v in d.items()
                if R in res["reference_mask_ms"][rule]}

@@ -168,6 +168,10 @@ def bench(
         c.print(f"scene items: {r['scene_items']}")
         c.print("env steps/s (random feasible actions): "
                 + ", ".join(f"{R}×{R}: {v:,.0f}" for R, v in r["env_steps_per_s"].items()))
+        c.print("bin copy / place+undo, µs: " + "; ".join(
+            f"{R}×{R}: {d['copy']:.1f} / {d['place_undo']:.1f} "
+            f"(with tree {d['copy_with_tree']:.1f} / {d['place_undo_with_tree']:.1f})"
+            for R, d in r["bin_ops_us"].items()))
         if json_out is not None:
             from bpp3d.evaluate import write_atomic
 
