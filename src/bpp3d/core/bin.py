@@ -11,7 +11,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bpp3d.core.kernels import window_max
 
 MIN_SIDE, MAX_SIDE = 5, 200
 
@@ -103,11 +102,6 @@ class Bin:
         return Placement(tuple(int(v) for v in self.items[i]), (int(bx[3]), int(bx[4]), int(bx[5])),
                          (int(bx[0]), int(bx[1]), int(bx[2])), int(self.orient[i]),
                          float(self.mass[i]))
-
-    def placement_heights(self, item, o: int) -> np.ndarray:
-        """z of every LP for one orientation, shape (L-a+1, W-b+1)."""
-        a, b, _ = oriented(item, o)
-        return window_max(self.heightmap, a, b)
 
     # -- updates -----------------------------------------------------------------------
     def _grow(self) -> None:
