@@ -41,7 +41,8 @@ class TrainConfig:
     entrance: str = "+x"
     safe_lps: str = "feasible"     # V_safe over the next item's feasible LPs, or all "cells"
     lr: float = 0.25               # ACKTR learning rate (a2c: 7e-4)
-    kl_clip: float = 1e-3
+    kl_clip: float = 1e-4          # ACKTR's trust region; 1e-3 (the paper's Atari value)
+                                   # collapsed the entropy here within 40k steps
     ppo_epochs: int = 4
     ppo_minibatches: int = 4
     ppo_clip: float = 0.2
