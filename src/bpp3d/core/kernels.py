@@ -210,15 +210,22 @@ def support_stats(
     return area
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def heuristic_supported(hm: np.ndarray, x: int, y: int, a: int, b: int, z: int,
                         boxes: np.ndarray, order: np.ndarray, tops_sorted: np.ndarray,
                         params: np.ndarray) -> bool:
     """Zhao 2020's rule for one LP at height ``z > 0``: supported share of the bottom ≥
     params[0] with all 4 corners, ≥ params[1] with 3, or ≥ params[2]."""
+    corners = 0
+    if hm[x, y] == z:
+        corners += 1
+    if hm[x + a - 1, y] == z:
+        corners += 1
+    if hm[x, y + b - 1] == z:
+        corners += 1
+    if hm[x + a - 1, y + b - 1] == z:
+        corners += 1
     ratio = support_stats(x, y, a, b, z, boxes, order, tops_sorted) / (a * b)
-    corners = ((hm[x, y] == z) + (hm[x + a - 1, y] == z) + (hm[x, y + b - 1] == z)
-               + (hm[x + a - 1, y + b - 1] == z))
     return ((ratio >= params[0] - 1e-12 and corners == 4)
             or (ratio >= params[1] - 1e-12 and corners >= 3)
             or ratio >= params[2] - 1e-12)
