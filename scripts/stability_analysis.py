@@ -1,0 +1,178 @@
+#!/usr/bin/env python
+"""Tools behind the stability notes; they read the labelled cases of
+`bpp3d audit-stability --cases CASES.jsonl`.
+
+  scripts/stability_analysis.py sweep CASES.jsonl RULE [RULE ...]
+      every rule's verdict on the same physics labels (agreement, false stable/unstable)
+  scripts/stability_analysis.py explain CASES.jsonl [--rule stacking_tree]
+      each disagreement: the candidate's own hull margin, the smallest loaded-centroid margin
+      among the items under it, what physics saw move
+  scripts/stability_analysis.py relabel CASES.jsonl '{"pos_tol": 0.5}' [--n 600]
+      labels again with other PhysicsChecker settings and compares the rules
+  scripts/stability_analysis.py packing [--rule stacking_tree] [--episodes 60]
+      DBLF on RS test bins under RULE; for each bin physics rejects, the margins at the
+      first unstable placement
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+from bpp3d.core import kernels as K
+from bpp3d.core.bin import Bin
+from bpp3d.stability.rules import get_rule
+
+
+def load_cases(path):
+    return [json.loads(line) for line in open(path) if line.strip()]
+
+
+def build(case, cache={}):
+    key = json.dumps(case["boxes"])
+    if key not in cache:
+        b = Bin()
+        for x, y, z, a, bb, h in case["boxes"]:
+            b.place((a, bb, h), 0, x, y)
+        cache[key] = b
+    return cache[key].copy()
+
+
+def verdict(rule, case) -> bool:
+    return bool(rule.mask(build(case), case["item"])[case["o"], case["x"], case["y"]])
+
+
+def hull_margin(b, tree, i) -> float:
+    """How far box i's loaded centroid lies inside its contact hull (−1: outside; 9: floor)."""
+    sups = tree.supports(i)
+    if not sups:
+        return 9.0
+    _, gx, gy = tree.group(b, i)
+    rects = np.array([r for _, r, _ in sups], float)
+    pts = np.empty((4 * len(rects) + 4, 2))
+    if not K.inside_contact(gx, gy, rects, len(rects), 0.0, pts):
+        return -1.0
+    lo, hi = 0.0, 5.0
+    for _ in range(40):
+        m = (lo + hi) / 2
+        lo, hi = (m, hi) if K.inside_contact(gx, gy, rects, len(rects), m, pts) else (lo, m)
+    return lo
+
+
+def margins_after(b, item, o, x, y, rule):
+    """Place the candidate; its own margin and the two smallest among the items under it."""
+    rule.tree_of(b)
+    n = b.n
+    b.place(item, o, x, y)
+    t = b.tree
+    below, stack = set(), [n]
+    while stack:
+        for s, _, _ in t.supports(stack.pop()):
+            if s not in below:
+                below.add(s)
+                stack.append(s)
+    low = sorted((round(hull_margin(b, t, i), 2), i) for i in below)[:2]
+    return hull_margin(b, t, n), low, n
+
+
+def cmd_sweep(a):
+    cases = load_cases(a.cases)
+    ph = np.array([c["physics"] for c in cases])
+    for spec in a.rules:
+        r = get_rule(spec)
+        v = np.array([verdict(r, c) for c in cases])
+        print(f"{spec:40s} agree {np.mean(v == ph):.4f}  false stable {np.sum(v & ~ph):4d}  "
+              f"false unstable {np.sum(~v & ph):4d}  (of {len(cases)})")
+
+
+def cmd_explain(a):
+    cases = load_cases(a.cases)
+    r = get_rule(a.rule)
+    for c in cases:
+        v = verdict(r, c)
+        if v == c["physics"]:
+            continue
+        b = build(c)
+        own, low, n = margins_after(b, c["item"], c["o"], c["x"], c["y"], r)
+        moved = "candidate" if c.get("moved_item") == n else c.get("moved_item")
+        print(f"{'FS' if v else 'FU'} box {b.boxes[n].tolist()} own margin {own:5.2f} "
+              f"lowest below {low} moved {moved} disp {c.get('displacement')} "
+              f"tilt {c.get('tilt_deg')}")
+
+
+def cmd_relabel(a):
+    from bpp3d.stability.physics import PhysicsChecker
+
+    cases = load_cases(a.cases)[: a.n]
+    labels, last, sc = [], None, None
+    with PhysicsChecker(**json.loads(a.settings)) as ck:
+        for c in cases:
+            key = json.dumps(c["boxes"])
+            if key != last:
+                sc, last = ck.scene(build(c)), key
+            labels.append(sc.label((np.array(c["item"]), c["o"], c["x"], c["y"])).stable)
+    ph = np.array(labels)
+    print(f"{a.settings}: {len(ph)} labels, {ph.mean():.3f} stable, "
+          f"{np.mean(ph == np.array([c['physics'] for c in cases])):.4f} same as before")
+    for name in ("heuristic", "centroid", "stacking_tree"):
+        if name in cases[0]:
+            v = np.array([c[name] for c in cases])
+            print(f"  {name:14s} agree {np.mean(v == ph):.4f}  FS {np.sum(v & ~ph)}  "
+                  f"FU {np.sum(~v & ph)}")
+
+
+def cmd_packing(a):
+    from bpp3d.agents.registry import get_policy
+    from bpp3d.core import datasets
+    from bpp3d.env.env import OnlineBPPEnv
+    from bpp3d.env.generator import sequence_with_volumes
+    from bpp3d.evaluate import run_episode
+    from bpp3d.stability.physics import PhysicsChecker
+
+    ss = datasets.test_set("rs", 10)
+    env = OnlineBPPEnv(stability=a.rule)
+    tree = get_rule("stacking_tree")
+    fails = 0
+    with PhysicsChecker() as ck:
+        for ep in range(a.episodes):
+            seq, vol = sequence_with_volumes(ss, ep)
+            run_episode(env, get_policy("dblf"), seq, vol)
+            r = ck.check(env.state.bin)
+            if r.first_unstable is None:
+                continue
+            fails += 1
+            c = env.state.bin.copy()
+            while c.n > r.first_unstable:
+                c.undo()
+            p = env.state.bin.placement(r.first_unstable)
+            own, low, _ = margins_after(c, p.item, p.orientation, p.pos[0], p.pos[1], tree)
+            print(f"bin {ep}: placement {r.first_unstable} {p.pos}+{p.size} own margin "
+                  f"{own:.2f}, lowest below {low}, moved {r.moved_items}")
+    print(f"{fails} of {a.episodes} bins fail in physics under {a.rule}")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("sweep")
+    p.add_argument("cases")
+    p.add_argument("rules", nargs="+")
+    p = sub.add_parser("explain")
+    p.add_argument("cases")
+    p.add_argument("--rule", default="stacking_tree")
+    p = sub.add_parser("relabel")
+    p.add_argument("cases")
+    p.add_argument("settings")
+    p.add_argument("--n", type=int, default=600)
+    p = sub.add_parser("packing")
+    p.add_argument("--rule", default="stacking_tree")
+    p.add_argument("--episodes", type=int, default=60)
+    a = ap.parse_args()
+    {"sweep": cmd_sweep, "explain": cmd_explain, "relabel": cmd_relabel,
+     "packing": cmd_packing}[a.cmd](a)
+
+
+if __name__ == "__main__":
+    main()
