@@ -163,3 +163,25 @@ def test_training_runs_with_other_action_spaces(tmp_path, space):
                       action_space=space)
     r = train(cfg, tmp_path / space, log=lambda m: None)
     assert r["step"] == 400 and 0 < r["best_eval_utilization"] <= 1
+
+
+def test_model_policy_with_worker_processes(tmp_path):
+    """A torch policy in worker processes (a forked child of a torch parent can deadlock)."""
+    import json
+    import subprocess
+    import sys
+
+    from bpp3d.agents.actor_critic.train import TrainConfig, save_checkpoint
+
+    cfg = TrainConfig(algo="a2c", channels=8, hidden=16)
+    net = ActorCritic(cfg.net())
+    f = tmp_path / "m.pt"
+    save_checkpoint(f, net, torch.optim.RMSprop(net.parameters()), cfg, {"step": 0})
+    out = {}
+    for w in (1, 2):
+        js = tmp_path / f"w{w}.json"
+        subprocess.run([sys.executable, "-m", "bpp3d.cli", "evaluate", "--policy", str(f),
+                        "--episodes", "6", "--workers", str(w), "--json", str(js)],
+                       check=True, timeout=180, capture_output=True)
+        out[w] = json.loads(js.read_text())["utilization_mean"]
+    assert out[1] == out[2] > 0

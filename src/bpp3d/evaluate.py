@@ -85,8 +85,12 @@ def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | Non
                 progress(len(job[2]))
     else:
         import multiprocessing as mp
+        import sys
 
-        with mp.get_context("fork").Pool(workers) as pool:
+        # fork is fast, but a process that has run torch (a model policy) deadlocks its forked
+        # children in the OpenMP pool: spawn fresh interpreters then
+        ctx = mp.get_context("spawn" if "torch" in sys.modules else "fork")
+        with ctx.Pool(workers) as pool:
             for res in pool.imap(_run_chunk, jobs):
                 results.extend(res)
                 if progress:
