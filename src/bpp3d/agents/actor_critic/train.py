@@ -104,9 +104,9 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
     torch.set_num_threads(cfg.threads)
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.pt"
-    if resume and ckpt.exists():  # continue the run as it was configured; only `steps` moves
-        saved = load_checkpoint(ckpt)["config"]
-        saved["steps"] = cfg.steps
+    ck = load_checkpoint(ckpt) if resume and ckpt.exists() else None
+    if ck is not None:  # continue the run as it was configured; only `steps` moves
+        saved = dict(ck["config"], steps=cfg.steps)
         cfg = TrainConfig(**{k: v for k, v in saved.items() if k in TrainConfig.__annotations__})
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
@@ -114,8 +114,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
     optimizer = make_optimizer(cfg, model)
     step, best = 0, -1.0
     history: list[dict] = []
-    if resume and ckpt.exists():
-        ck = load_checkpoint(ckpt)
+    if ck is not None:
         model.load_state_dict(ck["model"])
         optimizer.load_state_dict(ck["optimizer"])
         step, best, history = ck["state"]["step"], ck["state"]["best"], ck["state"]["history"]
