@@ -16,7 +16,6 @@ import time
 import numpy as np
 
 from bpp3d.agents.registry import get_policy
-from bpp3d.core.bin import oriented
 from bpp3d.env.env import OnlineBPPEnv
 from bpp3d.env.generator import sequence_with_volumes
 from bpp3d.evaluate import run_episode
@@ -97,6 +96,7 @@ def sample_candidates(seqset, n_samples: int, checker, rules, seed: int = 0,
     rng = np.random.default_rng(seed)
     env = OnlineBPPEnv(bin_size=bin_size, stability="stacking_tree")
     rule_objs = {name: get_rule(name) for name in rules}
+    none = get_rule("none")
     labels, verdicts, label_ms, skipped = [], {name: [] for name in rules}, [], 0
     cases = []
     i = 0
@@ -116,12 +116,9 @@ def sample_candidates(seqset, n_samples: int, checker, rules, seed: int = 0,
         if term or b.n == 0:
             continue
         item = np.asarray(obs["items"][0])
-        free = get_rule("none").mask(b, item)
-        cand = []
-        for o, x, y in np.argwhere(free):
-            a, bb, _ = oriented(item, int(o))
-            if b.z_at(int(x), int(y), a, bb) > 0:
-                cand.append((int(o), int(x), int(y)))
+        z = np.empty((2, b.L, b.W), dtype=np.int32)
+        free = none.mask(b, item, z_out=z)  # the mask also gives each LP's height
+        cand = [(int(o), int(x), int(y)) for o, x, y in np.argwhere(free & (z > 0))]
         if not cand:
             continue
         sc = checker.scene(b)
