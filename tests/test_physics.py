@@ -159,3 +159,11 @@ def test_load_placements_jsonl(tmp_path):
         f.write_text(json.dumps(rec) + "\n" + text + "\n")
         with pytest.raises(PlacementError, match=msg):
             load_placements_jsonl(f)
+
+
+def test_load_beyond_contact_centre_tips_the_plank(ck):
+    """The scene of test_stacking_tree's single-support case: physics agrees with the tree."""
+    post, plank = [0, 0, 0, 3, 2, 2], [0, 0, 2, 4, 2, 1]
+    assert ck.check([post, plank, [2, 0, 3, 3, 2, 2]]).stable
+    r = ck.check([post, plank, [2, 0, 3, 3, 2, 4]])
+    assert r.first_unstable == 2

@@ -42,9 +42,12 @@ def full_traversal(b: Bin):
         p = np.array([((r[0] + r[2]) / 2, (r[1] + r[3]) / 2) for _, r in sups])
         F = np.zeros(len(sups))
         distribute(g[0], g[1], G, p[:, 0].copy(), p[:, 1].copy(), len(sups), F)
-        for (t, _), f, pp in zip(sups, F, p):
+        # each force acts in its contact rect, shifted so that Σ F q = G g (moment balance)
+        shift = g - (F[:, None] * p).sum(0) / G
+        for (t, r), f, pp in zip(sups, F, p):
+            q = np.clip(pp + shift, [r[0], r[1]], [r[2], r[3]])
             load[t] += f
-            mom[t] += f * pp
+            mom[t] += f * q
     return load, mom, stable
 
 
@@ -213,3 +216,19 @@ def test_rule_registered_and_env_runs():
         obs, _, term, _, info = env.step(np.unravel_index(idx[rng.integers(len(idx))], (2, 10, 10)))
         assert not info.get("invalid")
     assert env.state.bin.tree.stable
+
+
+def test_single_support_load_acts_at_the_loaded_centroid():
+    """Eq. 1: a load on one support acts at the upper group's centroid, not at the centre of
+    the contact rectangle (which would place it nearer the support and call this stable)."""
+    b = Bin()
+    b.place((3, 2, 2), 0, 0, 0)   # post, x in [0, 3]
+    b.place((4, 2, 1), 0, 0, 0)   # plank x in [0, 4], mass 8, centroid 2
+    # a 3x2x4 block at x in [2, 5] (mass 24, centroid 3.5) touches the plank on x in [2, 4]:
+    # the plank's group centroid is (8·2 + 24·3.5) / 32 = 3.125 > 3, past the post's edge
+    assert CENTROID.feasible(b, (3, 2, 4), 0, 2, 0)
+    assert not TREE.feasible(b, (3, 2, 4), 0, 2, 0)
+    # at the contact centre (x = 3) the group would sit at 2.75: the old, optimistic answer
+    assert get_rule("stacking_tree", cop=0).feasible(b, (3, 2, 4), 0, 2, 0)
+    # half the block's height: (16 + 12·3.5) / 20 = 2.9 < 3, it holds
+    assert TREE.feasible(b, (3, 2, 2), 0, 2, 0)

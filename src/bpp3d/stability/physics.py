@@ -267,23 +267,28 @@ class PhysicsChecker:
     keep indefinitely — tips, as it does at the first nudge in a real cell. Heights are not
     shrunk (that would open gaps and let stacks drop).
 
-    Each settle runs at most ``settle_steps`` (default 480 = 2 s at 240 Hz: boxes balanced on
+    Each settle runs at most ``settle_steps`` (default 1920 = 2 s at 960 Hz: boxes balanced on
     a support edge need 1-2 s to tip in Bullet) and stops early once an item exceeds a
     tolerance, or once every item is at rest (``rest_lin``/``rest_ang``) at ``rest_checks``
     consecutive samples after ``min_steps``; poses are sampled every ``check_every`` steps and
     the tolerances apply to the maximum over the samples. Stopping at rest also keeps
     Bullet's slow creep of stacks on narrow supports (~0.01 cell/s) from piling up.
 
-    Defaults are pybullet's own (btMultiBody, 50 solver iterations, 240 Hz). Tolerances
-    ``pos_tol=0.25`` cells and ``tilt_tol_deg=5`` sit in a wide gap: stable items move
-    < 0.1 cell and < 1° over 4 s, items that tip move > 0.4 cell (mostly far more).
+    Time step 1/960 s, a quarter of pybullet's default: at 240 Hz loaded stacks on narrow
+    supports sag and lean by solver error (10 of 2000 audit labels change going to 960 Hz;
+    1 more changes going on to 200 solver iterations, so 960 Hz with the default 50 is
+    converged). Tolerances: ``pos_tol=0.25`` cell and ``tilt_tol_deg=1``. Items physics keeps
+    where they were put tilt < 0.6° (99th percentile of 2000 audit candidates); a box that
+    tilts more has tipped and come to rest leaning on a neighbour — not the pose the robot
+    placed, and not a support the height map (or the paper's model) knows of.
     """
 
     def __init__(self, cell_size: float = 0.1, density: float = 200.0, friction: float = 0.5,
-                 time_step: float = 1 / 240, settle_steps: int = 480, pos_tol: float = 0.25,
-                 tilt_tol_deg: float = 5.0, walls: bool = False, solver_iterations: int = 50,
+                 time_step: float = 1 / 960, settle_steps: int = 1920, pos_tol: float = 0.25,
+                 tilt_tol_deg: float = 1.0, walls: bool = False, solver_iterations: int = 50,
                  maximal_coordinates: bool = False, margin: float = 1e-3,
-                 edge_margin: float = 0.05, check_every: int = 8, min_steps: int = 32, rest_lin: float = 0.05,
+                 edge_margin: float = 0.05, check_every: int = 32, min_steps: int = 128,
+                 rest_lin: float = 0.05,
                  rest_ang: float = 0.02, rest_checks: int = 2, presettle_steps: int | None = None,
                  early_exit: bool = True, use_mass: bool = True, gravity: float = 9.81):
         if cell_size <= 0 or density <= 0 or time_step <= 0 or settle_steps < 1:

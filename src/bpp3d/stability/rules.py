@@ -103,7 +103,8 @@ class StackingTreeRule(KernelRule):
     hull test stricter than the paper's.
     """
 
-    def __init__(self, mass_coef: float = 1.0, margin: float = STRICT, tilt_deg: float = 0.0):
+    def __init__(self, mass_coef: float = 1.0, margin: float = STRICT, tilt_deg: float = 0.0,
+                 cop: bool = True):
         if margin < 0:
             raise ValueError(f"margin must be ≥ 0, got {margin}")
         if not 0 <= tilt_deg < 45:
@@ -113,14 +114,16 @@ class StackingTreeRule(KernelRule):
         self.margin = float(margin)
         self.tilt_deg = float(tilt_deg)
         self.tilt = float(np.tan(np.radians(tilt_deg)))
+        self.cop = bool(cop)
 
     def tree_of(self, bin: Bin):
         """The bin's stacking tree, built (or rebuilt for another margin) when needed."""
         from bpp3d.stability.stacking_tree import StackingTree
 
         t = bin.tree
-        if t is None or t.n != bin.n or t.margin != self.margin or t.tilt != self.tilt:
-            bin.tree = StackingTree.build(bin, self.margin, self.tilt)
+        if (t is None or t.n != bin.n or t.margin != self.margin or t.tilt != self.tilt
+                or t.cop != self.cop):
+            bin.tree = StackingTree.build(bin, self.margin, self.tilt, self.cop)
         return bin.tree
 
     def mask(self, bin, item, out=None, z_out=None, mass=None):
@@ -140,7 +143,7 @@ class StackingTreeRule(KernelRule):
             a, b = (l, w) if o == 0 else (w, l)
             tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m, out[o], z_out[o],
                           t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
-                          t.e_rect, t.e_F, self.margin, self.tilt)
+                          t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop)
         return out
 
     def feasible(self, bin, item, o, x, y):

@@ -87,6 +87,29 @@ def distribute(gx: float, gy: float, G: float, px: np.ndarray, py: np.ndarray, k
 
 
 @nb.njit(cache=True)
+def load_points(gx: float, gy: float, G: float, px: np.ndarray, py: np.ndarray, rects, r0: int,
+                k: int, F: np.ndarray, qx: np.ndarray, qy: np.ndarray, cop: bool) -> None:
+    """Where each support force acts. With ``cop``: the contact centres ``p`` shifted by the
+    one offset that restores the group's moment balance ``Σ F q = G g`` (the lever split only
+    balances it along the support line), clamped into each contact rectangle — a single
+    support then carries its load at the group centroid itself, as eq. 1 has it. Without:
+    the contact centres (``rects[r0:r0+k]`` are the rectangles)."""
+    dx = 0.0
+    dy = 0.0
+    if cop and G > 0.0:
+        sx = 0.0
+        sy = 0.0
+        for e in range(k):
+            sx += F[e] * px[e]
+            sy += F[e] * py[e]
+        dx = gx - sx / G
+        dy = gy - sy / G
+    for e in range(k):
+        qx[e] = min(max(px[e] + dx, rects[r0 + e, 0]), rects[r0 + e, 2])
+        qy[e] = min(max(py[e] + dy, rects[r0 + e, 1]), rects[r0 + e, 3])
+
+
+@nb.njit(cache=True)
 def _covers_footprint(x, y, a, b, rects, k) -> bool:
     """The contact hull is the whole footprint: each footprint corner lies in some rect."""
     for c in range(4):
@@ -103,10 +126,11 @@ def _covers_footprint(x, y, a, b, rects, k) -> bool:
 
 
 @nb.njit(cache=True)
-def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect, e_F,
-              sup, rects, F0, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb,
-              commit, log_items, log_edges, log_F, margin, tilt):
-    """Push a new item's forces ``F0`` (to supports ``sup[:k]``) down the active tree.
+def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect, e_F, e_Q,
+              sup, F0, q0x, q0y, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb, qxb, qyb,
+              commit, log_items, log_edges, log_F, log_Q, margin, tilt, cop):
+    """Push a new item's forces ``F0`` (to supports ``sup[:k]``, acting at ``q0``) down the
+    active tree. ``e_Q`` holds each edge's moment ``F·q`` (see ``load_points``).
 
     Returns (stable, n_logged_items, n_logged_edges). With ``commit`` the loads and edge
     forces are written back (old values logged for undo); otherwise nothing is modified.
@@ -115,11 +139,9 @@ def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
     hi = -1
     for e in range(k):
         t = sup[e]
-        cx = 0.5 * (rects[e, 0] + rects[e, 2])
-        cy = 0.5 * (rects[e, 1] + rects[e, 3])
         dL[t] += F0[e]
-        dQ[t, 0] += F0[e] * cx
-        dQ[t, 1] += F0[e] * cy
+        dQ[t, 0] += F0[e] * q0x[e]
+        dQ[t, 1] += F0[e] * q0y[e]
         if not dirty[t]:
             dirty[t] = True
         if t > hi:
@@ -175,27 +197,37 @@ def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
             pxb[e] = 0.5 * (e_rect[e0 + e, 0] + e_rect[e0 + e, 2])
             pyb[e] = 0.5 * (e_rect[e0 + e, 1] + e_rect[e0 + e, 3])
         distribute(gx, gy, G, pxb, pyb, ks, Fbuf)
+        load_points(gx, gy, G, pxb, pyb, e_rect, e0, ks, Fbuf, qxb, qyb, cop)
         for e in range(ks):
             d = Fbuf[e] - e_F[e0 + e]
-            if abs(d) <= 1e-15 * (1.0 + G):
+            nqx = Fbuf[e] * qxb[e]
+            nqy = Fbuf[e] * qyb[e]
+            dqx = nqx - e_Q[e0 + e, 0]
+            dqy = nqy - e_Q[e0 + e, 1]
+            tol = 1e-15 * (1.0 + G)
+            if abs(d) <= tol and abs(dqx) <= 100.0 * tol and abs(dqy) <= 100.0 * tol:
                 continue
             t = e_dst[e0 + e]
             dL[t] += d
-            dQ[t, 0] += d * pxb[e]
-            dQ[t, 1] += d * pyb[e]
+            dQ[t, 0] += dqx
+            dQ[t, 1] += dqy
             dirty[t] = True
             if commit:
                 log_edges[nle] = e0 + e
                 log_F[nle] = e_F[e0 + e]
+                log_Q[nle, 0] = e_Q[e0 + e, 0]
+                log_Q[nle, 1] = e_Q[e0 + e, 1]
                 nle += 1
                 e_F[e0 + e] = Fbuf[e]
+                e_Q[e0 + e, 0] = nqx
+                e_Q[e0 + e, 1] = nqy
         s -= 1
     return stable, nli, nle
 
 
 @nb.njit(cache=True)
 def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, load, moment,
-                  e_start, e_cnt, e_dst, e_rect, e_F, margin, tilt):
+                  e_start, e_cnt, e_dst, e_rect, e_F, e_Q, margin, tilt, cop):
     """Refine a centroid-screened mask (one orientation) with the stacking tree, in place."""
     L, W = hm.shape
     if a > L or b > W or h > H:
@@ -209,12 +241,17 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
     Fbuf = np.empty(cap)
     pxb = np.empty(cap)
     pyb = np.empty(cap)
+    qxb = np.empty(cap)
+    qyb = np.empty(cap)
+    q0x = np.empty(cap)
+    q0y = np.empty(cap)
     dL = np.zeros(cap)
     dQ = np.zeros((cap, 2))
     dirty = np.zeros(cap, dtype=np.bool_)
     dummy_i = np.empty((1, 4))
     dummy_e = np.empty(1, dtype=np.int64)
     dummy_f = np.empty(1)
+    dummy_q = np.empty((1, 2))
     count = 0
     for x in range(L - a + 1):
         for y in range(W - b + 1):
@@ -232,8 +269,10 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
                                         pts):
                     mask[x, y] = 0
                     continue
-            # robust items hold any load only while every margin below is ≤ ½ cell
-            all_robust = margin <= 0.5 and tilt * z <= 0.5
+            # robust items hold any load put on their top face: their own mass keeps the group
+            # centroid strictly inside; exact for a vanishing margin only (loads may act at
+            # an edge of the face)
+            all_robust = margin <= 1e-4 and tilt * z <= 1e-4
             for e in range(k):
                 if not robust[sup[e]]:
                     all_robust = False
@@ -245,9 +284,11 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
                 pxb[e] = 0.5 * (rects[e, 0] + rects[e, 2])
                 pyb[e] = 0.5 * (rects[e, 1] + rects[e, 3])
             distribute(cx, cy, m_new, pxb, pyb, k, F0)
+            load_points(cx, cy, m_new, pxb, pyb, rects, 0, k, F0, q0x, q0y, cop)
             ok, _, _ = propagate(n, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
-                                 e_F, sup, rects, F0, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb,
-                                 False, dummy_i, dummy_e, dummy_f, margin, tilt)
+                                 e_F, e_Q, sup, F0, q0x, q0y, k, dL, dQ, dirty, pts, Fbuf,
+                                 pxb, pyb, qxb, qyb, False, dummy_i, dummy_e, dummy_f, dummy_q,
+                                 margin, tilt, cop)
             if ok:
                 count += 1
             else:
@@ -256,8 +297,8 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
 
 
 @nb.njit(cache=True)
-def add_item(i, boxes, mass, load, moment, robust, e_start, e_cnt, e_dst, e_rect, e_F,
-             n_edges, log_items, log_edges, log_F, margin, tilt):
+def add_item(i, boxes, mass, load, moment, robust, e_start, e_cnt, e_dst, e_rect, e_F, e_Q,
+             n_edges, log_items, log_edges, log_F, log_Q, margin, tilt, cop):
     """Register box ``i`` (its supports among boxes < i) and commit its mass flow.
 
     Edge arrays must have room for ``i`` more edges past ``n_edges``.
@@ -304,15 +345,23 @@ def add_item(i, boxes, mass, load, moment, robust, e_start, e_cnt, e_dst, e_rect
         pyb[e] = 0.5 * (rects[e, 1] + rects[e, 3])
     if k == 0:
         return n_edges, False, 0, 0
+    q0x = np.empty(cap)
+    q0y = np.empty(cap)
+    qxb = np.empty(cap)
+    qyb = np.empty(cap)
     distribute(cx, cy, mass[i], pxb, pyb, k, F0)
+    load_points(cx, cy, mass[i], pxb, pyb, rects, 0, k, F0, q0x, q0y, cop)
     for e in range(k):
         e_F[n_edges + e] = F0[e]
+        e_Q[n_edges + e, 0] = F0[e] * q0x[e]
+        e_Q[n_edges + e, 1] = F0[e] * q0y[e]
     dL = np.zeros(cap)
     dQ = np.zeros((cap, 2))
     dirty = np.zeros(cap, dtype=np.bool_)
     ok, nli, nle = propagate(i, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect, e_F,
-                             sup, rects, F0, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb,
-                             True, log_items, log_edges, log_F, margin, tilt)
+                             e_Q, sup, F0, q0x, q0y, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb,
+                             qxb, qyb, True, log_items, log_edges, log_F, log_Q, margin, tilt,
+                             cop)
     return n_edges + k, ok and self_ok, nli, nle
 
 
@@ -323,11 +372,12 @@ class StackingTree:
     """Loads and support edges of a bin's boxes, updated incrementally on place/undo."""
 
     __slots__ = ("load", "moment", "robust", "e_start", "e_cnt", "e_dst", "e_rect", "e_F",
-                 "n_edges", "n", "stable", "margin", "tilt", "_undo")
+                 "e_Q", "n_edges", "n", "stable", "margin", "tilt", "cop", "_undo")
 
-    def __init__(self, cap: int = 64, margin: float = 1e-6, tilt: float = 0.0):
+    def __init__(self, cap: int = 64, margin: float = 1e-6, tilt: float = 0.0, cop: bool = True):
         self.margin = float(margin)
         self.tilt = float(tilt)
+        self.cop = bool(cop)
         self.load = np.zeros(cap)
         self.moment = np.zeros((cap, 2))
         self.robust = np.zeros(cap, dtype=np.bool_)
@@ -337,15 +387,17 @@ class StackingTree:
         self.e_dst = np.zeros(ecap, dtype=np.int64)
         self.e_rect = np.zeros((ecap, 4))
         self.e_F = np.zeros(ecap)
+        self.e_Q = np.zeros((ecap, 2))
         self.n_edges = 0
         self.n = 0
         self.stable = True  # every committed placement kept the stack stable
         self._undo: list = []
 
     @classmethod
-    def build(cls, bin, margin: float = 1e-6, tilt: float = 0.0) -> "StackingTree":
+    def build(cls, bin, margin: float = 1e-6, tilt: float = 0.0,
+              cop: bool = True) -> "StackingTree":
         """From scratch: replay the bin's placements in order."""
-        t = cls(max(64, bin.boxes.shape[0]), margin, tilt)
+        t = cls(max(64, bin.boxes.shape[0]), margin, tilt, cop)
         for i in range(bin.n):
             t.add(bin, i)
         return t
@@ -363,7 +415,7 @@ class StackingTree:
         ecap = self.e_dst.shape[0]
         if need > ecap:
             new = max(2 * ecap, need)
-            for name in ("e_dst", "e_rect", "e_F"):
+            for name in ("e_dst", "e_rect", "e_F", "e_Q"):
                 old = getattr(self, name)
                 arr = np.zeros((new,) + old.shape[1:], dtype=old.dtype)
                 arr[:ecap] = old
@@ -375,34 +427,37 @@ class StackingTree:
         log_items = np.empty((i + 1, 4))
         log_edges = np.empty(self.n_edges + 1, dtype=np.int64)
         log_F = np.empty(self.n_edges + 1)
+        log_Q = np.empty((self.n_edges + 1, 2))
         n_edges, ok, nli, nle = add_item(
             i, bin.boxes, bin.mass, self.load, self.moment, self.robust, self.e_start,
-            self.e_cnt, self.e_dst, self.e_rect, self.e_F, self.n_edges, log_items, log_edges,
-            log_F, self.margin, self.tilt)
+            self.e_cnt, self.e_dst, self.e_rect, self.e_F, self.e_Q, self.n_edges, log_items,
+            log_edges, log_F, log_Q, self.margin, self.tilt, self.cop)
         self._undo.append((self.n_edges, self.stable, log_items[:nli].copy(),
-                           log_edges[:nle].copy(), log_F[:nle].copy()))
+                           log_edges[:nle].copy(), log_F[:nle].copy(), log_Q[:nle].copy()))
         self.n_edges = n_edges
         self.n = i + 1
         self.stable = self.stable and bool(ok)
         return bool(ok)
 
     def undo(self) -> None:
-        n_edges, stable, li, le, lf = self._undo.pop()
+        n_edges, stable, li, le, lf, lq = self._undo.pop()
         for row in li[::-1]:
             s = int(row[0])
             self.load[s] = row[1]
             self.moment[s] = row[2:4]
         self.e_F[le[::-1]] = lf[::-1]
+        self.e_Q[le[::-1]] = lq[::-1]
         self.n_edges = n_edges
         self.stable = stable
         self.n -= 1
 
     def copy(self) -> "StackingTree":
         c = StackingTree.__new__(StackingTree)
-        for name in ("load", "moment", "robust", "e_start", "e_cnt", "e_dst", "e_rect", "e_F"):
+        for name in ("load", "moment", "robust", "e_start", "e_cnt", "e_dst", "e_rect", "e_F",
+                     "e_Q"):
             setattr(c, name, getattr(self, name).copy())
         c.n_edges, c.n, c.stable = self.n_edges, self.n, self.stable
-        c.margin, c.tilt = self.margin, self.tilt
+        c.margin, c.tilt, c.cop = self.margin, self.tilt, self.cop
         c._undo = list(self._undo)
         return c
 
