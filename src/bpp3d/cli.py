@@ -100,6 +100,8 @@ def evaluate(
     episodes: Optional[int] = typer.Option(None, "--episodes", min=1),
     seed: int = typer.Option(0, "--seed"),
     workers: int = typer.Option(1, "--workers", min=1),
+    ray: Optional[str] = typer.Option(None, "--ray", help="Ray address (episodes as cluster "
+                                      "tasks); 'local' starts one on 127.0.0.1"),
     nonunit: bool = typer.Option(False, "--nonunit"),
     save_placements: Optional[Path] = typer.Option(None, "--save-placements"),
     json_out: Optional[Path] = typer.Option(None, "--json"),
@@ -123,7 +125,7 @@ def evaluate(
         with Progress(transient=True, console=Console(stderr=True)) as prog:
             task = prog.add_task(f"{policy} on {dataset}", total=n)
             res = run_eval(policy, ss, rule=stability, episodes=n, seed=seed, workers=workers,
-                           record=save_placements is not None,
+                           record=save_placements is not None, ray_address=ray,
                            progress=lambda k: prog.advance(task, k))
         s = res["summary"]
         s["dataset"] = dataset
@@ -203,6 +205,10 @@ def train(
                                      help="decomposed | unified (one 2·L·W head) | continuous"),
     out: Path = typer.Option(..., "--out", help="run folder (checkpoints, TensorBoard logs)"),
     resume: bool = typer.Option(False, "--resume"),
+    rollout_workers: int = typer.Option(0, "--rollout-workers", min=0,
+                                        help="worker processes for the envs (0: in-process)"),
+    ray: Optional[str] = typer.Option(None, "--ray", help="Ray address: env shards and "
+                                      "evaluation on the cluster; 'local' starts one"),
 ):
     """Train the decoupled actor-critic (section 3.3) on CPU."""
     def go():
@@ -228,7 +234,7 @@ def train(
                           entrance=entrance, use_mask=not no_mask, conditional=not no_cond,
                           omega=0.0 if no_einf else 0.01, psi=0.0 if no_entropy else 0.01,
                           action_space=action_space,
-                          n_steps=n_steps,
+                          n_steps=n_steps, rollout_workers=rollout_workers, ray=ray or "",
                           lr=lr if lr is not None else {"acktr": 0.25, "a2c": 7e-4,
                                                         "ppo": 2.5e-4}[algo])
         console = Console(stderr=True)

@@ -66,9 +66,15 @@ def _run_chunk(args) -> list[EpisodeResult]:
     return out
 
 
+def _run_chunk_ray(policy, seqset, *rest) -> list[EpisodeResult]:
+    return _run_chunk((policy, seqset, *rest))
+
+
 def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | None = None,
-             seed: int = 0, workers: int = 1, record: bool = False, progress=None) -> dict:
-    """Evaluate ``policy`` on the first ``episodes`` sequences of ``seqset``."""
+             seed: int = 0, workers: int = 1, record: bool = False, progress=None,
+             ray_address: str | None = None) -> dict:
+    """Evaluate ``policy`` on the first ``episodes`` sequences of ``seqset``: in this process,
+    in ``workers`` local processes, or as tasks on the Ray cluster at ``ray_address``."""
     get_policy(policy, seed=seed)  # fail early on an unknown name
     n = len(seqset) if episodes is None else min(int(episodes), len(seqset))
     if n <= 0:
@@ -78,7 +84,19 @@ def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | Non
     jobs = [(policy, seqset, list(range(s, min(n, s + chunk))), bin_size, rule, seed, record)
             for s in range(0, n, chunk)]
     results: list[EpisodeResult] = []
-    if workers <= 1:
+    if ray_address:
+        from bpp3d.agents.vec import ray_init
+
+        ray = ray_init(ray_address)
+        task = ray.remote(num_cpus=1)(_run_chunk_ray)
+        pol_ref, ss_ref = ray.put(policy), ray.put(seqset)
+        refs = [task.remote(pol_ref, ss_ref, *job[2:]) for job in jobs]
+        for ref in refs:  # in order: the same results as a serial run
+            res = ray.get(ref)
+            results.extend(res)
+            if progress:
+                progress(len(res))
+    elif workers <= 1:
         for job in jobs:
             results.extend(_run_chunk(job))
             if progress:

@@ -30,6 +30,11 @@ from bpp3d.core import kernels as K
 # equilibrium — an ideal simulation keeps it, but a stack built on such items falls at the
 # first nudge (measured: docs/RESULTS.md, stability audit) — so the boundary counts unstable.
 STRICT = 1e-6
+# The stacking tree's default: 0.05 cell (5 mm on the paper's 10 cm cells). Cartons have
+# rounded edges; the physics reference models them by the same 0.05-cell shrink, and loaded
+# centroids (continuous, unlike a new item's on the grid) that close to a support edge tip
+# there (stability audit: false stable 0.55% strict vs 0.20% with it, fresh samples).
+TREE_MARGIN = 0.05
 
 
 class Rule:
@@ -99,12 +104,14 @@ class StackingTreeRule(KernelRule):
     The bin's :class:`~bpp3d.stability.stacking_tree.StackingTree` is built on first use and
     then kept up to date by ``Bin.place``/``undo``/``copy``. The new item's mass defaults to
     its volume (uniform density); ``mass_coef`` scales it (virtual items, section 3.4).
-    ``margin`` (cells) and ``tilt_deg`` (a lean the stack beneath must tolerate) make the
-    hull test stricter than the paper's.
+    ``margin`` (cells, default :data:`TREE_MARGIN`; ``margin=1e-6`` is the paper's strict
+    test) and ``tilt_deg`` (a lean the stack beneath must tolerate) make the hull test
+    stricter. ``cop=0`` applies support forces at the contact centres instead of where they
+    keep each group's moment balance (see ``stacking_tree.load_points``).
     """
 
-    def __init__(self, mass_coef: float = 1.0, margin: float = STRICT, tilt_deg: float = 0.0,
-                 cop: bool = True):
+    def __init__(self, mass_coef: float = 1.0, margin: float = TREE_MARGIN,
+                 tilt_deg: float = 0.0, cop: bool = True):
         if margin < 0:
             raise ValueError(f"margin must be ≥ 0, got {margin}")
         if not 0 <= tilt_deg < 45:

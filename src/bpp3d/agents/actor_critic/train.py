@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from bpp3d.agents.networks import ActorCritic, NetConfig, state_tensor
-from bpp3d.agents.vec import BatchEnv
+from bpp3d.agents.vec import BatchEnv, ProcessBatchEnv, RayBatchEnv
 from bpp3d.io import atomic_write
 
 
@@ -57,6 +57,8 @@ class TrainConfig:
     eval_episodes: int = 100
     checkpoint_every: int = 50_000
     threads: int = 1
+    rollout_workers: int = 0       # 0: envs stepped in this process; N: N worker processes
+    ray: str = ""                  # Ray address: rollout shards and evaluation on the cluster
 
     def net(self) -> NetConfig:
         R = self.resolution
@@ -94,19 +96,24 @@ def evaluate_model(model, cfg: TrainConfig, seqset, episodes: int) -> dict:
     from bpp3d.evaluate import evaluate
 
     pol = NetPolicy(model, cfg.resolution)
-    res = evaluate(pol, seqset, rule=cfg.stability, episodes=episodes)
+    if cfg.ray:  # a plain copy for the cluster (the training model carries K-FAC hooks)
+        clone = ActorCritic(cfg.net())
+        clone.load_state_dict(model.state_dict())
+        pol = NetPolicy(clone.eval(), cfg.resolution)
+    res = evaluate(pol, seqset, rule=cfg.stability, episodes=episodes,
+                   ray_address=cfg.ray or None)
     return res["summary"]
 
 
 def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=print) -> dict:
-    from bpp3d.core import datasets
-
     torch.set_num_threads(cfg.threads)
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.pt"
     ck = load_checkpoint(ckpt) if resume and ckpt.exists() else None
-    if ck is not None:  # continue the run as it was configured; only `steps` moves
-        saved = dict(ck["config"], steps=cfg.steps)
+    if ck is not None:  # continue the run as it was configured; only `steps` and where the
+        # rollouts run (this machine's processes, a Ray cluster) come from this invocation
+        saved = dict(ck["config"], steps=cfg.steps, rollout_workers=cfg.rollout_workers,
+                     ray=cfg.ray)
         cfg = TrainConfig(**{k: v for k, v in saved.items() if k in TrainConfig.__annotations__})
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
@@ -127,6 +134,22 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
                         sequences=cfg.dataset, stability=cfg.stability,
                         reward_beta=cfg.reward_beta, entrance=cfg.entrance,
                         safe_lps=cfg.safe_lps)
+    if cfg.ray:
+        envs = RayBatchEnv(envs, max(1, cfg.rollout_workers or 2), cfg.ray)
+    elif cfg.rollout_workers > 0:
+        envs = ProcessBatchEnv(envs, cfg.rollout_workers)
+    try:
+        return _loop(cfg, out, model, optimizer, envs, step, best, history, progress, log)
+    finally:
+        if hasattr(envs, "close"):
+            envs.close()
+
+
+def _loop(cfg, out, model, optimizer, envs, step, best, history, progress, log) -> dict:
+    from bpp3d.core import datasets
+
+    R = cfg.resolution
+    ckpt = out / "checkpoint.pt"
     val = datasets.generate(cfg.dataset, cfg.eval_episodes, R, 10_000 + cfg.seed)
     writer = _writer(out)
     B, T = cfg.envs, cfg.n_steps
@@ -274,7 +297,8 @@ def _save_envs(path: Path, envs: BatchEnv, step: int) -> None:
     as an uninterrupted one. A plain pickle beside the weights_only checkpoint."""
     import pickle
 
-    atomic_write(path, lambda f: pickle.dump({"step": step, "envs": envs}, f))
+    local = envs.to_local() if hasattr(envs, "to_local") else envs
+    atomic_write(path, lambda f: pickle.dump({"step": step, "envs": local}, f))
 
 
 def _load_envs(path: Path, step: int) -> BatchEnv | None:
