@@ -102,6 +102,14 @@ def evaluate(
     workers: int = typer.Option(1, "--workers", min=1),
     ray: Optional[str] = typer.Option(None, "--ray", help="Ray address (episodes as cluster "
                                       "tasks); 'local' starts one on 127.0.0.1"),
+    lookahead: int = typer.Option(1, "--lookahead", min=1, help="BPP-k: items the planner sees"),
+    search: Optional[str] = typer.Option(None, "--search", help="mcts | brute: search virtual "
+                                         "orders of the k items (default mcts when k > 1)"),
+    simulations: int = typer.Option(200, "--simulations", min=1, help="MCTS simulations"),
+    search_workers: int = typer.Option(1, "--search-workers", min=1,
+                                       help="root-parallel MCTS processes"),
+    node_sampling: str = typer.Option("normal", "--node-sampling",
+                                      help="normal | random | 1/x | 5^x | (1/5)^x | fixed"),
     nonunit: bool = typer.Option(False, "--nonunit"),
     save_placements: Optional[Path] = typer.Option(None, "--save-placements"),
     json_out: Optional[Path] = typer.Option(None, "--json"),
@@ -118,6 +126,13 @@ def evaluate(
 
         get_policy(policy)
         get_rule(stability)
+        spec = None
+        if search is not None or lookahead > 1:
+            from bpp3d.search.lookahead import SearchConfig
+
+            spec = {"method": search or "mcts", "simulations": simulations,
+                    "workers": search_workers, "node_sampling": node_sampling}
+            SearchConfig(**spec)  # bad options: one line
         _out(save_placements)
         _out(json_out)
         ss = _dataset(dataset, resolution, nonunit)
@@ -126,10 +141,12 @@ def evaluate(
             task = prog.add_task(f"{policy} on {dataset}", total=n)
             res = run_eval(policy, ss, rule=stability, episodes=n, seed=seed, workers=workers,
                            record=save_placements is not None, ray_address=ray,
+                           lookahead=lookahead, search=spec,
                            progress=lambda k: prog.advance(task, k))
         s = res["summary"]
         s["dataset"] = dataset
-        t = Table(title=f"{policy} · {dataset} · {s['bin']} · {stability} · {n} episodes")
+        la = f" · k={lookahead} {spec['method']}" if spec else ""
+        t = Table(title=f"{policy} · {dataset} · {s['bin']} · {stability}{la} · {n} episodes")
         for c in ("utilization", "items", "decision ms (median)", "decision ms (p99)"):
             t.add_column(c, justify="right")
         t.add_row(f"{100 * s['utilization_mean']:.1f}% ± {100 * s['utilization_std']:.1f}",

@@ -27,6 +27,8 @@ class EpisodeResult:
 
 def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False) -> EpisodeResult:
     """Pack one sequence. A decision's time is the item's mask computation plus ``act``."""
+    if hasattr(policy, "bind"):  # a search policy simulates on the env's own bin
+        policy.bind(env)
     obs, info = env.reset(options={"sequence": seq, "volumes": vol})
     times = []
     terminated = not obs["mask"].any()
@@ -45,21 +47,38 @@ def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False) -> Ep
 
 
 _WARMED: set = set()
+_SEARCH_POLICIES: dict = {}
+
+
+def _policy(name, seed: int, rule: str, search: dict | None):
+    """The episode's policy; a lookahead search wraps one base policy per process (its worker
+    pool, if any, is kept), reset per episode."""
+    if not search:
+        return get_policy(name, seed=seed)
+    from bpp3d.search.lookahead import LookaheadPolicy, SearchConfig
+
+    key = (name if isinstance(name, str) else id(name), rule, tuple(sorted(search.items())))
+    if key not in _SEARCH_POLICIES:
+        _SEARCH_POLICIES[key] = LookaheadPolicy(get_policy(name, seed=seed),
+                                                SearchConfig(**search), rule)
+    return _SEARCH_POLICIES[key]
 
 
 def _run_chunk(args) -> list[EpisodeResult]:
-    policy_name, seqset, indices, bin_size, rule, seed, record = args
-    env = OnlineBPPEnv(bin_size=bin_size, stability=rule)
+    policy_name, seqset, indices, bin_size, rule, seed, record, lookahead, search = args
+    env = OnlineBPPEnv(bin_size=bin_size, stability=rule, lookahead=lookahead)
     from bpp3d.env.generator import sequence_with_volumes
 
-    key = (policy_name if isinstance(policy_name, str) else id(policy_name), bin_size, rule)
+    key = (policy_name if isinstance(policy_name, str) else id(policy_name), bin_size, rule,
+           lookahead, str(search))
     if indices and key not in _WARMED:  # once per process: JIT dispatch and caches, so the
         _WARMED.add(key)                # first timed decision is not an outlier
         seq, vol = sequence_with_volumes(seqset, indices[0])
-        run_episode(env, get_policy(policy_name, seed=seed), seq[:3], vol[:3])
+        n = max(3, lookahead + 2)
+        run_episode(env, _policy(policy_name, seed, rule, search), seq[:n], vol[:n])
     out = []
     for i in indices:
-        policy = get_policy(policy_name, seed=seed + i)
+        policy = _policy(policy_name, seed + i, rule, search)
         policy.reset(seed + i)
         seq, vol = sequence_with_volumes(seqset, i)
         out.append(run_episode(env, policy, seq, vol, record))
@@ -72,17 +91,24 @@ def _run_chunk_ray(policy, seqset, *rest) -> list[EpisodeResult]:
 
 def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | None = None,
              seed: int = 0, workers: int = 1, record: bool = False, progress=None,
-             ray_address: str | None = None) -> dict:
+             ray_address: str | None = None, lookahead: int = 1,
+             search: dict | None = None) -> dict:
     """Evaluate ``policy`` on the first ``episodes`` sequences of ``seqset``: in this process,
-    in ``workers`` local processes, or as tasks on the Ray cluster at ``ray_address``."""
+    in ``workers`` local processes, or as tasks on the Ray cluster at ``ray_address``.
+    ``lookahead`` k > 1 shows the policy the next k items; ``search`` (SearchConfig fields)
+    makes it decide by searching their virtual orders (section 3.4)."""
+    if search:
+        from bpp3d.search.lookahead import SearchConfig
+
+        SearchConfig(**search)  # fail early on bad options
     get_policy(policy, seed=seed)  # fail early on an unknown name
     n = len(seqset) if episodes is None else min(int(episodes), len(seqset))
     if n <= 0:
         raise ValueError("nothing to evaluate: 0 episodes")
     bin_size = tuple(int(v) for v in seqset.bin_size)
     chunk = max(1, min(25, n // max(1, 4 * workers)))
-    jobs = [(policy, seqset, list(range(s, min(n, s + chunk))), bin_size, rule, seed, record)
-            for s in range(0, n, chunk)]
+    jobs = [(policy, seqset, list(range(s, min(n, s + chunk))), bin_size, rule, seed, record,
+             int(lookahead), search) for s in range(0, n, chunk)]
     results: list[EpisodeResult] = []
     if ray_address:
         from bpp3d.agents.vec import ray_init
@@ -122,6 +148,8 @@ def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | Non
         "resolution": bin_size[0],
         "bin": list(bin_size),
         "stability": rule,
+        "lookahead": int(lookahead),
+        "search": search or None,
         "episodes": n,
         "seed": seed,
         "utilization_mean": float(util.mean()),

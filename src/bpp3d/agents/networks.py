@@ -147,6 +147,29 @@ class ActorCritic(nn.Module):
         return {"action": act, "raw_action": act, "logp": logp, "entropy": ent,
                 "e_inf": e_inf, "value": v, "logits": (lo, lx, ly)}
 
+    @torch.no_grad()
+    def greedy(self, s: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """The mode of the masked factorised distribution, (B, 3) — what ``forward(...,
+        greedy=True)`` picks, without the loss terms: the fast path for evaluation and search."""
+        cfg = self.cfg
+        if cfg.action_space != "decomposed":
+            return self.forward(s, mask, greedy=True)["action"]
+        h = self.features(s)
+        mask = mask.bool()
+        ar = torch.arange(s.shape[0])
+
+        def pick(logits, m):
+            m = m | ~m.any(1, keepdim=True)
+            return torch.where(m, logits, torch.full_like(logits, -math.inf)).argmax(1)
+
+        o = pick(self.head_o(h), mask.any(dim=(2, 3)))
+        oh_o = F.one_hot(o, 2).float()
+        mo = mask[ar, o]
+        x = pick(self.head_x(torch.cat([h, oh_o], 1) if cfg.conditional else h), mo.any(2))
+        oh_x = F.one_hot(x, cfg.L).float()
+        y = pick(self.head_y(torch.cat([h, oh_o, oh_x], 1) if cfg.conditional else h), mo[ar, x])
+        return torch.stack([o, x, y], 1)
+
     def _unified(self, h, v, mask, action, use_mask, greedy) -> dict:
         """One head over all 2·L·W actions, index ``x + L·y + L·W·o``, under the joint mask."""
         cfg = self.cfg

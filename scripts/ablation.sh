@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Ablation and action-space runs at a fixed, short budget (docs/RESULTS.md, "Agent").
+# Usage: scripts/ablation.sh [STEPS] [OUTDIR] [VARIANT ...]   then   scripts/ablation_table.py OUTDIR
+set -euo pipefail
+steps=${1:-150000}
+out=${2:-runs/ablation}
+shift 2 || true
+variants=${*:-"full unified continuous no-cond no-mask no-einf no-entropy beta0"}
+bpp3d=${BPP3D:-.venv/bin/bpp3d}
+mkdir -p "$out"
+for v in $variants; do
+  case $v in
+    full) flags="" ;;
+    unified) flags="--action-space unified" ;;
+    continuous) flags="--action-space continuous" ;;
+    no-cond) flags="--no-cond" ;;
+    no-mask) flags="--no-mask" ;;
+    no-einf) flags="--no-einf" ;;
+    no-entropy) flags="--no-entropy" ;;
+    beta0) flags="--reward-beta 0" ;;
+    *) echo "unknown variant $v" >&2; exit 2 ;;
+  esac
+  [ -f "$out/$v/checkpoint.pt" ] && continue   # done already (rerun: delete the folder)
+  # shellcheck disable=SC2086
+  "$bpp3d" train --algo acktr --steps "$steps" --eval-every $((steps / 3)) $flags \
+    --out "$out/$v" > "$out/$v.log" 2>&1
+done

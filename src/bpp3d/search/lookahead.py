@@ -1,0 +1,393 @@
+"""BPP-k lookahead (section 3.4): search over virtual placement orders of the k visible items.
+
+A *virtual order* is a permutation of the current item (arrival index 0) and the next k−1. The
+base policy places the items in that order on a copy of the bin; the order's value is the
+accumulated reward plus the critic's value of the end state; the decision is the current
+item's placement in the best order. Items are still *placed* in arrival order: only item 0's
+placement is decided, and a virtual plan must be buildable in arrival order, so an item may
+never rest on (lie above) an item that arrives after it. Virtual items (every item but the
+current one) enter the stacking tree with mass × ``mass_coef`` (default 1e-6), so they cannot
+make the real item look stable or unstable. An order is legal only if every item gets a
+feasible placement.
+
+Search: ``brute`` enumerates every order (depth-first, prefixes shared, illegal prefixes
+pruned); ``mcts`` runs UCT over partial orders whose expansion (and rollout) samples the next
+item by its sorted arrival index ``x`` among the unselected ones with weights ``5^x``,
+``random``, ``1/x``, ``normal`` (N(0,1) density, the default), ``(1/5)^x`` or ``fixed`` (the
+earliest). Root parallelization: ``workers`` trees grown from the same root without
+communication; after every round their root children's statistics are merged
+(:mod:`bpp3d.search.parallel`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from bpp3d.core.bin import Bin
+from bpp3d.stability.rules import Rule, get_rule
+
+SAMPLINGS = ("normal", "random", "1/x", "5^x", "(1/5)^x", "fixed")
+
+
+@dataclass
+class SearchConfig:
+    method: str = "mcts"          # mcts | brute
+    simulations: int = 200        # MCTS simulations per decision (all workers together)
+    workers: int = 1              # root-parallel trees (local processes; 1 = serial)
+    node_sampling: str = "normal"
+    c_uct: float = 1.0
+    mass_coef: float = 1e-6       # virtual items' mass coefficient (section 3.4)
+    rounds: int = 4               # merges of the root statistics (root parallelization)
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.method not in ("mcts", "brute"):
+            raise ValueError(f"unknown search {self.method!r}; choose mcts or brute")
+        if self.node_sampling not in SAMPLINGS:
+            raise ValueError(f"unknown node sampling {self.node_sampling!r}; "
+                             f"choose from {', '.join(SAMPLINGS)}")
+        if self.simulations < 1 or self.workers < 1 or self.rounds < 1:
+            raise ValueError("simulations, workers and rounds must be ≥ 1")
+        if not 0 < self.mass_coef <= 1:
+            raise ValueError("mass_coef must be in (0, 1]")
+
+
+def sampling_weights(kind: str, n: int) -> np.ndarray:
+    """Weights of sorted arrival indices x = 0..n−1 (the node-sampling table of section 5.5)."""
+    x = np.arange(n, dtype=float)
+    if kind == "normal":
+        w = np.exp(-0.5 * x * x)
+    elif kind == "random":
+        w = np.ones(n)
+    elif kind == "1/x":
+        w = 1.0 / (x + 1.0)
+    elif kind == "5^x":
+        w = 5.0 ** (x - x.max()) if n else x
+    elif kind == "(1/5)^x":
+        w = 0.2 ** x
+    elif kind == "fixed":
+        w = (x == 0).astype(float)
+    else:
+        raise ValueError(f"unknown node sampling {kind!r}")
+    return w / w.sum() if n else w
+
+
+# ---------------------------------------------------------------------------------------------
+# one virtual placement
+# ---------------------------------------------------------------------------------------------
+def _blocked_lps(blocked: np.ndarray, a: int, b: int) -> np.ndarray:
+    """LPs (x, y) of an a×b footprint that overlap a blocked cell (2-D prefix sums)."""
+    L, W = blocked.shape
+    S = np.zeros((L + 1, W + 1), dtype=np.int32)
+    S[1:, 1:] = blocked.cumsum(0).cumsum(1)
+    out = np.ones((L, W), dtype=bool)
+    if a <= L and b <= W:
+        win = S[a:, b:] - S[:-a, b:] - S[a:, :-b] + S[:-a, :-b]
+        out[: L - a + 1, : W - b + 1] = win > 0
+    return out
+
+
+class Planner:
+    """Places items of a virtual order with a base policy and scores finished orders.
+
+    ``policy.act(obs)`` picks a placement; ``policy.value(obs)`` (optional) is the critic.
+    Without a critic an order's value is its accumulated reward alone.
+    """
+
+    def __init__(self, policy, rule: str | Rule = "stacking_tree", mass_coef: float = 1e-6,
+                 reward_alpha: float = 10.0):
+        self.policy = policy
+        base = get_rule(rule)
+        self.rule_real = base
+        if hasattr(base, "mass_coef"):
+            from bpp3d.stability.rules import StackingTreeRule
+
+            self.rule_virtual = StackingTreeRule(mass_coef=mass_coef, margin=base.margin,
+                                                 tilt_deg=base.tilt_deg, cop=base.cop)
+        else:
+            self.rule_virtual = base
+        self.mass_coef = float(mass_coef)
+        self.alpha = float(reward_alpha)
+        self.has_value = hasattr(policy, "value")
+        self.calls = 0
+
+    def place(self, b: Bin, items: np.ndarray, arrival: np.ndarray, order: tuple, j: int):
+        """Place item ``j`` (index into ``items``) on ``b`` in place, after the items of
+        ``order`` (already on ``b``, in that order). Returns (reward, action) or None when it
+        has no legal feasible placement."""
+        item = items[j]
+        real = j == 0
+        rule = self.rule_real if real else self.rule_virtual
+        mask = rule.mask(b, item).astype(bool)
+        later = [i for i in order if arrival[i] > arrival[j]]
+        if later:  # never above an item that arrives after this one
+            n0 = b.n - len(order)
+            blocked = np.zeros((b.L, b.W), dtype=bool)
+            for pos, i in enumerate(order):
+                if arrival[i] > arrival[j]:
+                    x, y, _, a, bb, _ = b.boxes[n0 + pos]
+                    blocked[x:x + a, y:y + bb] = True
+            l, w = int(item[0]), int(item[1])
+            mask[0] &= ~_blocked_lps(blocked, l, w)
+            mask[1] &= ~_blocked_lps(blocked, w, l)
+        if not mask.any():
+            return None
+        obs = {"heightmap": b.heightmap, "items": np.asarray(item, np.int32)[None],
+               "mask": mask.astype(np.uint8)}
+        o, x, y = self.policy.act(obs)
+        self.calls += 1
+        if not mask[o, x, y]:
+            raise RuntimeError(f"base policy chose an infeasible virtual placement {(o, x, y)}")
+        vol = float(np.prod(item))
+        b.place(item, o, x, y, mass=vol * (1.0 if real else self.mass_coef))
+        return self.alpha * vol / (b.L * b.W * b.H), (int(o), int(x), int(y))
+
+    def end_value(self, b: Bin, items: np.ndarray) -> float:
+        """Critic value of the end state, averaged over the k items as stand-ins for the
+        unseen next one (the visible items are draws from the same item distribution)."""
+        if not self.has_value:
+            return 0.0
+        masks = np.stack([self.rule_virtual.mask(b, it) for it in items])
+        return float(self.policy.value(b.heightmap, items, masks))
+
+
+# ---------------------------------------------------------------------------------------------
+# brute force
+# ---------------------------------------------------------------------------------------------
+def brute_force(planner: Planner, b: Bin, items: np.ndarray):
+    """Every virtual order, depth-first with shared prefixes. Returns
+    (best value, action of item 0, best order, orders evaluated, legal orders)."""
+    k = len(items)
+    arrival = np.arange(k)
+    best = [-math.inf, None, None]
+    counts = [0, 0]
+
+    def rec(order: tuple, ret: float, act0):
+        if len(order) == k:
+            counts[0] += 1
+            counts[1] += 1
+            v = ret + planner.end_value(b, items)
+            if v > best[0]:
+                best[:] = [v, act0, order]
+            return
+        for j in range(k):
+            if j in order:
+                continue
+            r = planner.place(b, items, arrival, order, j)
+            if r is None:
+                counts[0] += 1  # an illegal prefix: every completion of it is illegal
+                continue
+            rec(order + (j,), ret + r[0], r[1] if j == 0 else act0)
+            b.undo()
+
+    rec((), 0.0, None)
+    return best[0], best[1], best[2], counts[0], counts[1]
+
+
+# ---------------------------------------------------------------------------------------------
+# MCTS
+# ---------------------------------------------------------------------------------------------
+class Node:
+    __slots__ = ("order", "children", "untried", "N", "W", "NL", "dead")
+
+    def __init__(self, order, k):
+        self.order = order
+        self.children: dict[int, Node] = {}
+        self.untried = [j for j in range(k) if j not in order]
+        self.N = 0      # visits
+        self.W = 0.0    # sum of legal values
+        self.NL = 0     # legal visits
+        self.dead = False
+
+
+class MCTS:
+    """UCT over partial virtual orders (one tree; root parallelization merges several).
+
+    The base policy is deterministic, so a prefix always leads to the same bin: every prefix
+    reached (by the tree or by a rollout) is built once and memoized, as is every finished
+    order's value."""
+
+    def __init__(self, planner: Planner, b: Bin, items: np.ndarray, cfg: SearchConfig,
+                 seed: int = 0):
+        self.p, self.items, self.cfg = planner, np.asarray(items), cfg
+        self.k = len(items)
+        self.arrival = np.arange(self.k)
+        self.rng = np.random.default_rng(seed)
+        self.root = Node((), self.k)
+        self.memo: dict[tuple, tuple | None] = {(): (b.copy(), 0.0, None)}
+        self.values: dict[tuple, float] = {}
+        self.best = (-math.inf, None, None)
+        self.lo, self.hi = math.inf, -math.inf
+        self.legal = 0
+        self.simulations = 0
+
+    def _state(self, order: tuple):
+        """(bin, accumulated reward, item 0's action) after ``order``; None if illegal."""
+        if order in self.memo:
+            return self.memo[order]
+        parent = self._state(order[:-1])
+        res = None
+        if parent is not None:
+            b = parent[0].copy()
+            r = self.p.place(b, self.items, self.arrival, order[:-1], order[-1])
+            if r is not None:
+                res = (b, parent[1] + r[0], r[1] if order[-1] == 0 else parent[2])
+        self.memo[order] = res
+        return res
+
+    def _sample(self, candidates: list[int], unselected: list[int]) -> int:
+        """An item of ``candidates`` by the node-sampling weights of its sorted arrival index
+        among ``unselected``."""
+        rank = {j: r for r, j in enumerate(sorted(unselected, key=lambda j: self.arrival[j]))}
+        w = sampling_weights(self.cfg.node_sampling, len(unselected))
+        cw = np.array([w[rank[j]] for j in candidates])
+        if cw.sum() <= 0:  # e.g. "fixed" once the earliest is taken: the earliest candidate
+            return min(candidates, key=lambda j: rank[j])
+        return candidates[int(self.rng.choice(len(candidates), p=cw / cw.sum()))]
+
+    def _expand(self, node: Node, j: int) -> Node:
+        child = Node(node.order + (j,), self.k)
+        child.dead = self._state(child.order) is None
+        node.children[j] = child
+        return child
+
+    def _rollout(self, node: Node):
+        """Complete the order by sampling; (value, act0, order) or None if illegal."""
+        order = node.order
+        rest = [j for j in range(self.k) if j not in order]
+        while rest:
+            j = self._sample(rest, rest)
+            order = order + (j,)
+            rest.remove(j)
+            if self._state(order) is None:
+                return None
+        b, ret, act0 = self.memo[order]
+        if order not in self.values:
+            self.values[order] = ret + self.p.end_value(b, self.items)
+        return self.values[order], act0, order
+
+    def _uct(self, parent: Node, child: Node) -> float:
+        if child.NL == 0:
+            q = 0.0
+        else:
+            q = child.W / child.NL
+            q = (q - self.lo) / (self.hi - self.lo) if self.hi > self.lo else 0.5
+            q *= child.NL / child.N  # illegal completions count as the worst value
+        return q + self.cfg.c_uct * math.sqrt(math.log(parent.N + 1) / (child.N + 1e-9))
+
+    def simulate(self) -> None:
+        self.simulations += 1
+        node, path = self.root, [self.root]
+        while True:
+            if len(node.order) == self.k:
+                break
+            live = [j for j in node.untried]
+            if live:
+                unselected = [j for j in range(self.k) if j not in node.order]
+                j = self._sample(live, unselected)
+                node.untried.remove(j)
+                child = self._expand(node, j)
+                path.append(child)
+                node = child
+                break
+            kids = [c for c in node.children.values() if not c.dead]
+            if not kids:
+                node.dead = True  # every continuation is illegal
+                break
+            node = max(kids, key=lambda c: self._uct(path[-1], c))
+            path.append(node)
+        res = None if node.dead else self._rollout(node)
+        if res is not None:
+            v, act0, order = res
+            self.legal += 1
+            self.lo, self.hi = min(self.lo, v), max(self.hi, v)
+            if v > self.best[0]:
+                self.best = (v, act0, order)
+        for n in path:
+            n.N += 1
+            if res is not None:
+                n.W += res[0]
+                n.NL += 1
+
+    def run(self, n: int) -> None:
+        for _ in range(n):
+            if self.root.dead:
+                break
+            self.simulate()
+
+    # -- root parallelization ---------------------------------------------------------------
+    def root_stats(self) -> dict[int, tuple[int, float, int]]:
+        return {j: (c.N, c.W, c.NL) for j, c in self.root.children.items() if not c.dead}
+
+    def set_root_stats(self, merged: dict[int, tuple[int, float, int]], lo: float,
+                       hi: float) -> None:
+        """Adopt merged root-children statistics (children this tree has not expanded yet
+        stay untried: their subtrees live in the other workers)."""
+        for j, (N, W, NL) in merged.items():
+            c = self.root.children.get(j)
+            if c is not None and not c.dead:
+                c.N, c.W, c.NL = N, W, NL
+        self.root.N = sum(c.N for c in self.root.children.values())
+        self.lo, self.hi = min(self.lo, lo), max(self.hi, hi)
+
+
+def search(planner: Planner, b: Bin, items: np.ndarray, cfg: SearchConfig, seed: int = 0):
+    """The current item's placement after searching virtual orders of ``items`` (k×3, the
+    current item first). Returns (action, info) — action None when no order is legal."""
+    items = np.asarray(items, dtype=np.int64)
+    if len(items) == 1 or cfg.method == "brute":
+        v, act, order, n_orders, n_legal = brute_force(planner, b, items)
+        return act, {"value": v, "order": order, "orders": n_orders, "legal": n_legal}
+    if cfg.workers > 1:
+        from bpp3d.search.parallel import root_parallel
+
+        return root_parallel(planner, b, items, cfg, seed)
+    t = MCTS(planner, b, items, cfg, seed)
+    t.run(cfg.simulations)
+    v, act, order = t.best
+    return act, {"value": v, "order": order, "orders": t.simulations, "legal": t.legal}
+
+
+# ---------------------------------------------------------------------------------------------
+# as a policy
+# ---------------------------------------------------------------------------------------------
+from bpp3d.agents.heuristics import Policy  # noqa: E402
+
+
+class LookaheadPolicy(Policy):
+    """A base policy made BPP-k by searching virtual orders of the visible items. Needs the
+    environment's bin (``bind(env)``; ``evaluate`` does it); with one visible item it is the
+    base policy itself."""
+
+    def __init__(self, base, cfg: SearchConfig | None = None, rule: str | Rule = "stacking_tree"):
+        self.base, self.cfg = base, cfg or SearchConfig()
+        self.planner = Planner(base, rule, self.cfg.mass_coef)
+        self.name = f"{getattr(base, 'name', 'policy')}+{self.cfg.method}"
+        self.env = None
+        self.seed, self.t = self.cfg.seed, 0
+        self.fallbacks = 0
+        self.last_info: dict = {}
+
+    def bind(self, env) -> None:
+        self.env = env
+
+    def reset(self, seed: int | None = None) -> None:
+        self.base.reset(seed)
+        self.seed, self.t = (self.cfg.seed if seed is None else int(seed)), 0
+
+    def act(self, obs):
+        items = np.asarray(obs["items"])
+        items = items[items.any(axis=1)]
+        self.t += 1
+        if len(items) <= 1 or self.env is None:
+            return self.base.act(obs)
+        act, info = search(self.planner, self.env.state.bin.copy(), items, self.cfg,
+                           seed=self.seed * 100_003 + self.t)
+        self.last_info = info
+        if act is None or not obs["mask"][act]:  # no legal order: the plain policy decides
+            self.fallbacks += 1
+            return self.base.act(obs)
+        return act

@@ -1,0 +1,117 @@
+"""Root parallelization of the lookahead MCTS (section 3.4; Chaslot et al. 2008).
+
+``workers`` local processes each grow their own tree from the same root with no
+communication; after every round the root children's statistics (visits, value sums) are
+merged — each worker reports what it added since the last merge — and every tree adopts the
+merged figures before the next round. The decision is the current item's placement in the
+best legal order any worker found. Worker processes are spawned once and kept for later
+decisions (``close_pools`` ends them).
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+
+import numpy as np
+
+_POOLS: dict = {}
+
+
+def _serve(conn, policy, rule, mass_coef, alpha) -> None:
+    from bpp3d.search.lookahead import MCTS, Planner
+
+    planner = Planner(policy, rule, mass_coef, alpha)
+    tree, base = None, {}
+    try:
+        while True:
+            msg = conn.recv()
+            if msg[0] == "root":
+                _, b, items, cfg, seed = msg
+                tree, base = MCTS(planner, b, items, cfg, seed), {}
+                conn.send(True)
+            elif msg[0] == "run":
+                _, n, merged, lo, hi = msg
+                if merged:
+                    tree.set_root_stats(merged, lo, hi)
+                    base = {j: merged[j] for j in merged if j in tree.root.children}
+                tree.run(n)
+                cur = tree.root_stats()
+                delta = {j: tuple(c - o for c, o in zip(v, base.get(j, (0, 0.0, 0))))
+                         for j, v in cur.items()}
+                conn.send((delta, tree.best, tree.lo, tree.hi, tree.simulations, tree.legal))
+            elif msg[0] == "close":
+                break
+    except (EOFError, KeyboardInterrupt):
+        pass
+
+
+class _Pool:
+    def __init__(self, workers: int, policy, rule, mass_coef: float, alpha: float):
+        ctx = mp.get_context("spawn")
+        self.conns, self.procs = [], []
+        for _ in range(workers):
+            a, b = ctx.Pipe()
+            p = ctx.Process(target=_serve, args=(b, policy, rule, mass_coef, alpha), daemon=True)
+            p.start()
+            b.close()
+            self.conns.append(a)
+            self.procs.append(p)
+
+    def close(self) -> None:
+        for c, p in zip(self.conns, self.procs):
+            try:
+                c.send(("close",))
+            except (BrokenPipeError, OSError):
+                pass
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+
+
+def _pool(planner, workers: int) -> _Pool:
+    key = (id(planner.policy), repr(planner.rule_real), planner.mass_coef, planner.alpha, workers)
+    pool = _POOLS.get(key)
+    if pool is None:
+        rule = planner.rule_real
+        pool = _POOLS[key] = _Pool(workers, planner.policy, rule, planner.mass_coef,
+                                   planner.alpha)
+    return pool
+
+
+def close_pools() -> None:
+    for p in _POOLS.values():
+        p.close()
+    _POOLS.clear()
+
+
+def root_parallel(planner, b, items, cfg, seed: int = 0):
+    """Root-parallel MCTS: ``cfg.simulations`` in all, over ``cfg.workers`` processes and
+    ``cfg.rounds`` merges. Returns (action, info) like ``search``."""
+    pool = _pool(planner, cfg.workers)
+    for i, c in enumerate(pool.conns):
+        c.send(("root", b, np.asarray(items), cfg, seed * 1000 + i))
+    for c in pool.conns:
+        c.recv()
+    per = max(1, math.ceil(cfg.simulations / (cfg.workers * cfg.rounds)))
+    merged: dict = {}
+    lo, hi = math.inf, -math.inf
+    best = (-math.inf, None, None)
+    sims = legal = 0
+    for _ in range(cfg.rounds):
+        for c in pool.conns:
+            c.send(("run", per, dict(merged), lo, hi))
+        sims = legal = 0
+        for c in pool.conns:
+            delta, wbest, wlo, whi, wsims, wlegal = c.recv()
+            for j, d in delta.items():
+                m = merged.get(j, (0, 0.0, 0))
+                merged[j] = (m[0] + d[0], m[1] + d[1], m[2] + d[2])
+            lo, hi = min(lo, wlo), max(hi, whi)
+            if wbest[0] > best[0]:
+                best = wbest
+            sims += wsims
+            legal += wlegal
+    v, act, order = best
+    return act, {"value": v, "order": order, "orders": sims, "legal": legal,
+                 "root": {int(j): m[0] for j, m in merged.items()}}

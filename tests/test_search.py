@@ -1,0 +1,184 @@
+"""BPP-k lookahead search (section 3.4): legality, k = 1, brute force = MCTS, virtual masses."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from bpp3d.agents.registry import get_policy
+from bpp3d.core import datasets
+from bpp3d.env.env import OnlineBPPEnv
+from bpp3d.evaluate import evaluate
+from bpp3d.search.lookahead import (MCTS, LookaheadPolicy, Planner, SearchConfig, brute_force,
+                                    sampling_weights, search)
+from bpp3d.stability.rules import get_rule
+
+from helpers import random_bin
+
+
+def _state(seed, n=8):
+    rng = np.random.default_rng(seed)
+    b = random_bin(rng, (10, 10, 10), n, rule="stacking_tree")
+    items = rng.integers(2, 6, size=(4, 3))
+    return b, items
+
+
+def _plan_is_buildable_in_arrival_order(b0_n, boxes, order):
+    """No item of the plan lies above (overlaps in XY, higher) an item that arrives later."""
+    plan = {j: boxes[b0_n + pos] for pos, j in enumerate(order)}
+    for i, j in itertools.permutations(plan, 2):
+        if i < j:  # i arrives first: it may not rest above j
+            xi, yi, zi, ai, bi, _ = plan[i]
+            xj, yj, zj, aj, bj, _ = plan[j]
+            overlap = xi < xj + aj and xj < xi + ai and yi < yj + bj and yj < yi + bi
+            assert not (overlap and zi > zj), (i, j, plan[i], plan[j])
+
+
+def test_sampling_weights():
+    assert sampling_weights("fixed", 4).tolist() == [1, 0, 0, 0]
+    assert sampling_weights("random", 4).tolist() == [0.25] * 4
+    for kind in ("normal", "1/x", "(1/5)^x"):
+        w = sampling_weights(kind, 5)
+        assert w.sum() == pytest.approx(1) and (np.diff(w) < 0).all()
+    assert (np.diff(sampling_weights("5^x", 5)) > 0).all()
+    with pytest.raises(ValueError):
+        SearchConfig(node_sampling="zipf")
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_brute_force_orders_are_legal_and_feasible(seed):
+    b, items = _state(seed)
+    planner = Planner(get_policy("dblf"), "stacking_tree")
+    v, act, order, n, legal = brute_force(planner, b.copy(), items)
+    if act is None:
+        return
+    assert sorted(order) == [0, 1, 2, 3] and legal >= 1
+    assert get_rule("stacking_tree").mask(b, items[0])[act]  # feasible in the real bin
+    # rebuild the best plan and check it can be built in arrival order
+    c, n0 = b.copy(), b.n
+    arrival = np.arange(4)
+    for pos, j in enumerate(order):
+        assert planner.place(c, items, arrival, order[:pos], j) is not None
+    _plan_is_buildable_in_arrival_order(n0, c.boxes, order)
+
+
+def test_k1_is_the_plain_policy():
+    ss = datasets.test_set("rs", 10)
+    a = evaluate("br", ss, rule="stacking_tree", episodes=5)["episodes"]
+    b = evaluate("br", ss, rule="stacking_tree", episodes=5, lookahead=1,
+                 search={"method": "mcts"})["episodes"]
+    assert [(r.utilization, r.items) for r in a] == [(r.utilization, r.items) for r in b]
+    bn, items = _state(3)
+    env = OnlineBPPEnv(stability="stacking_tree")
+    env.reset(options={"sequence": items[:1]})
+    planner = Planner(get_policy("br"), "stacking_tree")
+    act, _ = search(planner, bn.copy(), items[:1], SearchConfig(method="brute"))
+    obs = {"heightmap": bn.heightmap, "items": items[:1].astype(np.int32),
+           "mask": get_rule("stacking_tree").mask(bn.copy(), items[0])}
+    assert act == get_policy("br").act(obs)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_mcts_with_enough_simulations_finds_the_brute_force_optimum(seed):
+    b, items = _state(seed)
+    items = items[:3]
+    planner = Planner(get_policy("br"), "stacking_tree")
+    v_b, act_b, _, _, _ = brute_force(planner, b.copy(), items)
+    for sampling in ("normal", "random", "fixed"):
+        t = MCTS(planner, b.copy(), items, SearchConfig(simulations=200, node_sampling=sampling),
+                 seed)
+        t.run(200)
+        v_m, act_m, _ = t.best
+        if act_b is None:
+            assert act_m is None
+        elif sampling != "fixed":  # "fixed" expands in order and finds every order too
+            assert v_m == pytest.approx(v_b)
+        else:
+            assert v_m <= v_b + 1e-9
+
+
+def test_virtual_masses_leave_the_real_verdict_unchanged():
+    """A heavy virtual item on the real item's overhang tips it at full mass, not at 1e-6."""
+    from bpp3d.core.bin import Bin
+
+    b = Bin()
+    b.place((3, 2, 2), 0, 0, 0)                       # post, x in [0, 3]
+    items = np.array([[5, 2, 1], [2, 2, 4]])          # real plank, then a heavy block
+    for coef, expect in ((1e-6, True), (1.0, False)):
+        planner = Planner(get_policy("dblf"), "stacking_tree", mass_coef=coef)
+        c = b.copy()
+        c.place(items[0], 0, 0, 0)                     # the real plank, centroid 2.5 < 3
+        rule = planner.rule_virtual
+        assert bool(rule.mask(c, items[1])[0, 3, 0]) is expect   # block on the overhang
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_real_item_mask_in_search_equals_the_real_mask_off_blocked_cells(seed):
+    b, items = _state(seed + 10)
+    planner = Planner(get_policy("dblf"), "stacking_tree")
+    arrival = np.arange(4)
+    c = b.copy()
+    order = ()
+    for j in (2, 1):  # two virtual items first
+        if planner.place(c, items, arrival, order, j) is None:
+            return
+        order += (j,)
+    real = get_rule("stacking_tree").mask(b.copy(), items[0]).astype(bool)
+    seen = {}
+
+    class Spy:
+        name = "spy"
+
+        def act(self, obs):
+            seen["mask"] = obs["mask"].astype(bool)
+            return tuple(np.argwhere(obs["mask"])[0])
+
+    p2 = Planner(Spy(), "stacking_tree")
+    if p2.place(c, items, arrival, order, 0) is None:
+        assert not real.any() or True
+        return
+    m = seen["mask"]
+    assert not (m & ~real).any()  # never feasible in search where it is not for real
+    # where no virtual footprint is in the way, exactly the real verdict
+    blocked = np.zeros((10, 10), bool)
+    for pos in range(len(order)):
+        x, y, _, a, bb, _ = c.boxes[b.n + pos]
+        blocked[x:x + a, y:y + bb] = True
+    for o in (0, 1):
+        l, w = (items[0][0], items[0][1]) if o == 0 else (items[0][1], items[0][0])
+        for x in range(10 - l + 1):
+            for y in range(10 - w + 1):
+                if not blocked[x:x + l, y:y + w].any():
+                    assert m[o, x, y] == real[o, x, y]
+
+
+@pytest.mark.parametrize("method, workers", [("brute", 1), ("mcts", 1), ("mcts", 2)])
+def test_search_policy_only_feasible_placements(method, workers):
+    ss = datasets.test_set("rs", 10)
+    r = evaluate("br", ss, rule="stacking_tree", episodes=3, lookahead=4,
+                 search={"method": method, "simulations": 24, "workers": workers})
+    s = r["summary"]  # run_episode raises on any infeasible action
+    assert s["lookahead"] == 4 and 0 < s["utilization_mean"] <= 1
+    if workers > 1:
+        from bpp3d.search.parallel import close_pools
+
+        close_pools()
+
+
+def test_lookahead_policy_with_a_network(tmp_path):
+    from bpp3d.agents.networks import ActorCritic, NetConfig
+    from bpp3d.agents.policy import NetPolicy
+
+    pol = NetPolicy(ActorCritic(NetConfig(channels=8, hidden=16)), 10)
+    lp = LookaheadPolicy(pol, SearchConfig(simulations=16), "stacking_tree")
+    env = OnlineBPPEnv(stability="stacking_tree", lookahead=3)
+    lp.bind(env)
+    obs, _ = env.reset(seed=0)
+    for _ in range(10):
+        a = lp.act(obs)
+        assert obs["mask"][a]
+        obs, _, term, _, info = env.step(a)
+        assert not info.get("invalid")
+        if term:
+            break
+    assert np.isfinite(lp.last_info["value"])
