@@ -118,7 +118,9 @@ def sample_candidates(seqset, n_samples: int, checker, rules, seed: int = 0,
         item = np.asarray(obs["items"][0])
         z = np.empty((2, b.L, b.W), dtype=np.int32)
         free = none.mask(b, item, z_out=z)  # the mask also gives each LP's height
-        cand = [(int(o), int(x), int(y)) for o, x, y in np.argwhere(free & (z > 0))]
+        # a square item's two orientations are one placement: count it once
+        cand = [(int(o), int(x), int(y)) for o, x, y in np.argwhere(free & (z > 0))
+                if not (o == 1 and item[0] == item[1])]
         if not cand:
             continue
         sc = checker.scene(b)
