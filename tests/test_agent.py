@@ -42,6 +42,16 @@ def test_masked_sampling_never_infeasible(rng):
             assert mk[np.arange(len(a)), a[:, 0], a[:, 1], a[:, 2]].all()
 
 
+@pytest.mark.parametrize("cond", [True, False])
+def test_fast_greedy_is_the_mode(rng, cond):
+    torch.manual_seed(1)
+    net = ActorCritic(NetConfig(conditional=cond))
+    hm, it, mk = batch(rng)
+    s, m = state_tensor(hm, it, mk, 10), torch.as_tensor(mk, dtype=torch.bool)
+    with torch.no_grad():
+        assert torch.equal(net.greedy(s, m), net(s, m, greedy=True)["action"])
+
+
 def test_logp_of_given_action_matches_sampling(rng):
     torch.manual_seed(1)
     net = ActorCritic(NetConfig())
