@@ -66,6 +66,10 @@ def _policy(name, seed: int, rule: str, search: dict | None):
 
 def _run_chunk(args) -> list[EpisodeResult]:
     policy_name, seqset, indices, bin_size, rule, seed, record, lookahead, search = args
+    import sys
+
+    if "torch" in sys.modules:  # one decision at a time: intra-op threads only contend
+        sys.modules["torch"].set_num_threads(1)
     env = OnlineBPPEnv(bin_size=bin_size, stability=rule, lookahead=lookahead)
     from bpp3d.env.generator import sequence_with_volumes
 
