@@ -66,10 +66,6 @@ def _policy(name, seed: int, rule: str, search: dict | None):
 
 def _run_chunk(args) -> list[EpisodeResult]:
     policy_name, seqset, indices, bin_size, rule, seed, record, lookahead, search = args
-    import sys
-
-    if "torch" in sys.modules:  # one decision at a time: intra-op threads only contend
-        sys.modules["torch"].set_num_threads(1)
     env = OnlineBPPEnv(bin_size=bin_size, stability=rule, lookahead=lookahead)
     from bpp3d.env.generator import sequence_with_volumes
 
@@ -80,6 +76,10 @@ def _run_chunk(args) -> list[EpisodeResult]:
         seq, vol = sequence_with_volumes(seqset, indices[0])
         n = max(3, lookahead + 2)
         run_episode(env, _policy(policy_name, seed, rule, search), seq[:n], vol[:n])
+    import sys
+
+    if "torch" in sys.modules:  # a model policy: one tiny forward pass a decision, so
+        sys.modules["torch"].set_num_threads(1)  # intra-op threads only contend
     out = []
     for i in indices:
         policy = _policy(policy_name, seed + i, rule, search)
