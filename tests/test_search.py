@@ -182,3 +182,25 @@ def test_lookahead_policy_with_a_network(tmp_path):
         if term:
             break
     assert np.isfinite(lp.last_info["value"])
+
+
+def test_env_reorder_swaps_the_current_item():
+    env = OnlineBPPEnv(stability="stacking_tree", lookahead=3)
+    seq = np.array([[2, 2, 2], [3, 1, 2], [1, 4, 1], [2, 2, 1]])
+    obs, _ = env.reset(options={"sequence": seq})
+    obs = env.reorder(2)
+    assert obs["items"].tolist() == [[1, 4, 1], [3, 1, 2], [2, 2, 2]]
+    assert (obs["mask"] == get_rule("stacking_tree").mask(env.state.bin, [1, 4, 1])).all()
+    with pytest.raises(ValueError):
+        env.reorder(3)
+
+
+def test_bph_reorder():
+    ss = datasets.test_set("rs", 10)
+    plain = evaluate("bph", ss, rule="stacking_tree", episodes=4)["episodes"]
+    k1 = evaluate("bph", ss, rule="stacking_tree", episodes=4, reorder=True)["episodes"]
+    assert [(r.utilization, r.items) for r in plain] == [(r.utilization, r.items) for r in k1]
+    k4 = evaluate("bph", ss, rule="stacking_tree", episodes=4, lookahead=4, reorder=True)
+    assert k4["summary"]["policy"] == "bph-reorder"  # every placement was feasible (else raise)
+    with pytest.raises(ValueError, match="OnlineBPH"):
+        evaluate("br", ss, episodes=1, reorder=True)

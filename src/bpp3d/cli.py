@@ -110,6 +110,8 @@ def evaluate(
                                        help="root-parallel MCTS processes"),
     node_sampling: str = typer.Option("normal", "--node-sampling",
                                       help="normal | random | 1/x | 5^x | (1/5)^x | fixed"),
+    reorder: bool = typer.Option(False, "--reorder", help="with --policy bph: place any of the "
+                                 "k visible items (BPP-k with re-ordering)"),
     nonunit: bool = typer.Option(False, "--nonunit"),
     save_placements: Optional[Path] = typer.Option(None, "--save-placements"),
     json_out: Optional[Path] = typer.Option(None, "--json"),
@@ -127,7 +129,10 @@ def evaluate(
         get_policy(policy)
         get_rule(stability)
         spec = None
-        if search is not None or lookahead > 1:
+        if reorder and (policy != "bph" or search is not None):
+            raise UserError("--reorder is OnlineBPH's setting: use --policy bph --reorder "
+                            "(without --search)")
+        if not reorder and (search is not None or lookahead > 1):
             from bpp3d.search.lookahead import SearchConfig
 
             spec = {"method": search or "mcts", "simulations": simulations,
@@ -141,7 +146,7 @@ def evaluate(
             task = prog.add_task(f"{policy} on {dataset}", total=n)
             res = run_eval(policy, ss, rule=stability, episodes=n, seed=seed, workers=workers,
                            record=save_placements is not None, ray_address=ray,
-                           lookahead=lookahead, search=spec,
+                           lookahead=lookahead, search=spec, reorder=reorder,
                            progress=lambda k: prog.advance(task, k))
         s = res["summary"]
         s["dataset"] = dataset

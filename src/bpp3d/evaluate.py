@@ -26,20 +26,31 @@ class EpisodeResult:
 
 
 def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False) -> EpisodeResult:
-    """Pack one sequence. A decision's time is the item's mask computation plus ``act``."""
+    """Pack one sequence. A decision's time is the item's mask computation plus ``act``.
+
+    A policy with ``reorders = True`` (BPP-k with re-ordering) picks one of the visible items
+    and its placement by ``choose(obs, env)``; the episode then ends when no visible item
+    fits."""
     if hasattr(policy, "bind"):  # a search policy simulates on the env's own bin
         policy.bind(env)
     obs, info = env.reset(options={"sequence": seq, "volumes": vol})
     times = []
-    terminated = not obs["mask"].any()
+    reorders = getattr(policy, "reorders", False)
+    terminated = not reorders and not obs["mask"].any()
     while not terminated:
         t0 = time.perf_counter()
-        action = policy.act(obs)
+        if reorders:
+            j, action = policy.choose(obs, env)
+            if j is None:
+                break
+            obs = env.reorder(j)
+        else:
+            action = policy.act(obs)
         times.append((time.perf_counter() - t0) * 1e3 + env.mask_ms)
         obs, _, terminated, truncated, info = env.step(action)
         if info.get("invalid"):
             raise RuntimeError(f"policy {policy.name!r} chose an infeasible action {action}")
-        terminated = terminated or truncated
+        terminated = (env.state.done if reorders else terminated) or truncated
     placements = [p.to_dict() for p in env.state.bin.placements()] if record else []
     for p in placements:
         p.pop("mass", None)
@@ -53,6 +64,10 @@ _SEARCH_POLICIES: dict = {}
 def _policy(name, seed: int, rule: str, search: dict | None):
     """The episode's policy; a lookahead search wraps one base policy per process (its worker
     pool, if any, is kept), reset per episode."""
+    if name == "bph-reorder":
+        from bpp3d.agents.heuristics import ReorderBPH
+
+        return ReorderBPH()
     if not search:
         return get_policy(name, seed=seed)
     from bpp3d.search.lookahead import LookaheadPolicy, SearchConfig
@@ -96,16 +111,22 @@ def _run_chunk_ray(policy, seqset, *rest) -> list[EpisodeResult]:
 def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | None = None,
              seed: int = 0, workers: int = 1, record: bool = False, progress=None,
              ray_address: str | None = None, lookahead: int = 1,
-             search: dict | None = None) -> dict:
+             search: dict | None = None, reorder: bool = False) -> dict:
     """Evaluate ``policy`` on the first ``episodes`` sequences of ``seqset``: in this process,
     in ``workers`` local processes, or as tasks on the Ray cluster at ``ray_address``.
     ``lookahead`` k > 1 shows the policy the next k items; ``search`` (SearchConfig fields)
-    makes it decide by searching their virtual orders (section 3.4)."""
+    makes it decide by searching their virtual orders (section 3.4); ``reorder`` lets OnlineBPH
+    place any of the k items (``policy="bph"``)."""
     if search:
         from bpp3d.search.lookahead import SearchConfig
 
         SearchConfig(**search)  # fail early on bad options
     get_policy(policy, seed=seed)  # fail early on an unknown name
+    if reorder:  # BPP-k with re-ordering: OnlineBPH's relaxed setting
+        if policy != "bph" or search:
+            raise ValueError("re-ordering is OnlineBPH's setting: use --policy bph --reorder "
+                             "(without --search)")
+        policy = "bph-reorder"
     n = len(seqset) if episodes is None else min(int(episodes), len(seqset))
     if n <= 0:
         raise ValueError("nothing to evaluate: 0 episodes")

@@ -177,6 +177,11 @@ class OnlineBPH(Policy):
     name = "bph"
 
     def act(self, obs):
+        return self.best(obs)[1]
+
+    def best(self, obs):
+        """(key, action): the chosen LP and its sort key (z, x, y, margin, o); key None when
+        no corner point exists (the action is then DBL's)."""
         hm = obs["heightmap"]
         L, W = hm.shape
         cands = _candidates(obs)
@@ -199,8 +204,45 @@ class OnlineBPH(Policy):
                 if best_key is None or key < best_key:
                     best, best_key = (o, x, y), key
         if best is None:
-            return DBLF().act(obs)
-        return best
+            return None, DBLF().act(obs)
+        return best_key, best
+
+
+class ReorderBPH(Policy):
+    """OnlineBPH allowed to pick any of the k visible items (Ha et al. 2017's BPP-k, the
+    comparison of section 5.6): empty spaces deepest-bottom-left first, then the item that
+    fits best there. ``choose`` needs the environment (masks of the other items)."""
+
+    name = "bph-reorder"
+    reorders = True
+
+    def __init__(self):
+        self._bph = OnlineBPH()
+
+    def choose(self, obs, env):
+        """(j, action) for the best visible item j, or (None, None) when none fits."""
+        items = np.asarray(obs["items"])
+        best = None
+        for j in range(len(items)):
+            if not items[j].any():
+                break
+            if j == 0:
+                mask = obs["mask"]
+            else:
+                mask = env.rule.mask(env.state.bin, items[j])
+                if not mask.any():
+                    continue
+            if not mask.any():
+                continue
+            o = {"heightmap": obs["heightmap"], "items": items[j:j + 1], "mask": mask}
+            key, act = self._bph.best(o)
+            key = (1, 0, 0, 0, 0) if key is None else (0,) + tuple(key)  # corners before DBL
+            if best is None or key + (j,) < best[0]:
+                best = (key + (j,), j, act)
+        return (None, None) if best is None else (best[1], best[2])
+
+    def act(self, obs):  # without re-ordering it is OnlineBPH
+        return self._bph.act(obs)
 
 
 class LSAH(Policy):

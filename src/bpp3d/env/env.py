@@ -123,6 +123,22 @@ class OnlineBPPEnv(gym.Env):
         reward = self.reward_fn(vol, s.bin.heightmap, self.H, s.mask)
         return self._obs(), reward, terminated, False, self._info()
 
+    def reorder(self, j: int) -> dict[str, np.ndarray]:
+        """BPP-k *with* re-ordering (the relaxed setting OnlineBPH is compared in, section
+        5.6): make the j-th visible item the current one (swapping it with the current item)
+        and return the new observation. The paper's own planner never calls this."""
+        s = self.state
+        if s is None:
+            raise RuntimeError("call reset() before reorder()")
+        if not 0 <= j < min(self.k, len(s.sequence) - s.index):
+            raise ValueError(f"item {j} is not visible (k = {self.k})")
+        if j:
+            a, b = s.index, s.index + j
+            s.sequence[[a, b]] = s.sequence[[b, a]]
+            s.volumes[[a, b]] = s.volumes[[b, a]]
+            self._update_mask()
+        return self._obs()
+
     def action_masks(self) -> np.ndarray:
         """Per-dimension masks for sb3-contrib's MultiDiscrete convention: [o | x | y]."""
         m = self.state.mask
