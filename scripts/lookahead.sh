@@ -19,11 +19,11 @@ for k in 2 3; do ev "brute-k$k" "$n" --lookahead $k --search brute; done
 ev mcts-k5 "$n" --lookahead 5 --search mcts --simulations 100
 ev mcts-k10 "$n" --lookahead 10 --search mcts --simulations 100
 ev mcts-k10-w2 "$n" --lookahead 10 --search mcts --simulations 100 --search-workers 2
-for k in 4 5; do ev "brute-k$k" "$n" --lookahead $k --search brute; done
-for k in 2 3; do ev "mcts-k$k" "$n" --lookahead $k --search mcts --simulations 100; done
 half=$(( (n + 1) / 2 ))
 ev mcts-k10-normal-half "$half" --lookahead 10 --search mcts --simulations 100
-for s in random 1/x "5^x" "(1/5)^x" fixed; do
+for s in fixed random 1/x "(1/5)^x" "5^x"; do
   ev "mcts-k10-$(echo "$s" | tr -d '()/^')-half" "$half" --lookahead 10 --search mcts \
     --simulations 100 --node-sampling "$s"
 done
+for k in 4 5; do ev "brute-k$k" "$n" --lookahead $k --search brute; done
+for k in 2 3; do ev "mcts-k$k" "$n" --lookahead $k --search mcts --simulations 100; done

@@ -11,12 +11,13 @@ for f in sorted(Path(sys.argv[1]).glob("*.json")):
     se = s.get("search") or {}
     rows.append((s.get("lookahead", 1), f.stem, se.get("method", "–"), se.get("simulations", "–"),
                  se.get("workers", "–"), se.get("node_sampling", "–"), s))
-print("| run | k | search | simulations | workers | node sampling | utilization % | items "
+print("| run | policy | k | search | simulations | workers | node sampling | utilization % | items "
       "| decision ms (median / p99) | episodes |")
-print("|---|---|---|---|---|---|---|---|---|---|")
+print("|---|---|---|---|---|---|---|---|---|---|---|")
 for k, name, m, sims, w, ns, s in sorted(rows, key=lambda r: (r[0], r[1])):
     if m == "brute":
         sims = w = ns = "–"
-    print(f"| {name} | {k} | {m} | {sims} | {w} | {ns} | {100 * s['utilization_mean']:.1f} "
+    pol = "bph (re-ordering)" if s["policy"] == "bph-reorder" else "model"
+    print(f"| {name} | {pol} | {k} | {m} | {sims} | {w} | {ns} | {100 * s['utilization_mean']:.1f} "
           f"| {s['items_mean']:.1f} | {s['decision_ms_median']:.0f} / {s['decision_ms_p99']:.0f} "
           f"| {s['episodes']} |")

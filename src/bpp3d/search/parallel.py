@@ -19,7 +19,12 @@ _POOLS: dict = {}
 
 
 def _serve(conn, policy, rule, mass_coef, alpha) -> None:
+    import sys
+
     from bpp3d.search.lookahead import MCTS, Planner
+
+    if "torch" in sys.modules:  # W workers on W cores: intra-op threads would oversubscribe
+        sys.modules["torch"].set_num_threads(1)
 
     planner = Planner(policy, rule, mass_coef, alpha)
     tree, base = None, {}
