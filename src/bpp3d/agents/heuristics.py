@@ -228,10 +228,9 @@ class ReorderBPH(Policy):
                 break
             if j == 0:
                 mask = obs["mask"]
-            else:
-                mask = env.rule.mask(env.state.bin, items[j])
-                if not mask.any():
-                    continue
+            else:  # the env's own rule and mass, so the env agrees after reorder(j)
+                st = env.state
+                mask = env.rule.mask(st.bin, items[j], mass=float(st.volumes[st.index + j]))
             if not mask.any():
                 continue
             o = {"heightmap": obs["heightmap"], "items": items[j:j + 1], "mask": mask}
