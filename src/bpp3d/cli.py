@@ -129,10 +129,7 @@ def evaluate(
         get_policy(policy)
         get_rule(stability)
         spec = None
-        if reorder and (policy != "bph" or search is not None):
-            raise UserError("--reorder is OnlineBPH's setting: use --policy bph --reorder "
-                            "(without --search)")
-        if not reorder and (search is not None or lookahead > 1):
+        if search is not None or (lookahead > 1 and not reorder):  # evaluate() checks --reorder
             from bpp3d.search.lookahead import SearchConfig
 
             spec = {"method": search or "mcts", "simulations": simulations,

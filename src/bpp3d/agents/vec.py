@@ -136,19 +136,11 @@ class ProcessBatchEnv(_Remote):
     is safe). Same interface; the same envs give the same trajectories as in-process."""
 
     def __init__(self, batch: BatchEnv, workers: int):
-        import multiprocessing as mp
+        from bpp3d import workers as W
 
-        ctx = mp.get_context("spawn")
         shards = batch.split(max(1, min(workers, batch.n)))
         self.n, self.sizes = batch.n, [s.n for s in shards]
-        self._conns, self._procs = [], []
-        for s in shards:
-            a, b = ctx.Pipe()
-            p = ctx.Process(target=_worker, args=(b, s), daemon=True)
-            p.start()
-            b.close()
-            self._conns.append(a)
-            self._procs.append(p)
+        self._conns, self._procs = W.spawn(_worker, [(s,) for s in shards])
         self._obs = self._cat_obs(self._call("obs"))
 
     def _call(self, cmd, args=None):
@@ -160,14 +152,9 @@ class ProcessBatchEnv(_Remote):
         return self._call("step", actions)
 
     def close(self) -> None:
-        for c, p in zip(self._conns, self._procs):
-            try:
-                c.send(("close", None))
-            except (BrokenPipeError, OSError):
-                pass
-            p.join(timeout=5)
-            if p.is_alive():
-                p.terminate()
+        from bpp3d import workers as W
+
+        W.stop(self._conns, self._procs, ("close", None))
         self._conns, self._procs = [], []
 
 
@@ -215,12 +202,16 @@ class RayUnavailable(OSError):
     """Ray is not installed, or the cluster cannot be reached (a one-line CLI error)."""
 
 
+def _host_port(address: str) -> tuple[str, str]:
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    return host, port
+
+
 def _reachable(address: str, timeout: float = 5.0) -> None:
     """Fail fast when nothing listens at ``host:port`` (ray.init would retry for minutes)."""
     import socket
 
-    hostport = address.removeprefix("ray://")
-    host, _, port = hostport.rpartition(":")
+    host, port = _host_port(address)
     if not host or not port.isdigit():
         raise RayUnavailable(f"bad Ray address {address!r}; use HOST:PORT or 'local'")
     try:
@@ -235,8 +226,7 @@ def ray_init(address: str):
     one bound to 127.0.0.1 with its files in a temp folder); a clear error without Ray."""
     import os
 
-    host = address.rsplit(":", 1)[0].removeprefix("ray://")
-    loopback = address == "local" or host in ("127.0.0.1", "localhost")
+    loopback = address == "local" or _host_port(address)[0] in ("127.0.0.1", "localhost")
     if loopback:  # Ray otherwise swaps the loopback address for the machine's network address
         os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     try:

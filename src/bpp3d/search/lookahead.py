@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bpp3d.agents.heuristics import Policy
 from bpp3d.core.bin import Bin
 from bpp3d.stability.rules import Rule, get_rule
 
@@ -284,10 +285,9 @@ class MCTS:
         while True:
             if len(node.order) == self.k:
                 break
-            live = [j for j in node.untried]
-            if live:
+            if node.untried:
                 unselected = [j for j in range(self.k) if j not in node.order]
-                j = self._sample(live, unselected)
+                j = self._sample(node.untried, unselected)
                 node.untried.remove(j)
                 child = self._expand(node, j)
                 path.append(child)
@@ -354,8 +354,6 @@ def search(planner: Planner, b: Bin, items: np.ndarray, cfg: SearchConfig, seed:
 # ---------------------------------------------------------------------------------------------
 # as a policy
 # ---------------------------------------------------------------------------------------------
-from bpp3d.agents.heuristics import Policy  # noqa: E402
-
 
 class LookaheadPolicy(Policy):
     """A base policy made BPP-k by searching virtual orders of the visible items. Needs the

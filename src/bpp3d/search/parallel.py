@@ -11,7 +11,6 @@ decisions (``close_pools`` ends them).
 from __future__ import annotations
 
 import math
-import multiprocessing as mp
 
 import numpy as np
 
@@ -53,34 +52,22 @@ def _serve(conn, policy, rule, mass_coef, alpha) -> None:
 
 class _Pool:
     def __init__(self, workers: int, policy, rule, mass_coef: float, alpha: float):
-        ctx = mp.get_context("spawn")
-        self.conns, self.procs = [], []
-        for _ in range(workers):
-            a, b = ctx.Pipe()
-            p = ctx.Process(target=_serve, args=(b, policy, rule, mass_coef, alpha), daemon=True)
-            p.start()
-            b.close()
-            self.conns.append(a)
-            self.procs.append(p)
+        from bpp3d import workers as W
+
+        self.conns, self.procs = W.spawn(_serve, [(policy, rule, mass_coef, alpha)] * workers)
 
     def close(self) -> None:
-        for c, p in zip(self.conns, self.procs):
-            try:
-                c.send(("close",))
-            except (BrokenPipeError, OSError):
-                pass
-            p.join(timeout=5)
-            if p.is_alive():
-                p.terminate()
+        from bpp3d import workers as W
+
+        W.stop(self.conns, self.procs, ("close",))
 
 
 def _pool(planner, workers: int) -> _Pool:
     key = (id(planner.policy), repr(planner.rule_real), planner.mass_coef, planner.alpha, workers)
     pool = _POOLS.get(key)
     if pool is None:
-        rule = planner.rule_real
-        pool = _POOLS[key] = _Pool(workers, planner.policy, rule, planner.mass_coef,
-                                   planner.alpha)
+        pool = _POOLS[key] = _Pool(workers, planner.policy, planner.rule_real,
+                                   planner.mass_coef, planner.alpha)
     return pool
 
 
