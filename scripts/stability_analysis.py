@@ -9,6 +9,9 @@
       among the items under it, what physics saw move
   scripts/stability_analysis.py relabel CASES.jsonl '{"pos_tol": 0.5}' [--n 600]
       labels again with other PhysicsChecker settings and compares the rules
+  scripts/stability_analysis.py convergence CASES.jsonl [--n 2000]
+      labels again at 240 Hz, 960 Hz (the default) and 960 Hz with 200 solver iterations, all
+      with the default tolerances: how many labels change, and the tilt of stable candidates
   scripts/stability_analysis.py packing [--rule stacking_tree] [--episodes 60]
       DBLF on RS test bins under RULE; for each bin physics rejects, the margins at the
       first unstable placement
@@ -123,6 +126,34 @@ def cmd_relabel(a):
                   f"FU {np.sum(~v & ph)}")
 
 
+def _labels(cases, **settings):
+    from bpp3d.stability.physics import PhysicsChecker
+
+    out, last, sc = [], None, None
+    with PhysicsChecker(**settings) as ck:
+        for c in cases:
+            key = json.dumps(c["boxes"])
+            if key != last:
+                sc, last = ck.scene(build(c)), key
+            lab = sc.label((np.array(c["item"]), c["o"], c["x"], c["y"]))
+            out.append((lab.stable, lab.max_tilt_deg))
+    return np.array([s for s, _ in out]), np.array([t for _, t in out])
+
+
+def cmd_convergence(a):
+    cases = load_cases(a.cases)[: a.n]
+    lab240, _ = _labels(cases, time_step=1 / 240, settle_steps=480, check_every=8, min_steps=32)
+    lab960, tilt = _labels(cases)
+    lab200, _ = _labels(cases, solver_iterations=200)
+    print(f"{len(cases)} candidates: 240 Hz vs 960 Hz: {np.sum(lab240 != lab960)} labels differ; "
+          f"960 Hz vs 960 Hz with 200 iterations: {np.sum(lab960 != lab200)}")
+    # tilt of the candidates that stay put, without the tilt test (any tilt up to 5°)
+    st5, tilt5 = _labels(cases, tilt_tol_deg=5.0)
+    print(f"tilt of candidates stable at 960 Hz: 99th percentile {np.percentile(tilt[lab960], 99):.2f}°, "
+          f"max {tilt[lab960].max():.2f}°; candidates tilting 1-5° (stable but for the tilt "
+          f"test): {int(np.sum(st5 & (tilt5 > 1)))}")
+
+
 def cmd_packing(a):
     from bpp3d.agents.registry import get_policy
     from bpp3d.core import datasets
@@ -166,11 +197,14 @@ def main():
     p.add_argument("cases")
     p.add_argument("settings")
     p.add_argument("--n", type=int, default=600)
+    p = sub.add_parser("convergence")
+    p.add_argument("cases")
+    p.add_argument("--n", type=int, default=2000)
     p = sub.add_parser("packing")
     p.add_argument("--rule", default="stacking_tree")
     p.add_argument("--episodes", type=int, default=60)
     a = ap.parse_args()
-    {"sweep": cmd_sweep, "explain": cmd_explain, "relabel": cmd_relabel,
+    {"sweep": cmd_sweep, "explain": cmd_explain, "relabel": cmd_relabel, "convergence": cmd_convergence,
      "packing": cmd_packing}[a.cmd](a)
 
 
