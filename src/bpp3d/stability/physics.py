@@ -275,10 +275,11 @@ class PhysicsChecker:
     Bullet's slow creep of stacks on narrow supports (~0.01 cell/s) from piling up.
 
     Time step 1/960 s, a quarter of pybullet's default: at 240 Hz loaded stacks on narrow
-    supports sag and lean by solver error (10 of 2000 audit labels change going to 960 Hz;
-    1 more changes going on to 200 solver iterations, so 960 Hz with the default 50 is
-    converged). Tolerances: ``pos_tol=0.25`` cell and ``tilt_tol_deg=1``. Items physics keeps
-    where they were put tilt < 0.6° (99th percentile of 2000 audit candidates); a box that
+    supports sag and lean by solver error (15 of 2000 audit labels change going to 960 Hz,
+    none going on to 200 solver iterations, so 960 Hz with the default 50 is converged:
+    ``scripts/stability_analysis.py convergence``). Tolerances: ``pos_tol=0.25`` cell and
+    ``tilt_tol_deg=1``. Items physics keeps where they were put tilt 0.2° (99th percentile
+    of 2000 audit candidates); a box that
     tilts more has tipped and come to rest leaning on a neighbour — not the pose the robot
     placed, and not a support the height map (or the paper's model) knows of.
     """
