@@ -224,6 +224,11 @@ def train(
                                      help="decomposed | unified (one 2·L·W head) | continuous"),
     out: Path = typer.Option(..., "--out", help="run folder (checkpoints, TensorBoard logs)"),
     resume: bool = typer.Option(False, "--resume"),
+    init: Optional[Path] = typer.Option(None, "--init", help="start from this checkpoint's "
+                                        "weights (fine-tuning; a fresh optimizer)"),
+    kl_clip: float = typer.Option(1e-4, "--kl-clip", help="ACKTR trust region"),
+    anneal: bool = typer.Option(False, "--anneal", help="lr (and ACKTR's kl_clip) decay "
+                                "linearly to 0 over --steps"),
     rollout_workers: int = typer.Option(0, "--rollout-workers", min=0,
                                         help="worker processes for the envs (0: in-process)"),
     ray: Optional[str] = typer.Option(None, "--ray", help="Ray address: env shards and "
@@ -247,6 +252,8 @@ def train(
                             "unified or continuous")
         get_rule(stability)
         datasets.generate(dataset, 1, resolution, 0)  # validates the resolution
+        if init is not None and not init.is_file():
+            raise UserError(f"--init: no checkpoint at {init}")
         cfg = TrainConfig(dataset=dataset, resolution=resolution, algo=algo, steps=steps,
                           envs=envs, stability=stability, seed=seed, eval_every=eval_every,
                           checkpoint_every=eval_every, reward_beta=reward_beta,
@@ -254,6 +261,7 @@ def train(
                           omega=0.0 if no_einf else 0.01, psi=0.0 if no_entropy else 0.01,
                           action_space=action_space,
                           n_steps=n_steps, rollout_workers=rollout_workers, ray=ray or "",
+                          init=str(init) if init else "", anneal=anneal, kl_clip=kl_clip,
                           lr=lr if lr is not None else {"acktr": 0.25, "a2c": 7e-4,
                                                         "ppo": 2.5e-4}[algo])
         console = Console(stderr=True)
@@ -386,6 +394,111 @@ def audit_stability(
             write_atomic(str(cases_out), "".join(json.dumps(x) + "\n" for x in cases))
         if json_out is not None:
             write_atomic(str(json_out), json.dumps(res, indent=2) + "\n")
+    _run(go)
+
+
+@app.command()
+def serve(
+    policy: str = typer.Option("bph", "--policy", help="heuristic name, pretrained:NAME or a .pt"),
+    host: str = typer.Option("127.0.0.1", "--host"),
+    port: int = typer.Option(7755, "--port", min=0, max=65535, help="0: any free port"),
+    journal: Optional[Path] = typer.Option(None, "--journal", help="SQLite journal: open "
+                                           "pallets survive a restart"),
+    token: Optional[str] = typer.Option(None, "--token", help="required in every request"),
+    stability: str = typer.Option("stacking_tree", "--stability"),
+    search: str = typer.Option("mcts", "--search", help="BPP-k requests: mcts | brute | none"),
+    simulations: int = typer.Option(100, "--simulations", min=1),
+    tol_cm: float = typer.Option(1.0, "--tol-cm", min=0.0, help="pose and size tolerance"),
+):
+    """The planning terminal of a robot cell (section 4.1): NDJSON over TCP (docs/protocol.md)."""
+    def go():
+        import asyncio
+
+        from bpp3d.service.server import PlanningService, is_loopback, serve as run_serve
+
+        if not is_loopback(host) and not token:
+            raise UserError(f"refusing to listen on non-loopback address {host} without "
+                            "--token")
+        if search not in ("mcts", "brute", "none"):
+            raise UserError(f"unknown search {search!r}; choose mcts, brute or none")
+        cfg = None
+        if search != "none":
+            from bpp3d.search.lookahead import SearchConfig
+
+            cfg = SearchConfig(method=search, simulations=simulations)
+        if journal is not None and journal.is_dir():
+            raise UserError(f"journal {journal} is a directory")
+        svc = PlanningService(policy, stability, str(journal) if journal else None, token,
+                              cfg, tol_cm)
+        svc.warm_up()
+
+        def ready(p):
+            typer.echo(f"bpp3d planning service on {host}:{p} · policy {policy} · "
+                       f"{stability} · {svc.resumed} pallet(s) resumed", err=True)
+            typer.echo(f"listening {p}")
+            sys.stdout.flush()
+
+        try:
+            asyncio.run(run_serve(svc, host, port, ready))
+        finally:
+            svc.close()
+    _run(go)
+
+
+@app.command()
+def cell(
+    server: str = typer.Option("127.0.0.1:7755", "--server", help="HOST:PORT of bpp3d serve"),
+    dataset: str = typer.Option("rs", "--dataset", help="rs | cut1 | cut2"),
+    episodes: int = typer.Option(20, "--episodes", min=1),
+    bin_cm: float = typer.Option(100.0, "--bin-cm", help="pallet side (a cube)"),
+    cell_cm: Optional[float] = typer.Option(None, "--cell-cm", help="planning grid cell; "
+                                            "default: the server policy's grid, else bin/10"),
+    lookahead: int = typer.Option(1, "--lookahead", min=1, help="boxes the camera sees"),
+    drift_cm: float = typer.Option(0.0, "--drift-cm", min=0.0),
+    drift_prob: float = typer.Option(0.0, "--drift-prob", min=0.0, max=1.0),
+    nonunit: bool = typer.Option(False, "--nonunit", help="the non-unit item set (5.4)"),
+    seed: int = typer.Option(0, "--seed"),
+    entrance: str = typer.Option("+x", "--entrance", help="side the arm enters: ±x, ±y"),
+    physics: bool = typer.Option(True, "--physics/--no-physics",
+                                 help="Bullet check of every finished pallet"),
+    token: Optional[str] = typer.Option(None, "--token"),
+    json_out: Optional[Path] = typer.Option(None, "--json"),
+):
+    """A simulated cell: detection and robot terminals packing through a planning service."""
+    def go():
+        from bpp3d.core import datasets
+        from bpp3d.env.reward import ENTRANCES
+        from bpp3d.io import write_text_atomic
+        from bpp3d.service.cell import CellConfig, run_cell
+        from bpp3d.service.client import ServiceClient, ServiceError, parse_address
+
+        if dataset not in datasets.KINDS:
+            raise UserError(f"unknown dataset {dataset!r}; choose from {', '.join(datasets.KINDS)}")
+        if entrance not in ENTRANCES:
+            raise UserError(f"unknown entrance {entrance!r}; choose from {', '.join(ENTRANCES)}")
+        if bin_cm <= 0 or (cell_cm is not None and cell_cm <= 0):
+            raise UserError("--bin-cm and --cell-cm must be > 0")
+        _out(json_out)
+        host, port = parse_address(server)
+        cfg = CellConfig(dataset, episodes, bin_cm, cell_cm, lookahead, drift_cm, drift_prob,
+                         nonunit, seed, entrance, physics)
+        with ServiceClient(host, port, token) as c:
+            try:
+                res = run_cell(c, cfg, progress=lambda ep: typer.echo(
+                    f"  {100 * ep['utilization']:.1f}% · {ep['items']} items · "
+                    f"{ep['collisions']} collisions · stable {ep['stable']}", err=True))
+            except ServiceError as e:
+                raise UserError(f"planning service: {e}") from None
+        lat = res["latency_ms"]
+        typer.echo(f"{episodes} pallets: utilization {100 * res['utilization_mean']:.1f}% · "
+                   f"{res['items_mean']:.1f} items · collision rate "
+                   f"{100 * res['collision_rate']:.1f}% · physics-stable pallets "
+                   + (f"{100 * res['physics_stable_bins']:.0f}%" if physics else "n/a")
+                   + f" · latency median {lat['median']:.1f} ms, p99 {lat['p99']:.1f} ms · "
+                   f"size error {res['size_error_cm']['mean']:.2f} cm mean, "
+                   f"{res['size_error_cm']['max']:.2f} max")
+        if json_out is not None:
+            write_text_atomic(json_out, json.dumps(res, indent=1))
     _run(go)
 
 

@@ -300,8 +300,8 @@ class PhysicsChecker:
         self.pos_tol, self.tilt_tol_deg = float(pos_tol), float(tilt_tol_deg)
         self.walls, self.solver_iterations = bool(walls), int(solver_iterations)
         self.maximal_coordinates, self.margin = bool(maximal_coordinates), float(margin)
-        if not 0 <= edge_margin < 0.5:
-            raise ValueError("edge_margin must be in [0, 0.5) cells")
+        if not edge_margin >= 0:
+            raise ValueError("edge_margin must be ≥ 0 cells")
         self.edge_margin = max(float(edge_margin), self.margin)
         self.check_every, self.min_steps = max(1, int(check_every)), int(min_steps)
         self.rest_lin, self.rest_ang = float(rest_lin), float(rest_ang)
@@ -402,6 +402,7 @@ class PhysicsChecker:
         if s is None:
             p, cid = self._client()
             e, h, k = self.margin, self.edge_margin, self.cell_size
+            h = min(h, 0.49 * min(a, b))  # a box keeps a core however fine the grid
             s = p.createCollisionShape(p.GEOM_BOX, halfExtents=[(a / 2 - h) * k, (b / 2 - h) * k,
                                                                 (c / 2 - e) * k],
                                        physicsClientId=cid)

@@ -59,6 +59,8 @@ class TrainConfig:
     threads: int = 1
     rollout_workers: int = 0       # 0: envs stepped in this process; N: N worker processes
     ray: str = ""                  # Ray address: rollout shards and evaluation on the cluster
+    init: str = ""                 # start from this checkpoint's weights (a fine-tuning run)
+    anneal: bool = False           # lr and kl_clip decay linearly to 0 over `steps`
 
     def net(self) -> NetConfig:
         R = self.resolution
@@ -127,6 +129,13 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
         step, best, history = ck["state"]["step"], ck["state"]["best"], ck["state"]["history"]
         torch.set_rng_state(ck["state"]["torch_rng"])
         log(f"resumed from {ckpt} at step {step}")
+    elif cfg.init:
+        init = load_checkpoint(cfg.init)
+        if init["net"] != cfg.net().to_dict():
+            raise ValueError(f"{cfg.init}: its network {init['net']} is not this run's "
+                             f"{cfg.net().to_dict()}")
+        model.load_state_dict(init["model"])
+        log(f"weights from {cfg.init} (step {init['state']['step']})")
     R = cfg.resolution
     envs = _load_envs(out / "envs.pkl", step) if resume else None
     if envs is None:
@@ -158,6 +167,12 @@ def _loop(cfg, out, model, optimizer, envs, step, best, history, progress, log) 
     t_start = time.time()
     skipped = 0
     while step < cfg.steps:
+        if cfg.anneal and cfg.algo == "acktr":
+            frac = 1.0 - step / cfg.steps
+            optimizer.param_groups[0]["lr"] = cfg.lr * frac
+            optimizer.param_groups[0]["kl_clip"] = cfg.kl_clip * frac
+        elif cfg.anneal:
+            optimizer.param_groups[0]["lr"] = cfg.lr * (1.0 - step / cfg.steps)
         # ---- rollout: T steps of B envs --------------------------------------------------
         S, M, A, Rw, D = [], [], [], [], []
         for _ in range(T):

@@ -1,0 +1,272 @@
+"""A simulated palletizing cell around the planning service (sections 4.1, 5.4, 5.7).
+
+- **Detection terminal** (:class:`DepthCamera`): renders a top-down depth image of a box lying
+  on the conveyor at a random offset and yaw, with Gaussian depth noise and dropped pixels, and
+  measures the box from the image alone — segment the pixels above the belt, take the top
+  plane's depth for the height, the minimum-area rectangle of the top plane for length and
+  width. The true size never reaches the planner.
+- **Robot terminal** (:class:`Robot`): executes each plan with placement drift (with
+  probability ``p`` the box lands up to ``±d`` cm off target in x and y), drops it onto the
+  real pallet (:class:`World`, in cm), reports the reached pose, and checks its straight
+  approach from the entrance line for collisions with packed boxes.
+- :func:`run_cell` packs sequences through a server and reports utilization, items,
+  physics-checked stability (Bullet, on the real poses), collision rate, decision latency and
+  the detection's size error.
+
+Units are centimetres. On the real pallet lateral overlaps up to ``tol_cm`` (2.5 mm) count as
+touching: cartons give a little, and the physics model's 5 mm rounded edges absorb them. The
+server's pose tolerance (1 cm by default) covers that plus the detection's size error.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+# ------------------------------------------------------------------------------ detection
+@dataclass
+class DepthCamera:
+    """A depth camera ``distance_cm`` above the belt looking down, ``pixel_cm`` per pixel over
+    a ``field_cm`` square; noise ``noise_cm`` (std) per pixel, ``dropout`` of pixels lost."""
+
+    distance_cm: float = 150.0
+    field_cm: float = 80.0
+    pixel_cm: float = 0.25
+    noise_cm: float = 0.2
+    dropout: float = 0.01
+    max_yaw_deg: float = 15.0
+
+    def render(self, size_cm, rng: np.random.Generator) -> np.ndarray:
+        """Depth image (cm from the camera; NaN where a pixel was lost) of a box of true size
+        ``(l, w, h)`` lying on the belt, its ``l`` side roughly along the belt."""
+        l, w, h = (float(v) for v in size_cm)
+        n = int(round(self.field_cm / self.pixel_cm))
+        c = (np.arange(n) + 0.5) * self.pixel_cm - self.field_cm / 2
+        X, Y = np.meshgrid(c, c, indexing="ij")
+        yaw = math.radians(rng.uniform(-self.max_yaw_deg, self.max_yaw_deg))
+        reach = 0.5 * (abs(l * math.cos(yaw)) + abs(w * math.sin(yaw)))
+        slack = max(0.0, self.field_cm / 2 - reach - 1.0)
+        cx, cy = rng.uniform(-slack, slack, 2) * 0.5
+        u = (X - cx) * math.cos(yaw) + (Y - cy) * math.sin(yaw)
+        v = -(X - cx) * math.sin(yaw) + (Y - cy) * math.cos(yaw)
+        inside = (np.abs(u) <= l / 2) & (np.abs(v) <= w / 2)
+        depth = np.where(inside, self.distance_cm - h, self.distance_cm)
+        depth = depth + rng.normal(0.0, self.noise_cm, depth.shape)
+        depth[rng.random(depth.shape) < self.dropout] = np.nan
+        return depth
+
+    def measure(self, depth: np.ndarray) -> tuple[float, float, float]:
+        """(l, w, h) in cm from a depth image: ``l`` the side nearer the belt's direction."""
+        valid = np.isfinite(depth)
+        above = valid & (depth < self.distance_cm - 1.0)  # the belt, less 1 cm (5 σ)
+        if above.sum() < 16:
+            raise ValueError("no box in the depth image")
+        top = float(np.median(depth[above]))
+        plane = valid & (np.abs(depth - top) < max(1.0, 5 * self.noise_cm))
+        h = self.distance_cm - float(np.median(depth[plane]))
+        ij = np.argwhere(plane).astype(np.float64) * self.pixel_cm
+        pts = ij - ij.mean(axis=0)
+        # minimum-area rectangle over yaw ∈ [-45°, 45°): extents of the projected pixel centres
+        ang = np.radians(np.arange(-45.0, 45.0, 0.25))
+        cs, sn = np.cos(ang), np.sin(ang)
+        pu = np.outer(cs, pts[:, 0]) + np.outer(sn, pts[:, 1])
+        pv = -np.outer(sn, pts[:, 0]) + np.outer(cs, pts[:, 1])
+        eu = pu.max(axis=1) - pu.min(axis=1) + self.pixel_cm
+        ev = pv.max(axis=1) - pv.min(axis=1) + self.pixel_cm
+        k = int(np.argmin(eu * ev))
+        return float(eu[k]), float(ev[k]), float(h)
+
+
+# ------------------------------------------------------------------------------ the pallet
+@dataclass
+class World:
+    """The real pallet: boxes ``[x, y, z, a, b, c]`` in cm, as they came to rest."""
+
+    bin_cm: tuple[float, float, float]
+    tol_cm: float = 0.25
+    boxes: list = field(default_factory=list)
+
+    def drop(self, x: float, y: float, a: float, b: float) -> float:
+        """Resting height of a footprint lowered from above (lateral overlaps ≤ tol ignored)."""
+        z = 0.0
+        for bx in self.boxes:
+            if _ov(x, a, bx[0], bx[3]) > self.tol_cm and _ov(y, b, bx[1], bx[4]) > self.tol_cm:
+                z = max(z, bx[2] + bx[5])
+        return z
+
+    def collides(self, x, y, z, a, b, c, entrance: str = "+x") -> bool:
+        """Does the straight horizontal approach from the entrance side to the pose, at the
+        pose's height, cross a packed box?"""
+        L, W, _ = self.bin_cm
+        t = self.tol_cm
+        for bx in self.boxes:
+            if bx[2] + bx[5] <= z + t or bx[2] >= z + c - t:
+                continue  # below the box's bottom, or above its top
+            if entrance in ("+x", "-x"):
+                if _ov(y, b, bx[1], bx[4]) <= t:
+                    continue
+                lo, hi = (x, L) if entrance == "+x" else (0.0, x + a)
+                if _ov(lo, hi - lo, bx[0], bx[3]) > t:
+                    return True
+            else:
+                if _ov(x, a, bx[0], bx[3]) <= t:
+                    continue
+                lo, hi = (y, W) if entrance == "+y" else (0.0, y + b)
+                if _ov(lo, hi - lo, bx[1], bx[4]) > t:
+                    return True
+        return False
+
+    def add(self, x, y, z, a, b, c) -> None:
+        self.boxes.append([x, y, z, a, b, c])
+
+    @property
+    def utilization(self) -> float:
+        L, W, H = self.bin_cm
+        return sum(bx[3] * bx[4] * bx[5] for bx in self.boxes) / (L * W * H)
+
+
+def _ov(a0, la, b0, lb) -> float:
+    return min(a0 + la, b0 + lb) - max(a0, b0)
+
+
+@dataclass
+class Robot:
+    drift_cm: float = 0.0
+    drift_prob: float = 0.0
+    entrance: str = "+x"
+
+    def execute(self, world: World, plan: dict, true_item, rng: np.random.Generator):
+        """Place the true box as planned, with drift. Returns (pose, size, collided)."""
+        o = int(plan["orientation"])
+        l, w, h = (float(v) for v in true_item)
+        a, b = (l, w) if o == 0 else (w, l)
+        x, y = float(plan["pos_cm"][0]), float(plan["pos_cm"][1])
+        if self.drift_cm > 0 and rng.random() < self.drift_prob:
+            x += rng.uniform(-self.drift_cm, self.drift_cm)
+            y += rng.uniform(-self.drift_cm, self.drift_cm)
+        L, W, _ = world.bin_cm
+        x = round(min(max(x, 0.0), L - a), 1)  # the pallet's edge stops the box
+        y = round(min(max(y, 0.0), W - b), 1)
+        z = world.drop(x, y, a, b)
+        hit = world.collides(x, y, z, a, b, h, self.entrance)
+        world.add(x, y, z, a, b, h)
+        return (x, y, z), (a, b, h), hit
+
+
+# ------------------------------------------------------------------------------ the cell
+@dataclass
+class CellConfig:
+    dataset: str = "rs"
+    episodes: int = 20
+    bin_cm: float = 100.0
+    cell_cm: float | None = None      # None: the server policy's grid, else bin_cm / 10
+    lookahead: int = 1
+    drift_cm: float = 0.0
+    drift_prob: float = 0.0
+    nonunit: bool = False
+    seed: int = 0
+    entrance: str = "+x"
+    physics: bool = True
+    tol_cm: float = 0.25              # the real pallet's give (World)
+
+
+def sequences_cm(cfg: CellConfig) -> list[np.ndarray]:
+    """The boxes' true sizes in cm: the dataset generated on a 1 cm grid of the pallet."""
+    from bpp3d.core import datasets
+
+    side = int(round(cfg.bin_cm))
+    ss = datasets.generate(cfg.dataset, cfg.episodes, (side,) * 3, cfg.seed,
+                           nonunit=cfg.nonunit)
+    src = ss.true_sizes if ss.true_sizes is not None else ss.sequences
+    return [np.asarray(s, dtype=np.float64) for s in src]
+
+
+def physics_stable(world: World) -> bool:
+    """Bullet on the real poses (mm grid): every box stays put, placed one by one."""
+    from bpp3d.stability.physics import PhysicsChecker
+
+    boxes = np.array([[round(v * 10) for v in bx] for bx in world.boxes], dtype=np.int64)
+    if len(boxes) == 0:
+        return True
+    # the defaults' physical sizes at 10 cm cells, on a 1 mm grid: 2.5 cm position tolerance,
+    # 5 mm rounded edges, 0.1 mm vertical gap, 5 mm/s rest speed
+    with PhysicsChecker(cell_size=0.001, pos_tol=25.0, edge_margin=5.0, margin=0.1,
+                        rest_lin=5.0) as chk:
+        return chk.check(boxes).first_unstable is None
+
+
+def run_cell(client, cfg: CellConfig, progress=None, camera: DepthCamera | None = None,
+             record: bool = False) -> dict:
+    """Pack ``cfg.episodes`` sequences through the planning service behind ``client``."""
+    from bpp3d.service.client import ServiceError
+
+    camera = camera or DepthCamera()
+    robot = Robot(cfg.drift_cm, cfg.drift_prob, cfg.entrance)
+    hello = client.call("hello")
+    cell = cfg.cell_cm
+    if cell is None:
+        grid = hello.get("grid")
+        cell = cfg.bin_cm / (grid[0] if grid else 10)
+    rng = np.random.default_rng(cfg.seed)
+    episodes, rtts, server_ms, size_err = [], [], [], []
+    placements_out = []
+    for e, seq in enumerate(sequences_cm(cfg)):
+        pid = f"cell-{cfg.seed}-{e}-{time.monotonic_ns()}"
+        client.call("open", pallet=pid, bin_cm=[cfg.bin_cm] * 3, cell_cm=cell)
+        world = World((cfg.bin_cm,) * 3, cfg.tol_cm)
+        measured: list = []
+        collisions = 0
+        for i in range(len(seq)):
+            while len(measured) < min(len(seq), i + cfg.lookahead):  # boxes entering view
+                true = seq[len(measured)]
+                m = camera.measure(camera.render(true, rng))
+                measured.append([round(v, 2) for v in m])
+                size_err.append(np.abs(np.array(m) - true))
+            t0 = time.perf_counter()
+            try:
+                plan = client.call("plan", pallet=pid, items_cm=measured[i:i + cfg.lookahead])
+            except ServiceError as err:
+                if err.code == "no_fit":
+                    break
+                raise
+            rtts.append((time.perf_counter() - t0) * 1e3)
+            server_ms.append(plan["decision_ms"])
+            pos, size, hit = robot.execute(world, plan, seq[i], rng)
+            collisions += int(hit)
+            client.call("place", pallet=pid, item_cm=measured[i], pos_cm=list(pos),
+                        orientation=plan["orientation"], seq=i)
+        client.call("close", pallet=pid)
+        n = len(world.boxes)
+        ep = {"utilization": world.utilization, "items": n, "collisions": collisions,
+              "stable": physics_stable(world) if cfg.physics else None}
+        episodes.append(ep)
+        if record:
+            placements_out.append({"bin_cm": list(world.bin_cm), "boxes": world.boxes})
+        if progress:
+            progress(ep)
+    n_place = sum(ep["items"] for ep in episodes)
+    err = np.array(size_err) if size_err else np.zeros((1, 3))
+    out = {
+        "config": {k: v for k, v in cfg.__dict__.items()} | {"cell_cm": cell},
+        "server": {k: hello.get(k) for k in ("policy", "stability", "version")},
+        "utilization_mean": float(np.mean([ep["utilization"] for ep in episodes])),
+        "utilization_std": float(np.std([ep["utilization"] for ep in episodes])),
+        "items_mean": float(np.mean([ep["items"] for ep in episodes])),
+        "collision_rate": sum(ep["collisions"] for ep in episodes) / max(1, n_place),
+        "physics_stable_bins": (float(np.mean([ep["stable"] for ep in episodes]))
+                                if cfg.physics else None),
+        "latency_ms": {"median": float(np.median(rtts)) if rtts else None,
+                       "p99": float(np.percentile(rtts, 99)) if rtts else None},
+        "server_decision_ms_median": float(np.median(server_ms)) if server_ms else None,
+        "size_error_cm": {"mean": float(err.mean()), "p99": float(np.percentile(err, 99)),
+                          "max": float(err.max()),
+                          "mean_lwh": [float(v) for v in err.mean(axis=0)]},
+        "episodes": episodes,
+    }
+    if record:
+        out["placements"] = placements_out
+    return out

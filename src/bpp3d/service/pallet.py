@@ -1,0 +1,270 @@
+"""The planning terminal's digital twin of one pallet (section 4.1).
+
+The pallet is kept twice: as the boxes the robot reported, in centimetres (the truth as far
+as the planner knows it), and as a :class:`~bpp3d.core.bin.Bin` on the planner's grid, which
+the masks and policies see. A reported box enters the grid *conservatively*: every cell its
+footprint touches (beyond a tolerance) is covered, and its top is rounded up, so a drifted
+box can only make the twin look fuller than the pallet is — never emptier, which is what
+would send the next box into it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from bpp3d.core.bin import Bin, check_bin_size, oriented
+
+
+class PalletError(ValueError):
+    """A request the pallet cannot honour; ``code`` is the machine-readable kind."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass(frozen=True)
+class PalletSpec:
+    """What ``open`` fixes: size, grid cell, tolerance and the pallet's pose in the robot frame
+    (origin of the pallet's front-left-bottom corner and yaw about z, section 4.1)."""
+
+    pallet: str
+    bin_cm: tuple[float, float, float]
+    cell_cm: float
+    tol_cm: float = 1.0
+    origin_cm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    yaw_deg: float = 0.0
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["bin_cm"], d["origin_cm"] = list(self.bin_cm), list(self.origin_cm)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PalletSpec":
+        return cls(str(d["pallet"]), tuple(float(v) for v in d["bin_cm"]), float(d["cell_cm"]),
+                   float(d.get("tol_cm", 1.0)), tuple(float(v) for v in d.get("origin_cm",
+                                                                              (0, 0, 0))),
+                   float(d.get("yaw_deg", 0.0)))
+
+    def grid(self) -> tuple[int, int, int]:
+        """Bin size in cells; every side must be a whole number of cells."""
+        if not self.cell_cm > 0 or not math.isfinite(self.cell_cm):
+            raise PalletError("bad_request", f"cell_cm must be a positive number, got "
+                              f"{self.cell_cm}")
+        out = []
+        for v in self.bin_cm:
+            n = v / self.cell_cm
+            if not math.isfinite(n) or abs(n - round(n)) > 1e-6 * max(1.0, n):
+                raise PalletError("bad_request", f"bin side {v} cm is not a whole number of "
+                                  f"{self.cell_cm} cm cells")
+            out.append(int(round(n)))
+        try:
+            return check_bin_size(out)
+        except ValueError as e:
+            raise PalletError("bad_request", f"pallet grid {tuple(out)}: {e}") from None
+
+
+@dataclass
+class Box:
+    """A box as the robot placed it: true (measured) item size, orientation, placed size and
+    front-left-bottom corner, all in cm."""
+
+    item_cm: tuple[float, float, float]
+    orientation: int
+    size_cm: tuple[float, float, float]
+    pos_cm: tuple[float, float, float]
+
+    def to_dict(self) -> dict:
+        return {"item_cm": list(self.item_cm), "orientation": self.orientation,
+                "size_cm": list(self.size_cm), "pos_cm": list(self.pos_cm)}
+
+
+@dataclass
+class Pallet:
+    spec: PalletSpec
+    bin: Bin = field(init=False)
+    boxes: list[Box] = field(default_factory=list)
+
+    def __post_init__(self):
+        self.bin = Bin(*self.spec.grid())
+
+    # -- geometry helpers -------------------------------------------------------------------
+    @property
+    def c(self) -> float:
+        return self.spec.cell_cm
+
+    def item_cells(self, item_cm) -> tuple[int, int, int]:
+        """Grid size of a box: each side rounded up to whole cells, less the tolerance (a
+        30.2 cm side is 3 cells of 10 cm, a 31.5 cm side 4)."""
+        c, tol = self.c, min(self.spec.tol_cm, 0.49 * self.c)
+        return tuple(max(1, math.ceil((float(v) - tol) / c)) for v in item_cm)
+
+    def check_item(self, item_cm, what: str = "item") -> tuple[float, float, float]:
+        vals = _vec3(item_cm, what)
+        if any(v <= 0 for v in vals):
+            raise PalletError("bad_request", f"{what} sides must be > 0 cm, got {list(vals)}")
+        g = self.item_cells(vals)
+        L, W, H = self.bin.size
+        if g[2] > H or not ((g[0] <= L and g[1] <= W) or (g[1] <= L and g[0] <= W)):
+            raise PalletError("too_big", f"{what} {list(vals)} cm does not fit the "
+                              f"{list(self.spec.bin_cm)} cm pallet in any orientation")
+        return vals
+
+    @property
+    def utilization(self) -> float:
+        """Packed (reported) volume over the pallet's volume."""
+        L, W, H = self.spec.bin_cm
+        return sum(float(np.prod(b.item_cm)) for b in self.boxes) / (L * W * H)
+
+    def robot_pose(self, pos_cm, size_cm, orientation: int) -> dict:
+        """The box's centre and yaw in the robot frame (the pallet's alignment, section 4.1)."""
+        cx = pos_cm[0] + size_cm[0] / 2
+        cy = pos_cm[1] + size_cm[1] / 2
+        cz = pos_cm[2] + size_cm[2] / 2
+        t = math.radians(self.spec.yaw_deg)
+        ox, oy, oz = self.spec.origin_cm
+        return {"center_cm": [round(ox + math.cos(t) * cx - math.sin(t) * cy, 3),
+                              round(oy + math.sin(t) * cx + math.cos(t) * cy, 3),
+                              round(oz + cz, 3)],
+                "yaw_deg": round((self.spec.yaw_deg + 90.0 * orientation) % 360.0, 6)}
+
+    # -- planning ---------------------------------------------------------------------------
+    def plan(self, items_cm, policy, rule, search=None, seed: int = 0) -> dict:
+        """Where to put the first of the visible items (arrival order). ``search``: a
+        ``(Planner, SearchConfig)`` pair for BPP-k with k > 1 (section 3.4)."""
+        t0 = time.perf_counter()
+        if not isinstance(items_cm, list) or not items_cm:
+            raise PalletError("bad_request", "items_cm must be a non-empty list of [l, w, h]")
+        items = [self.check_item(it, f"item {i}") for i, it in enumerate(items_cm)]
+        grid = np.array([self.item_cells(it) for it in items], dtype=np.int32)
+        first = grid[0]
+        mass = float(np.prod(items[0])) / self.c ** 3
+        mask = rule.mask(self.bin, first, mass=mass)
+        if not mask.any():
+            raise PalletError("no_fit", f"item {list(items[0])} cm has no stable placement "
+                              f"left on pallet {self.spec.pallet!r}")
+        obs = {"heightmap": self.bin.heightmap.copy(), "items": grid, "mask": mask}
+        action = None
+        info: dict = {}
+        if search is not None and len(grid) > 1:
+            from bpp3d.search.lookahead import search as run_search
+
+            planner, cfg = search
+            action, info = run_search(planner, self.bin.copy(), grid, cfg, seed=seed)
+            if action is not None and not mask[action]:
+                action = None
+        if action is None:
+            action = policy.act(obs)
+        o, x, y = (int(v) for v in action)
+        if not (0 <= o < 2 and 0 <= x < self.bin.L and 0 <= y < self.bin.W and mask[o, x, y]):
+            raise PalletError("internal", f"the policy chose an infeasible placement {action}")
+        a, b, _ = oriented(first, o)
+        z = self.bin.z_at(x, y, a, b)
+        size = oriented_f(items[0], o)
+        pos = [x * self.c, y * self.c, z * self.c]
+        out = {"pos_cm": pos, "orientation": o, "size_cm": list(size), "cell": [x, y],
+               "z_cell": z, "k": len(grid), "robot": self.robot_pose(pos, size, o)}
+        if info:
+            out["search"] = {k: v for k, v in info.items() if isinstance(v, (int, float, str))}
+        out["decision_ms"] = round((time.perf_counter() - t0) * 1e3, 3)
+        return out
+
+    # -- the robot's report ------------------------------------------------------------------
+    def validate_place(self, item_cm, pos_cm, orientation) -> Box:
+        """The box the robot reports, checked: inside the pallet, not overlapping a packed box,
+        resting on the floor or on a box (within ``tol_cm``)."""
+        return self.check_place(self.parse_box(item_cm, pos_cm, orientation))
+
+    def parse_box(self, item_cm, pos_cm, orientation) -> Box:
+        """The reported box, its fields checked but not its place on the pallet."""
+        item = self.check_item(item_cm)
+        if orientation not in (0, 1) or isinstance(orientation, bool):
+            raise PalletError("bad_request", f"orientation must be 0 or 1, got {orientation!r}")
+        pos = _vec3(pos_cm, "pos_cm")
+        return Box(item, int(orientation), oriented_f(item, orientation), pos)
+
+    def check_place(self, box: Box) -> Box:
+        """``box`` if it is inside the pallet, overlaps no packed box and rests on the floor or
+        on boxes (all within ``tol_cm``); else :class:`PalletError`."""
+        pos, size = box.pos_cm, box.size_cm
+        tol = self.spec.tol_cm
+        L, W, H = self.spec.bin_cm
+        if pos[0] < -tol or pos[1] < -tol or pos[2] < -tol or pos[0] + size[0] > L + tol \
+                or pos[1] + size[1] > W + tol or pos[2] + size[2] > H + tol:
+            raise PalletError("out_of_bin", f"box {list(size)} cm at {list(pos)} leaves the "
+                              f"{list(self.spec.bin_cm)} cm pallet")
+        rest = 0.0
+        for j, bx in enumerate(self.boxes):
+            ox = _overlap(pos[0], size[0], bx.pos_cm[0], bx.size_cm[0])
+            oy = _overlap(pos[1], size[1], bx.pos_cm[1], bx.size_cm[1])
+            if ox <= 0.01 or oy <= 0.01:
+                continue  # side by side
+            top = bx.pos_cm[2] + bx.size_cm[2]
+            oz = _overlap(pos[2], size[2], bx.pos_cm[2], bx.size_cm[2])
+            if ox > tol and oy > tol and oz > tol:
+                raise PalletError("overlap", f"box at {list(pos)} overlaps packed box {j} at "
+                                  f"{list(bx.pos_cm)} by {oz:.2f} cm in height")
+            if top <= pos[2] + tol:  # any overlap may carry it: the robot saw it rest there
+                rest = max(rest, top)
+        if pos[2] > rest + tol:
+            raise PalletError("floating", f"box at {list(pos)} floats {pos[2] - rest:.2f} cm "
+                              f"above its support at {rest:.2f} cm")
+        return box
+
+    def stable(self, box: Box, rule) -> bool:
+        """The rule's verdict on the reported box, as the grid sees it (before it is added)."""
+        gx, gy, a, b, h = self._raster(box)
+        return h > 0 and bool(rule.feasible(self.bin, (a, b, h), 0, gx, gy))
+
+    def apply(self, box: Box) -> None:
+        """Add a validated box to both views."""
+        gx, gy, a, b, h = self._raster(box)
+        mass = float(np.prod(box.item_cm)) / self.c ** 3
+        if h > 0:
+            self.bin.place((a, b, h), 0, gx, gy, mass=mass, volume=mass)
+        else:  # the conservative grid is at the top somewhere under the box: close its cells
+            # (no box can go there any more, so no support lookup ever reaches them)
+            self.bin.heightmap[gx:gx + a, gy:gy + b] = self.bin.H
+        self.boxes.append(box)
+
+    def _raster(self, box: Box) -> tuple[int, int, int, int, int]:
+        c, tol = self.c, min(self.spec.tol_cm, 0.49 * self.c)
+        L, W, H = self.bin.size
+        x0 = min(max(0, math.floor((box.pos_cm[0] + tol) / c)), L - 1)
+        y0 = min(max(0, math.floor((box.pos_cm[1] + tol) / c)), W - 1)
+        x1 = min(L, max(x0 + 1, math.ceil((box.pos_cm[0] + box.size_cm[0] - tol) / c)))
+        y1 = min(W, max(y0 + 1, math.ceil((box.pos_cm[1] + box.size_cm[1] - tol) / c)))
+        z = self.bin.z_at(x0, y0, x1 - x0, y1 - y0)
+        top = min(H, max(z + 1, math.ceil((box.pos_cm[2] + box.size_cm[2] - tol) / c)))
+        # top == z only when z == H: the conservative grid has no room left above these cells
+        return x0, y0, x1 - x0, y1 - y0, top - z
+
+    def status(self) -> dict:
+        return {"pallet": self.spec.pallet, "bin_cm": list(self.spec.bin_cm),
+                "cell_cm": self.spec.cell_cm, "grid": list(self.bin.size),
+                "items": len(self.boxes), "utilization": round(self.utilization, 6),
+                "boxes": [b.to_dict() for b in self.boxes]}
+
+
+def oriented_f(item, o: int) -> tuple[float, float, float]:
+    l, w, h = (float(v) for v in item)
+    return (l, w, h) if o == 0 else (w, l, h)
+
+
+def _overlap(a0: float, la: float, b0: float, lb: float) -> float:
+    return min(a0 + la, b0 + lb) - max(a0, b0)
+
+
+def _vec3(v, what: str) -> tuple[float, float, float]:
+    if not isinstance(v, (list, tuple)) or len(v) != 3 or \
+            any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v):
+        raise PalletError("bad_request", f"{what} must be three numbers, got {v!r}")
+    vals = tuple(float(x) for x in v)
+    if not all(math.isfinite(x) for x in vals):
+        raise PalletError("bad_request", f"{what} must be finite, got {v!r}")
+    return vals

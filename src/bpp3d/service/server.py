@@ -1,0 +1,275 @@
+"""The planning terminal (section 4.1): an asyncio TCP server speaking newline-delimited JSON.
+
+:class:`PlanningService` is the protocol without a transport (``handle(dict) -> dict``);
+:func:`serve` puts it on a socket. One event loop serves every client and pallet; requests
+of one connection are answered in order. The protocol is documented in docs/protocol.md.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import ipaddress
+import json
+import math
+import sys
+import zlib
+
+from bpp3d.service.journal import Journal, JournalError
+from bpp3d.service.pallet import Pallet, PalletError, PalletSpec, _vec3
+
+MAX_LINE = 64 * 1024          # bytes per request line, newline excluded
+MAX_ID = 128                  # characters of a pallet id
+OPS = ("hello", "open", "plan", "place", "status", "close", "list")
+
+
+def _error(code: str, message: str, req=None) -> dict:
+    out = {"ok": False, "code": code, "error": message}
+    if isinstance(req, dict) and "id" in req:
+        out["id"] = req["id"]
+    return out
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class PlanningService:
+    """Pallets, their journal, one policy and one stability rule shared by all of them.
+
+    ``search``: a :class:`~bpp3d.search.lookahead.SearchConfig` for requests with k > 1
+    visible items (None: the policy sees only the first item).
+    """
+
+    def __init__(self, policy: str = "bph", stability: str = "stacking_tree",
+                 journal: str | None = None, token: str | None = None, search=None,
+                 tol_cm: float = 1.0):
+        from bpp3d.agents.registry import get_policy
+        from bpp3d.stability.rules import get_rule
+
+        self.policy_name = policy
+        self.policy = get_policy(policy)
+        self.rule_name = stability
+        self.rule = get_rule(stability)
+        self.token = token
+        if not (tol_cm >= 0 and math.isfinite(tol_cm)):
+            raise ValueError(f"tol_cm must be ≥ 0, got {tol_cm}")
+        self.tol_cm = float(tol_cm)
+        self.search = None
+        if search is not None:
+            from bpp3d.search.lookahead import Planner
+
+            self.search = (Planner(self.policy, stability, search.mass_coef), search)
+        self.pallets: dict[str, Pallet] = {}
+        self.journal = Journal(journal) if journal else None
+        self.resumed = 0
+        if self.journal is not None:
+            for spec, boxes in self.journal.open_pallets():
+                p = Pallet(spec)
+                for b in boxes:
+                    p.apply(b)
+                self.pallets[spec.pallet] = p
+                self.resumed += 1
+        model = getattr(self.policy, "model", None)
+        self.policy_grid = None if model is None else (model.cfg.L, model.cfg.W, model.cfg.H)
+
+    # -- entry points ------------------------------------------------------------------------
+    def handle_line(self, line: bytes) -> dict:
+        if len(line) > MAX_LINE:
+            return _error("too_long", f"request line over {MAX_LINE // 1024} KiB")
+        try:
+            req = json.loads(line)
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            return _error("bad_json", f"not JSON: {e}")
+        return self.handle(req)
+
+    def handle(self, req) -> dict:
+        if not isinstance(req, dict):
+            return _error("bad_request", "a request must be a JSON object")
+        if self.token is not None and not (isinstance(req.get("token"), str) and
+                                           hmac.compare_digest(req["token"], self.token)):
+            return _error("unauthorized", "missing or wrong token", req)
+        op = req.get("op")
+        if op not in OPS:
+            return _error("unknown_op", f"unknown op {op!r}; choose from {', '.join(OPS)}", req)
+        try:
+            out = getattr(self, "op_" + op)(req)
+        except PalletError as e:
+            return _error(e.code, str(e), req)
+        except JournalError as e:
+            return _error("journal", str(e), req)
+        except Exception as e:  # a bug must not take the server down: report it, go on
+            print(f"bpp3d serve: internal error on {op}: {type(e).__name__}: {e}",
+                  file=sys.stderr)
+            return _error("internal", f"{type(e).__name__}: {e}", req)
+        out = {"ok": True, **out}
+        if "id" in req:
+            out["id"] = req["id"]
+        return out
+
+    # -- ops ---------------------------------------------------------------------------------
+    def _pallet(self, req) -> Pallet:
+        pid = req.get("pallet")
+        if not isinstance(pid, str) or not pid:
+            raise PalletError("bad_request", "pallet must be a non-empty string")
+        if pid not in self.pallets:
+            raise PalletError("no_pallet", f"no open pallet {pid!r}")
+        return self.pallets[pid]
+
+    def op_hello(self, req) -> dict:
+        from bpp3d import __version__
+
+        return {"service": "bpp3d", "version": __version__, "policy": self.policy_name,
+                "stability": self.rule_name, "pallets": len(self.pallets),
+                "lookahead": self.search is not None,
+                "grid": list(self.policy_grid) if self.policy_grid else None}
+
+    def op_list(self, req) -> dict:
+        return {"pallets": sorted(self.pallets)}
+
+    def op_open(self, req) -> dict:
+        pid = req.get("pallet")
+        if not isinstance(pid, str) or not pid or len(pid) > MAX_ID:
+            raise PalletError("bad_request", f"pallet must be a string of 1 to {MAX_ID} "
+                              "characters")
+        if pid in self.pallets:
+            raise PalletError("exists", f"pallet {pid!r} is already open")
+        bin_cm = _vec3(req.get("bin_cm"), "bin_cm")
+        cell = req.get("cell_cm")
+        if isinstance(cell, bool) or not isinstance(cell, (int, float)):
+            raise PalletError("bad_request", f"cell_cm must be a number, got {cell!r}")
+        pose = req.get("pose", {})
+        if not isinstance(pose, dict):
+            raise PalletError("bad_request", "pose must be an object "
+                              "{\"origin_cm\": [x, y, z], \"yaw_deg\": a}")
+        origin = _vec3(pose.get("origin_cm", [0, 0, 0]), "pose.origin_cm")
+        yaw = pose.get("yaw_deg", 0.0)
+        if isinstance(yaw, bool) or not isinstance(yaw, (int, float)) or not math.isfinite(yaw):
+            raise PalletError("bad_request", f"pose.yaw_deg must be a number, got {yaw!r}")
+        spec = PalletSpec(pid, bin_cm, float(cell), self.tol_cm, origin, float(yaw))
+        grid = spec.grid()
+        if self.policy_grid is not None and grid != self.policy_grid:
+            raise PalletError("bad_request", f"policy {self.policy_name!r} plans "
+                              f"{'×'.join(map(str, self.policy_grid))} grids; this pallet is "
+                              f"{'×'.join(map(str, grid))} cells")
+        p = Pallet(spec)
+        if self.journal is not None:
+            self.journal.open(spec)
+        self.pallets[pid] = p
+        return {"pallet": pid, "grid": list(grid), "cell_cm": spec.cell_cm}
+
+    def op_plan(self, req) -> dict:
+        p = self._pallet(req)
+        seed = zlib.crc32(p.spec.pallet.encode()) + len(p.boxes)
+        return {"pallet": p.spec.pallet,
+                **p.plan(req.get("items_cm"), self.policy, self.rule, self.search, seed)}
+
+    def op_place(self, req) -> dict:
+        p = self._pallet(req)
+        seq = req.get("seq")
+        if seq is not None and (isinstance(seq, bool) or not isinstance(seq, int)):
+            raise PalletError("bad_request", f"seq must be an integer, got {seq!r}")
+        box = p.parse_box(req.get("item_cm"), req.get("pos_cm"), req.get("orientation"))
+        if seq is not None and seq != len(p.boxes):
+            if 0 <= seq < len(p.boxes) and p.boxes[seq] == box:  # a retried request
+                return {"pallet": p.spec.pallet, "seq": seq, "duplicate": True,
+                        "items": len(p.boxes), "utilization": round(p.utilization, 6)}
+            raise PalletError("seq_mismatch", f"seq {seq} but pallet {p.spec.pallet!r} "
+                              f"holds {len(p.boxes)} boxes")
+        p.check_place(box)
+        stable = p.stable(box, self.rule)
+        n = len(p.boxes)
+        if self.journal is not None:
+            self.journal.place(p.spec.pallet, n, box)  # before the state and the reply
+        p.apply(box)
+        return {"pallet": p.spec.pallet, "seq": n, "stable": stable, "items": len(p.boxes),
+                "utilization": round(p.utilization, 6)}
+
+    def op_status(self, req) -> dict:
+        return self._pallet(req).status()
+
+    def op_close(self, req) -> dict:
+        p = self._pallet(req)
+        if self.journal is not None:
+            self.journal.close(p.spec.pallet)
+        del self.pallets[p.spec.pallet]
+        st = p.status()
+        st.pop("boxes")
+        return st
+
+    def warm_up(self) -> None:
+        """Compile the numba kernels and load caches on a scratch pallet, so that the first
+        client's first decision is not a ~0.5 s outlier."""
+        L, W, H = self.policy_grid or (10, 10, 10)
+        p = Pallet(PalletSpec("__warm_up__", (float(L), float(W), float(H)), 1.0, self.tol_cm))
+        items = [[max(1, L // 5), max(1, W // 4), max(1, H // 5)]] * 2
+        for _ in range(3):
+            r = p.plan(items, self.policy, self.rule, self.search)
+            p.apply(p.validate_place(items[0], r["pos_cm"], r["orientation"]))
+
+    def close(self) -> None:
+        if self.journal is not None:
+            self.journal.close_db()
+
+
+async def _client(service: PlanningService, reader: asyncio.StreamReader,
+                  writer: asyncio.StreamWriter) -> None:
+    buf = bytearray()
+    discarding = False  # inside a line that went over the limit: drop it up to its newline
+
+    def reply(obj) -> None:
+        writer.write(json.dumps(obj, separators=(",", ":")).encode() + b"\n")
+
+    try:
+        while True:
+            chunk = await reader.read(65536)
+            if not chunk:
+                break
+            buf += chunk
+            while True:
+                i = buf.find(b"\n")
+                if i < 0:
+                    if len(buf) > MAX_LINE:
+                        if not discarding:
+                            reply(_error("too_long", f"request line over {MAX_LINE // 1024} "
+                                                     "KiB"))
+                            discarding = True
+                        buf.clear()
+                    break
+                line = bytes(buf[:i])
+                del buf[:i + 1]
+                if discarding:
+                    discarding = False
+                    continue
+                if line.strip():
+                    reply(service.handle_line(line))
+            await writer.drain()
+    except (ConnectionError, asyncio.IncompleteReadError):
+        pass
+    finally:
+        writer.close()
+
+
+async def serve(service: PlanningService, host: str = "127.0.0.1", port: int = 7755,
+                ready=None) -> None:
+    """Serve until cancelled or SIGINT/SIGTERM. ``ready(port)`` is called once listening."""
+    import signal
+
+    server = await asyncio.start_server(lambda r, w: _client(service, r, w), host, port,
+                                        limit=MAX_LINE + 2)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, stop.set)
+        except (NotImplementedError, RuntimeError):  # not the main thread
+            pass
+    if ready is not None:
+        ready(server.sockets[0].getsockname()[1])
+    async with server:
+        await stop.wait()
