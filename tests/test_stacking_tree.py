@@ -232,3 +232,17 @@ def test_single_support_load_acts_at_the_loaded_centroid():
     assert get_rule("stacking_tree", cop=0).feasible(b, (3, 2, 4), 0, 2, 0)
     # half the block's height: (16 + 12·3.5) / 20 = 2.9 < 3, it holds
     assert TREE.feasible(b, (3, 2, 2), 0, 2, 0)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_single_lp_feasible_equals_the_mask(seed):
+    """``feasible`` evaluates one LP with the mask's own code path: the same verdicts."""
+    rng = np.random.default_rng(seed)
+    b = random_bin(rng, n_items=int(rng.integers(5, 30)), rule="centroid")
+    item = rng.integers(1, 6, 3)
+    m = TREE.mask(b, item)
+    for o in (0, 1):
+        for x in range(10):
+            for y in range(10):
+                assert bool(m[o, x, y]) == TREE.feasible(b, item, o, x, y)

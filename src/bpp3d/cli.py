@@ -200,6 +200,38 @@ def bench(
     _run(go)
 
 
+@app.command("bench-service")
+def bench_service(
+    policy: str = typer.Option("bph", "--policy"),
+    resolution: int = typer.Option(10, "--resolution", help="grid of the 100 cm pallet"),
+    clients: int = typer.Option(20, "--clients", min=1),
+    seconds: float = typer.Option(10.0, "--seconds", min=1.0),
+    no_journal: bool = typer.Option(False, "--no-journal"),
+    json_out: Optional[Path] = typer.Option(None, "--json"),
+):
+    """Load test of the planning service: decisions/s and latency over loopback TCP, against
+    the in-process decision time measured in the same run."""
+    def go():
+        from bpp3d.service import loadtest
+
+        _out(json_out)
+        if resolution <= 0 or 100 % resolution:
+            raise UserError(f"--resolution must divide 100, got {resolution}")
+        r = loadtest.run(policy, resolution, clients, seconds, not no_journal)
+        lat, b = r["latency_ms"], r["baseline_in_process_ms"]
+        if lat is None:
+            raise UserError(f"no decision came back: {r['errors'][:1]}")
+        typer.echo(f"{policy} {resolution}×{resolution}, {clients} clients, {r['seconds']:.1f} s: "
+                   f"{r['decisions_per_s']:.0f} decisions/s · latency median {lat['median']:.2f}"
+                   f" ms, p99 {lat['p99']:.2f} ms · in-process decision median {b['median']:.2f}"
+                   f" ms, p99 {b['p99']:.2f} ms · errors {r['error_count']}")
+        if json_out is not None:
+            from bpp3d.io import write_text_atomic
+
+            write_text_atomic(json_out, json.dumps(r, indent=1))
+    _run(go)
+
+
 @app.command()
 def train(
     dataset: str = typer.Option("rs", "--dataset", help="rs | cut1 | cut2"),

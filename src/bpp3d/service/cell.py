@@ -144,14 +144,17 @@ class Robot:
         o = int(plan["orientation"])
         l, w, h = (float(v) for v in true_item)
         a, b = (l, w) if o == 0 else (w, l)
-        x, y = float(plan["pos_cm"][0]), float(plan["pos_cm"][1])
+        x0, y0 = float(plan["pos_cm"][0]), float(plan["pos_cm"][1])
+        L, W, H = world.bin_cm
+        x, y = x0, y0
         if self.drift_cm > 0 and rng.random() < self.drift_prob:
-            x += rng.uniform(-self.drift_cm, self.drift_cm)
-            y += rng.uniform(-self.drift_cm, self.drift_cm)
-        L, W, _ = world.bin_cm
-        x = round(min(max(x, 0.0), L - a), 1)  # the pallet's edge stops the box
-        y = round(min(max(y, 0.0), W - b), 1)
+            x = round(min(max(x0 + rng.uniform(-self.drift_cm, self.drift_cm), 0.0), L - a), 1)
+            y = round(min(max(y0 + rng.uniform(-self.drift_cm, self.drift_cm), 0.0), W - b), 1)
+            # (the pallet's edge stops a box drifting off it)
         z = world.drop(x, y, a, b)
+        if z + h > H + world.tol_cm:  # drifted onto a stack too tall: the arm tries again,
+            x, y = x0, y0             # on target (which the conservative twin guarantees)
+            z = world.drop(x, y, a, b)
         hit = world.collides(x, y, z, a, b, h, self.entrance)
         world.add(x, y, z, a, b, h)
         return (x, y, z), (a, b, h), hit

@@ -218,8 +218,15 @@ class Pallet:
 
     def stable(self, box: Box, rule) -> bool:
         """The rule's verdict on the reported box, as the grid sees it (before it is added)."""
+        from bpp3d.stability.rules import StackingTreeRule
+
         gx, gy, a, b, h = self._raster(box)
-        return h > 0 and bool(rule.feasible(self.bin, (a, b, h), 0, gx, gy))
+        if h <= 0:
+            return False
+        if isinstance(rule, StackingTreeRule):  # with the box's true mass
+            mass = float(np.prod(box.item_cm)) / self.c ** 3
+            return bool(rule.feasible(self.bin, (a, b, h), 0, gx, gy, mass=mass))
+        return bool(rule.feasible(self.bin, (a, b, h), 0, gx, gy))
 
     def apply(self, box: Box) -> None:
         """Add a validated box to both views."""

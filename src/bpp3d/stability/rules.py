@@ -153,10 +153,24 @@ class StackingTreeRule(KernelRule):
                           t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop)
         return out
 
-    def feasible(self, bin, item, o, x, y):
-        if not bin.fits(item, o, x, y):
+    def feasible(self, bin, item, o, x, y, mass=None):
+        """One LP: the centroid screen there, then the tree on that LP alone — the mask's
+        code path, so the same answer as ``mask(...)[o, x, y]`` at a fraction of its cost."""
+        from bpp3d.stability.stacking_tree import tree_mask_one
+
+        if not super().feasible(bin, item, o, x, y):
             return False
-        return bool(self.mask(bin, item)[o, x, y])
+        a, b, h = oriented(item, o)
+        one = np.zeros((bin.L, bin.W), dtype=np.uint8)
+        one[x, y] = 1
+        z = np.zeros((bin.L, bin.W), dtype=np.int32)
+        z[x, y] = bin.z_at(x, y, a, b)
+        t = self.tree_of(bin)
+        m = float(a * b * h) if mass is None else float(mass)
+        tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m * self.mass_coef, one,
+                      z, t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
+                      t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop)
+        return bool(one[x, y])
 
 
 def none_rule() -> Rule:
