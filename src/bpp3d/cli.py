@@ -534,6 +534,53 @@ def cell(
     _run(go)
 
 
+@app.command("app")
+def web_app(
+    host: str = typer.Option("127.0.0.1", "--host"),
+    port: int = typer.Option(8000, "--port", min=1, max=65535),
+    db: Path = typer.Option(Path("bpp3d-games.db"), "--db", help="SQLite file of the games"),
+    service: Optional[str] = typer.Option(None, "--service",
+                                          help="HOST:PORT of bpp3d serve, for live pallets"),
+):
+    """The web viewer, the human-vs-AI packing game and its statistics."""
+    def go():
+        try:
+            from bpp3d.app.server import run
+        except ImportError as e:
+            raise UserError(f"the app needs its extra: pip install 'bpp3d[app]' ({e.name})")
+        if db.is_dir():
+            raise UserError(f"--db {db} is a directory")
+        typer.echo(f"bpp3d app on http://{host}:{port}/ (games in {db})", err=True)
+        run(host, port, str(db), service)
+    _run(go)
+
+
+@app.command()
+def render(
+    placements: Path = typer.Argument(..., help="a --save-placements JSONL file"),
+    index: int = typer.Option(0, "--index", min=0, help="which bin (0-based)"),
+    out: Path = typer.Option(..., "-o", "--out", help="PNG file to write"),
+):
+    """A static picture of a packed bin (matplotlib), for reports."""
+    def go():
+        from bpp3d.env.viewer import save_png
+        from bpp3d.stability.physics import load_placements_jsonl
+
+        _out(out)
+        if not placements.is_file():
+            raise UserError(f"no file {placements}")
+        recs = load_placements_jsonl(placements)
+        if index >= len(recs):
+            raise UserError(f"{placements} has {len(recs)} bin(s); --index {index} is past them")
+        r = recs[index]
+        u = r.get("utilization")
+        title = f"bin {index}: {len(r['placements'])} items" + (
+            f", {100 * u:.1f}%" if isinstance(u, (int, float)) else "")
+        save_png(r["bin"], r["placements"], out, title=title)
+        typer.echo(f"wrote {out}")
+    _run(go)
+
+
 @app.command()
 def demo(
     episodes: int = typer.Option(50, "--episodes", min=1),

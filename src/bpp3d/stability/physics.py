@@ -116,35 +116,40 @@ def load_placements_jsonl(path, validate: bool = True) -> list[dict]:
     :class:`PlacementError` ``"<path>:<line>: ..."``; ``validate`` also runs
     :func:`validate_placements` on each record.
     """
-    out = []
     with open(path, encoding="utf-8") as f:
-        for ln, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            where = f"{path}:{ln}"
+        return parse_placements_jsonl(f, str(path), validate)
+
+
+def parse_placements_jsonl(lines, name: str = "<input>", validate: bool = True) -> list[dict]:
+    """:func:`load_placements_jsonl` on any iterable of lines (an upload's text, say)."""
+    out = []
+    for ln, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        where = f"{name}:{ln}"
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise PlacementError(f"{where}: invalid JSON ({e.msg} at column {e.colno})") \
+                from None
+        if not isinstance(rec, dict):
+            raise PlacementError(f"{where}: expected a JSON object")
+        for key in ("bin", "placements"):
+            if key not in rec:
+                raise PlacementError(f"{where}: missing {key!r}")
+        b = rec["bin"]
+        if not isinstance(b, list) or len(b) != 3 or not all(
+                isinstance(v, int) and v > 0 for v in b):
+            raise PlacementError(f"{where}: 'bin' must be three positive integers, got {b!r}")
+        if not isinstance(rec["placements"], list):
+            raise PlacementError(f"{where}: 'placements' must be a list")
+        rec["bin"] = tuple(b)
+        if validate:
             try:
-                rec = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise PlacementError(f"{where}: invalid JSON ({e.msg} at column {e.colno})") \
-                    from None
-            if not isinstance(rec, dict):
-                raise PlacementError(f"{where}: expected a JSON object")
-            for key in ("bin", "placements"):
-                if key not in rec:
-                    raise PlacementError(f"{where}: missing {key!r}")
-            b = rec["bin"]
-            if not isinstance(b, list) or len(b) != 3 or not all(
-                    isinstance(v, int) and v > 0 for v in b):
-                raise PlacementError(f"{where}: 'bin' must be three positive integers, got {b!r}")
-            if not isinstance(rec["placements"], list):
-                raise PlacementError(f"{where}: 'placements' must be a list")
-            rec["bin"] = tuple(b)
-            if validate:
-                try:
-                    validate_placements(rec["bin"], rec["placements"])
-                except PlacementError as e:
-                    raise PlacementError(f"{where}: {e}") from None
-            out.append(rec)
+                validate_placements(rec["bin"], rec["placements"])
+            except PlacementError as e:
+                raise PlacementError(f"{where}: {e}") from None
+        out.append(rec)
     return out
 
 

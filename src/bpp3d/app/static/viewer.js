@@ -1,0 +1,69 @@
+"use strict";
+let bins = [], cur = 0, step = 0;
+
+function show() {
+  const b = bins[cur];
+  if (!b) return;
+  const n = b.placements.length;
+  step = Math.max(0, Math.min(step, n));
+  const [L, W, H] = b.bin;
+  let vol = 0;
+  for (let i = 0; i < step; i++) { const s = b.placements[i].size; vol += s[0] * s[1] * s[2]; }
+  document.getElementById("step").textContent = `${step} / ${n}`;
+  document.getElementById("slider").max = n;
+  document.getElementById("slider").value = step;
+  document.getElementById("util").textContent = pct(vol / (L * W * H));
+  document.getElementById("util_all").textContent = pct(b.utilization);
+  document.getElementById("binsize").textContent = `${L}×${W}×${H}`;
+  const det = document.getElementById("details");
+  det.innerHTML = "";
+  if (step > 0) {
+    const p = b.placements[step - 1];
+    const rows = [["#", step - 1], ["position", p.pos.join(", ")], ["size", p.size.join(" × ")]];
+    if (p.item) rows.push(["item", p.item.join(" × ")]);
+    if (p.orientation !== undefined) rows.push(["orientation", p.orientation]);
+    for (const [k, v] of rows) {
+      const tr = det.insertRow(); tr.insertCell().textContent = k; tr.insertCell().textContent = v;
+    }
+  }
+  drawBin("plot", b.bin, b.placements, step, step - 1);
+}
+
+function load(data) {
+  bins = data.bins; cur = 0; step = bins[0].placements.length;
+  const sel = document.getElementById("bin");
+  sel.innerHTML = "";
+  bins.forEach((b, i) => { const o = document.createElement("option"); o.value = i;
+    o.textContent = `${i} (${pct(b.utilization)}, ${b.placements.length} items)`; sel.add(o); });
+  show();
+}
+
+document.getElementById("file").addEventListener("change", async (ev) => {
+  const f = ev.target.files[0];
+  if (!f) return;
+  try {
+    const text = await f.text();
+    const r = await fetch("/api/placements", {method: "POST", body: text,
+      headers: {"Content-Type": "text/plain", "X-Filename": f.name}});
+    const data = await r.json();
+    if (!r.ok) throw new Error(data.detail);
+    load(data); say(`${f.name}: ${data.bins.length} bin(s)`);
+  } catch (e) { say(e.message, true); }
+});
+document.getElementById("live").addEventListener("click", async () => {
+  const id = document.getElementById("pallet").value.trim();
+  if (!id) { say("enter a pallet id", true); return; }
+  try { load(await api("GET", `/api/live/${encodeURIComponent(id)}`)); say(`live pallet ${id}`); }
+  catch (e) { say(e.message, true); }
+});
+document.getElementById("bin").addEventListener("change", (ev) => {
+  cur = +ev.target.value; step = bins[cur].placements.length; show(); });
+document.getElementById("first").onclick = () => { step = 0; show(); };
+document.getElementById("prev").onclick = () => { step -= 1; show(); };
+document.getElementById("next").onclick = () => { step += 1; show(); };
+document.getElementById("last").onclick = () => { step = 1e9; show(); };
+document.getElementById("slider").oninput = (ev) => { step = +ev.target.value; show(); };
+document.addEventListener("keydown", (ev) => {
+  if (ev.key === "ArrowRight") { step += 1; show(); }
+  if (ev.key === "ArrowLeft") { step -= 1; show(); }
+});
