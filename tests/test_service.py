@@ -4,13 +4,11 @@ concurrent clients, token, and the simulated cell end to end against a real serv
 from __future__ import annotations
 
 import json
-import os
 import signal
 import socket
 import subprocess
 import sys
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -367,7 +365,7 @@ def test_cell_end_to_end(server):
                                      seed=3), record=True)
     assert 0 < res["utilization_mean"] <= 1 and res["items_mean"] > 5
     assert 0 <= res["collision_rate"] <= 1 and res["physics_stable_bins"] is not None
-    assert res["size_error_cm"]["max"] < 0.5
+    assert res["size_error_cm"]["max"] < 0.5 and res["rejected_reports"] == 0, res["rejected"]
     for pal in res["placements"]:
         b = np.array(pal["boxes"])
         assert (b[:, :3] >= 0).all() and (b[:, :3] + b[:, 3:] <= 100 + 1e-9).all()
@@ -375,7 +373,7 @@ def test_cell_end_to_end(server):
             for j in range(i):
                 ov = [min(b[i, k] + b[i, 3 + k], b[j, k] + b[j, 3 + k]) - max(b[i, k], b[j, k])
                       for k in range(3)]
-                assert min(ov) <= 0.25 + 1e-9
+                assert min(ov) <= World((100.0,) * 3).give_cm + 1e-9
 
 
 def test_cell_cli(server, tmp_path):
@@ -388,3 +386,19 @@ def test_cell_cli(server, tmp_path):
     bad = subprocess.run(BPP3D + ["cell", "--server", "127.0.0.1:1", "--episodes", "1"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "cannot reach" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_world_nudges_a_grazing_box_and_lands_a_deep_one():
+    w = World((100.0, 100.0, 100.0))
+    w.add(0, 0, 0, 30, 30, 40)
+    assert w.settle(29.0, 0, 20, 20, 10) == (30.0, 0.0, 0.0)   # 1 cm into it: pushed clear
+    assert w.settle(29.8, 0, 20, 20, 10) == (29.8, 0.0, 0.0)   # 2 mm: the cartons give
+    assert w.settle(25.0, 0, 20, 20, 10)[2] == 40.0            # 5 cm: it lands on top
+
+
+def test_twin_support_is_what_the_box_covers():
+    """A 15 cm box on 10 cm cells supports on the one cell it covers, occupies two."""
+    p = Pallet(PalletSpec("s", (100.0, 100.0, 100.0), 10.0))
+    p.apply(p.validate_place([15, 15, 10], [0, 0, 0], 0))
+    assert p.bin.heightmap[:2, :2].tolist() == [[1, 1], [1, 1]]  # occupancy: 2×2 cells
+    assert p.bin.boxes[0].tolist() == [0, 0, 0, 1, 1, 1]         # support: 1×1 cell

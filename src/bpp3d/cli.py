@@ -528,7 +528,8 @@ def cell(
                    + (f"{100 * res['physics_stable_bins']:.0f}%" if physics else "n/a")
                    + f" · latency median {lat['median']:.1f} ms, p99 {lat['p99']:.1f} ms · "
                    f"size error {res['size_error_cm']['mean']:.2f} cm mean, "
-                   f"{res['size_error_cm']['max']:.2f} max")
+                   f"{res['size_error_cm']['max']:.2f} max · {res['rejected_reports']} "
+                   "pose report(s) refused")
         if json_out is not None:
             write_text_atomic(json_out, json.dumps(res, indent=1))
     _run(go)

@@ -13,9 +13,10 @@
   physics-checked stability (Bullet, on the real poses), collision rate, decision latency and
   the detection's size error.
 
-Units are centimetres. On the real pallet lateral overlaps up to ``tol_cm`` (2.5 mm) count as
-touching: cartons give a little, and the physics model's 5 mm rounded edges absorb them. The
-server's pose tolerance (1 cm by default) covers that plus the detection's size error.
+Units are centimetres. On the real pallet (:class:`World`) a box that grazes a neighbour is
+pushed clear of it, and overlaps up to 3 mm are left (cartons give; the physics model's 5 mm
+rounded edges absorb them). The server's grid ignores spills up to its ``tol_cm`` (1 cm), which
+the nudge (up to 1.5 cm) covers with the detection's size error on top.
 """
 
 from __future__ import annotations
@@ -84,25 +85,57 @@ class DepthCamera:
 # ------------------------------------------------------------------------------ the pallet
 @dataclass
 class World:
-    """The real pallet: boxes ``[x, y, z, a, b, c]`` in cm, as they came to rest."""
+    """The real pallet: boxes ``[x, y, z, a, b, c]`` in cm, as they came to rest.
+
+    A box lowered onto the pallet that grazes a neighbour — by up to ``nudge_cm`` — is pushed
+    clear of it, as the carton's side slides down the neighbour's; a deeper overlap is
+    landed on. Overlaps up to ``give_cm`` are left as they are (cartons give a little, and the
+    physics model's 5 mm rounded edges absorb them)."""
 
     bin_cm: tuple[float, float, float]
-    tol_cm: float = 0.25
+    give_cm: float = 0.3
+    nudge_cm: float = 1.5
     boxes: list = field(default_factory=list)
 
     def drop(self, x: float, y: float, a: float, b: float) -> float:
-        """Resting height of a footprint lowered from above (lateral overlaps ≤ tol ignored)."""
+        """Resting height of a footprint lowered from above (overlaps ≤ give ignored)."""
         z = 0.0
+        g = self.give_cm
         for bx in self.boxes:
-            if _ov(x, a, bx[0], bx[3]) > self.tol_cm and _ov(y, b, bx[1], bx[4]) > self.tol_cm:
+            if _ov(x, a, bx[0], bx[3]) > g and _ov(y, b, bx[1], bx[4]) > g:
                 z = max(z, bx[2] + bx[5])
         return z
+
+    def settle(self, x: float, y: float, a: float, b: float, c: float):
+        """Where a box lowered at (x, y) comes to rest: (x, y, z) after the nudges."""
+        L, W, _ = self.bin_cm
+        for _ in range(4):
+            solid, grazing = 0.0, []
+            for bx in self.boxes:
+                ox, oy = _ov(x, a, bx[0], bx[3]), _ov(y, b, bx[1], bx[4])
+                if ox <= self.give_cm or oy <= self.give_cm:
+                    continue
+                if min(ox, oy) > self.nudge_cm:
+                    solid = max(solid, bx[2] + bx[5])
+                else:
+                    grazing.append((bx, ox, oy))
+            hit = [g for g in grazing if g[0][2] + g[0][5] > solid + 1e-9]
+            if not hit:
+                break
+            bx, ox, oy = hit[0]  # push out along the shallower overlap, away from it
+            if ox <= oy:
+                x += -ox if x + a / 2 < bx[0] + bx[3] / 2 else ox
+            else:
+                y += -oy if y + b / 2 < bx[1] + bx[4] / 2 else oy
+            x, y = min(max(x, 0.0), L - a), min(max(y, 0.0), W - b)
+        x, y = round(x, 2), round(y, 2)
+        return x, y, self.drop(x, y, a, b)
 
     def collides(self, x, y, z, a, b, c, entrance: str = "+x") -> bool:
         """Does the straight horizontal approach from the entrance side to the pose, at the
         pose's height, cross a packed box?"""
         L, W, _ = self.bin_cm
-        t = self.tol_cm
+        t = self.give_cm
         for bx in self.boxes:
             if bx[2] + bx[5] <= z + t or bx[2] >= z + c - t:
                 continue  # below the box's bottom, or above its top
@@ -151,10 +184,9 @@ class Robot:
             x = round(min(max(x0 + rng.uniform(-self.drift_cm, self.drift_cm), 0.0), L - a), 1)
             y = round(min(max(y0 + rng.uniform(-self.drift_cm, self.drift_cm), 0.0), W - b), 1)
             # (the pallet's edge stops a box drifting off it)
-        z = world.drop(x, y, a, b)
-        if z + h > H + world.tol_cm:  # drifted onto a stack too tall: the arm tries again,
-            x, y = x0, y0             # on target (which the conservative twin guarantees)
-            z = world.drop(x, y, a, b)
+        x, y, z = world.settle(x, y, a, b, h)
+        if z + h > H + world.give_cm:  # drifted onto a stack too tall: the arm tries again,
+            x, y, z = world.settle(x0, y0, a, b, h)  # on target (the twin keeps room there)
         hit = world.collides(x, y, z, a, b, h, self.entrance)
         world.add(x, y, z, a, b, h)
         return (x, y, z), (a, b, h), hit
@@ -174,7 +206,6 @@ class CellConfig:
     seed: int = 0
     entrance: str = "+x"
     physics: bool = True
-    tol_cm: float = 0.25              # the real pallet's give (World)
 
 
 def sequences_cm(cfg: CellConfig) -> list[np.ndarray]:
@@ -215,12 +246,12 @@ def run_cell(client, cfg: CellConfig, progress=None, camera: DepthCamera | None 
         grid = hello.get("grid")
         cell = cfg.bin_cm / (grid[0] if grid else 10)
     rng = np.random.default_rng(cfg.seed)
-    episodes, rtts, server_ms, size_err = [], [], [], []
+    episodes, rtts, server_ms, size_err, rejected = [], [], [], [], []
     placements_out = []
     for e, seq in enumerate(sequences_cm(cfg)):
         pid = f"cell-{cfg.seed}-{e}-{time.monotonic_ns()}"
         client.call("open", pallet=pid, bin_cm=[cfg.bin_cm] * 3, cell_cm=cell)
-        world = World((cfg.bin_cm,) * 3, cfg.tol_cm)
+        world = World((cfg.bin_cm,) * 3)
         measured: list = []
         collisions = 0
         for i in range(len(seq)):
@@ -240,8 +271,12 @@ def run_cell(client, cfg: CellConfig, progress=None, camera: DepthCamera | None 
             server_ms.append(plan["decision_ms"])
             pos, size, hit = robot.execute(world, plan, seq[i], rng)
             collisions += int(hit)
-            client.call("place", pallet=pid, item_cm=measured[i], pos_cm=list(pos),
-                        orientation=plan["orientation"], seq=i)
+            try:
+                client.call("place", pallet=pid, item_cm=measured[i], pos_cm=list(pos),
+                            orientation=plan["orientation"], seq=i)
+            except ServiceError as err:  # the twin refuses the real pose: the cell stops
+                rejected.append(f"pallet {e} box {i}: {err}")  # this pallet (an operator
+                break                                           # would have to step in)
         client.call("close", pallet=pid)
         n = len(world.boxes)
         ep = {"utilization": world.utilization, "items": n, "collisions": collisions,
@@ -268,6 +303,7 @@ def run_cell(client, cfg: CellConfig, progress=None, camera: DepthCamera | None 
         "size_error_cm": {"mean": float(err.mean()), "p99": float(np.percentile(err, 99)),
                           "max": float(err.max()),
                           "mean_lwh": [float(v) for v in err.mean(axis=0)]},
+        "rejected_reports": len(rejected), "rejected": rejected[:10],
         "episodes": episodes,
     }
     if record:

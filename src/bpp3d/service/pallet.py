@@ -177,7 +177,7 @@ class Pallet:
     # -- the robot's report ------------------------------------------------------------------
     def validate_place(self, item_cm, pos_cm, orientation) -> Box:
         """The box the robot reports, checked: inside the pallet, not overlapping a packed box,
-        resting on the floor or on a box (within ``tol_cm``)."""
+        resting on the floor or on a box (within 2 × ``tol_cm``)."""
         return self.check_place(self.parse_box(item_cm, pos_cm, orientation))
 
     def parse_box(self, item_cm, pos_cm, orientation) -> Box:
@@ -190,9 +190,11 @@ class Pallet:
 
     def check_place(self, box: Box) -> Box:
         """``box`` if it is inside the pallet, overlaps no packed box and rests on the floor or
-        on boxes (all within ``tol_cm``); else :class:`PalletError`."""
+        on boxes (all within 2 × ``tol_cm``); else :class:`PalletError`."""
         pos, size = box.pos_cm, box.size_cm
-        tol = self.spec.tol_cm
+        # twice the grid tolerance: a report carries the detection's size error and the give
+        # of cartons pushed against each other, on top of what the grid rounds away
+        tol = 2.0 * self.spec.tol_cm
         L, W, H = self.spec.bin_cm
         if pos[0] < -tol or pos[1] < -tol or pos[2] < -tol or pos[0] + size[0] > L + tol \
                 or pos[1] + size[1] > W + tol or pos[2] + size[2] > H + tol:
@@ -220,42 +222,85 @@ class Pallet:
         """The rule's verdict on the reported box, as the grid sees it (before it is added)."""
         from bpp3d.stability.rules import StackingTreeRule
 
-        gx, gy, a, b, h = self._raster(box)
-        if h <= 0:
+        r = self._raster(box)
+        if r.h <= 0:
             return False
+        item = (r.a, r.b, r.h)
         if isinstance(rule, StackingTreeRule):  # with the box's true mass
             mass = float(np.prod(box.item_cm)) / self.c ** 3
-            return bool(rule.feasible(self.bin, (a, b, h), 0, gx, gy, mass=mass))
-        return bool(rule.feasible(self.bin, (a, b, h), 0, gx, gy))
+            return bool(rule.feasible(self.bin, item, 0, r.x, r.y, mass=mass))
+        return bool(rule.feasible(self.bin, item, 0, r.x, r.y))
 
     def apply(self, box: Box) -> None:
-        """Add a validated box to both views."""
-        gx, gy, a, b, h = self._raster(box)
+        """Add a validated box to both views.
+
+        On the grid the box is two rectangles: for *support*, the cells it covers fully (a
+        15 cm box on 10 cm cells carries what is above it on one cell, not two); for
+        *occupancy*, every cell it touches, raised to its top rounded up. Boxes planned later
+        thus never collide with it, and never count on support it does not give."""
+        r = self._raster(box)
         mass = float(np.prod(box.item_cm)) / self.c ** 3
-        if h > 0:
-            self.bin.place((a, b, h), 0, gx, gy, mass=mass, volume=mass)
-        else:  # the conservative grid is at the top somewhere under the box: close its cells
-            # (no box can go there any more, so no support lookup ever reaches them)
-            self.bin.heightmap[gx:gx + a, gy:gy + b] = self.bin.H
+        hm = self.bin.heightmap
+        if r.h > 0:
+            self.bin.place((r.a, r.b, r.h), 0, r.x, r.y, mass=mass, volume=mass)
+            top = r.z + r.h
+        else:  # the grid is at the top under the box already: its cells are closed
+            top = self.bin.H
+        ring = hm[r.ox0:r.ox1, r.oy0:r.oy1]
+        np.maximum(ring, top, out=ring)
         self.boxes.append(box)
 
-    def _raster(self, box: Box) -> tuple[int, int, int, int, int]:
+    def _raster(self, box: Box) -> "_Raster":
         c, tol = self.c, min(self.spec.tol_cm, 0.49 * self.c)
         L, W, H = self.bin.size
-        x0 = min(max(0, math.floor((box.pos_cm[0] + tol) / c)), L - 1)
-        y0 = min(max(0, math.floor((box.pos_cm[1] + tol) / c)), W - 1)
-        x1 = min(L, max(x0 + 1, math.ceil((box.pos_cm[0] + box.size_cm[0] - tol) / c)))
-        y1 = min(W, max(y0 + 1, math.ceil((box.pos_cm[1] + box.size_cm[1] - tol) / c)))
-        z = self.bin.z_at(x0, y0, x1 - x0, y1 - y0)
-        top = min(H, max(z + 1, math.ceil((box.pos_cm[2] + box.size_cm[2] - tol) / c)))
-        # top == z only when z == H: the conservative grid has no room left above these cells
-        return x0, y0, x1 - x0, y1 - y0, top - z
+        (x, y, z), (a, b, h) = box.pos_cm, box.size_cm
+        ox0, ox1 = _outer(x, a, c, tol, L)
+        oy0, oy1 = _outer(y, b, c, tol, W)
+        ix0, ix1 = _inner(x, a, c, tol, ox0, ox1)
+        iy0, iy1 = _inner(y, b, c, tol, oy0, oy1)
+        zg = self.bin.z_at(ix0, iy0, ix1 - ix0, iy1 - iy0)
+        top = min(H, max(zg + 1, math.ceil((z + h - tol) / c)))
+        # top == zg only when zg == H: the conservative grid has no room left there
+        return _Raster(ix0, iy0, ix1 - ix0, iy1 - iy0, zg, top - zg, ox0, ox1, oy0, oy1)
 
     def status(self) -> dict:
         return {"pallet": self.spec.pallet, "bin_cm": list(self.spec.bin_cm),
                 "cell_cm": self.spec.cell_cm, "grid": list(self.bin.size),
                 "items": len(self.boxes), "utilization": round(self.utilization, 6),
                 "boxes": [b.to_dict() for b in self.boxes]}
+
+
+@dataclass(frozen=True)
+class _Raster:
+    """A reported box on the grid: support rectangle (x, y, a, b) at height z, grid height h,
+    and the occupied cells [ox0, ox1) × [oy0, oy1)."""
+
+    x: int
+    y: int
+    a: int
+    b: int
+    z: int
+    h: int
+    ox0: int
+    ox1: int
+    oy0: int
+    oy1: int
+
+
+def _outer(x: float, a: float, c: float, tol: float, n: int) -> tuple[int, int]:
+    """Cells [lo, hi) the span [x, x + a) touches by more than ``tol``."""
+    lo = min(max(0, math.floor((x + tol) / c)), n - 1)
+    return lo, min(n, max(lo + 1, math.ceil((x + a - tol) / c)))
+
+
+def _inner(x: float, a: float, c: float, tol: float, lo: int, hi: int) -> tuple[int, int]:
+    """Cells [lo, hi) the span covers fully (within ``tol``); if none, the one it covers most."""
+    i0, i1 = max(lo, math.ceil((x - tol) / c)), min(hi, math.floor((x + a + tol) / c))
+    if i1 > i0:
+        return i0, i1
+    cover = [min(x + a, (k + 1) * c) - max(x, k * c) for k in range(lo, hi)]
+    k = lo + int(np.argmax(cover))
+    return k, k + 1
 
 
 def oriented_f(item, o: int) -> tuple[float, float, float]:
