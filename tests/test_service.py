@@ -402,3 +402,17 @@ def test_twin_support_is_what_the_box_covers():
     p.apply(p.validate_place([15, 15, 10], [0, 0, 0], 0))
     assert p.bin.heightmap[:2, :2].tolist() == [[1, 1], [1, 1]]  # occupancy: 2×2 cells
     assert p.bin.boxes[0].tolist() == [0, 0, 0, 1, 1, 1]         # support: 1×1 cell
+
+
+def test_twin_top_between_levels_supports_nothing():
+    """A 15 cm tall box on 10 cm cells fills its cells to 20 cm but carries nothing there: a
+    box across it and a 20 cm neighbour would rest on the neighbour alone."""
+    p = Pallet(PalletSpec("h", (100.0, 100.0, 100.0), 10.0))
+    p.apply(p.validate_place([20, 20, 15], [0, 0, 0], 0))
+    p.apply(p.validate_place([20, 20, 20], [20, 0, 0], 0))
+    assert p.bin.heightmap[:4, :2].max() == 2 and p.bin.heightmap[:2, :2].min() == 2
+    from bpp3d.stability.rules import get_rule
+
+    tree = get_rule("stacking_tree")
+    assert not tree.feasible(p.bin, (4, 2, 1), 0, 0, 0)  # would hang on the 20 cm box's edge
+    assert tree.feasible(p.bin, (2, 2, 1), 0, 2, 0)      # on the 20 cm box: fine

@@ -165,7 +165,7 @@ def test_incremental_with_undo_equals_rebuild(seed, ops):
         c = b.copy()
         if rng.random() < 0.2 and c.n:
             c.undo()  # a copy's undo leaves the original alone
-        fresh = StackingTree.build(b)
+        fresh = StackingTree.build(b, TREE.margin, TREE.tilt, TREE.cop)  # as tree_of builds it
         t = b.tree
         assert t.n == b.n
         assert t.load[: b.n] == pytest.approx(fresh.load[: b.n], abs=1e-7)
@@ -246,3 +246,24 @@ def test_single_lp_feasible_equals_the_mask(seed):
         for x in range(10):
             for y in range(10):
                 assert bool(m[o, x, y]) == TREE.feasible(b, item, o, x, y)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from(["dblf", "hm", "br", "bph", "lsah"]))
+def test_lazy_act_picks_what_the_full_mask_picks(seed, name):
+    """Policies that minimise over the mask choose the same LP from the centroid screen plus
+    single-LP tree checks as from the full stacking-tree mask."""
+    from bpp3d.agents.registry import get_policy
+    from bpp3d.stability.rules import lazy_act
+
+    rng = np.random.default_rng(seed)
+    b = random_bin(rng, n_items=int(rng.integers(3, 30)), rule="centroid")
+    item = rng.integers(1, 6, 3)
+    pol = get_policy(name)
+    obs = {"heightmap": b.heightmap.copy(), "items": item[None].astype(np.int32)}
+    full = TREE.mask(b, item)
+    action, _ = lazy_act(pol, TREE, b, item, obs)
+    if not full.any():
+        assert action is None
+    else:
+        assert action == tuple(int(v) for v in pol.act({**obs, "mask": full}))

@@ -25,9 +25,15 @@ from bpp3d.core.kernels import window_max
 
 
 class Policy:
-    """A packing policy. ``act`` gets a Gymnasium observation and returns ``(o, x, y)``."""
+    """A packing policy. ``act`` gets a Gymnasium observation and returns ``(o, x, y)``.
+
+    ``argmin_over_mask``: the policy picks the minimum of keys that depend on the height map
+    and the items only, over the LPs the mask allows. Then it may be run on a cheap superset
+    of the mask, dropping each pick an exact check rejects, and still choose exactly what it
+    would choose on the full mask (:func:`bpp3d.stability.rules.lazy_act`)."""
 
     name = "policy"
+    argmin_over_mask = False
 
     def reset(self, seed: int | None = None) -> None:  # noqa: B027 - optional hook
         pass
@@ -98,6 +104,7 @@ class DBLF(Policy):
     """Deepest (min x), then bottom (min z), then left (min y)."""
 
     name = "dblf"
+    argmin_over_mask = True
 
     def act(self, obs):
         return _lexmin(_candidates(obs), lambda c: (c[4], c[6], c[5]))
@@ -107,6 +114,7 @@ class HeightMapMin(Policy):
     """Wang & Hauser 2019: minimise the increase of the height map's sum, then DBL."""
 
     name = "hm"
+    argmin_over_mask = True
 
     def act(self, obs):
         hm = obs["heightmap"].astype(np.int64)
@@ -154,6 +162,7 @@ class BoundaryRule(Policy):
     """Zhao et al. 2020: side by side with what is there — max lateral contact, low, DBL."""
 
     name = "br"
+    argmin_over_mask = True
 
     def act(self, obs):
         hm = obs["heightmap"]
@@ -175,6 +184,7 @@ class OnlineBPH(Policy):
     """
 
     name = "bph"
+    argmin_over_mask = True
 
     def act(self, obs):
         return self.best(obs)[1]
@@ -248,6 +258,7 @@ class LSAH(Policy):
     """Hu et al. 2017: least surface area of the packed items' bounding box, then DBL."""
 
     name = "lsah"
+    argmin_over_mask = True
 
     def act(self, obs):
         hm = obs["heightmap"]

@@ -142,16 +142,30 @@ class Pallet:
             raise PalletError("bad_request", "items_cm must be a non-empty list of [l, w, h]")
         items = [self.check_item(it, f"item {i}") for i, it in enumerate(items_cm)]
         grid = np.array([self.item_cells(it) for it in items], dtype=np.int32)
+        from bpp3d.stability.rules import StackingTreeRule, lazy_act
+
         first = grid[0]
         mass = float(np.prod(items[0])) / self.c ** 3
-        mask = rule.mask(self.bin, first, mass=mass)
-        if not mask.any():
-            raise PalletError("no_fit", f"item {list(items[0])} cm has no stable placement "
-                              f"left on pallet {self.spec.pallet!r}")
-        obs = {"heightmap": self.bin.heightmap.copy(), "items": grid, "mask": mask}
+        obs = {"heightmap": self.bin.heightmap.copy(), "items": grid}
         action = None
         info: dict = {}
-        if search is not None and len(grid) > 1:
+        multi = search is not None and len(grid) > 1
+        if not multi and getattr(policy, "argmin_over_mask", False) \
+                and isinstance(rule, StackingTreeRule):
+            # exact, and the tree runs on the picks only (see lazy_act)
+            action, checks = lazy_act(policy, rule, self.bin, first, obs, mass)
+            if action is None:
+                raise PalletError("no_fit", f"item {list(items[0])} cm has no stable "
+                                  f"placement left on pallet {self.spec.pallet!r}")
+            mask = None
+            info = {"tree_checks": checks}
+        else:
+            mask = rule.mask(self.bin, first, mass=mass)
+            if not mask.any():
+                raise PalletError("no_fit", f"item {list(items[0])} cm has no stable placement "
+                                  f"left on pallet {self.spec.pallet!r}")
+            obs["mask"] = mask
+        if multi:
             from bpp3d.search.lookahead import search as run_search
 
             planner, cfg = search
@@ -161,7 +175,8 @@ class Pallet:
         if action is None:
             action = policy.act(obs)
         o, x, y = (int(v) for v in action)
-        if not (0 <= o < 2 and 0 <= x < self.bin.L and 0 <= y < self.bin.W and mask[o, x, y]):
+        if not (0 <= o < 2 and 0 <= x < self.bin.L and 0 <= y < self.bin.W) or \
+                (mask is not None and not mask[o, x, y]):
             raise PalletError("internal", f"the policy chose an infeasible placement {action}")
         a, b, _ = oriented(first, o)
         z = self.bin.z_at(x, y, a, b)
@@ -235,7 +250,8 @@ class Pallet:
         """Add a validated box to both views.
 
         On the grid the box is two rectangles: for *support*, the cells it covers fully (a
-        15 cm box on 10 cm cells carries what is above it on one cell, not two); for
+        15 cm box on 10 cm cells carries what is above it on one cell, not two), up to the
+        last grid level its top reaches (a 15 cm tall box supports nothing at 20 cm); for
         *occupancy*, every cell it touches, raised to its top rounded up. Boxes planned later
         thus never collide with it, and never count on support it does not give."""
         r = self._raster(box)
@@ -243,11 +259,10 @@ class Pallet:
         hm = self.bin.heightmap
         if r.h > 0:
             self.bin.place((r.a, r.b, r.h), 0, r.x, r.y, mass=mass, volume=mass)
-            top = r.z + r.h
-        else:  # the grid is at the top under the box already: its cells are closed
-            top = self.bin.H
+        # else: no room for it on the grid's levels (the grid is rounded up beneath it, or
+        # its top lies within one level of its bottom): it only raises the height map
         ring = hm[r.ox0:r.ox1, r.oy0:r.oy1]
-        np.maximum(ring, top, out=ring)
+        np.maximum(ring, r.occupied, out=ring)
         self.boxes.append(box)
 
     def _raster(self, box: Box) -> "_Raster":
@@ -259,9 +274,13 @@ class Pallet:
         ix0, ix1 = _inner(x, a, c, tol, ox0, ox1)
         iy0, iy1 = _inner(y, b, c, tol, oy0, oy1)
         zg = self.bin.z_at(ix0, iy0, ix1 - ix0, iy1 - iy0)
-        top = min(H, max(zg + 1, math.ceil((z + h - tol) / c)))
-        # top == zg only when zg == H: the conservative grid has no room left there
-        return _Raster(ix0, iy0, ix1 - ix0, iy1 - iy0, zg, top - zg, ox0, ox1, oy0, oy1)
+        occupied = min(H, math.ceil((z + h - tol) / c))   # the top, rounded up
+        level = math.floor((z + h + tol) / c)             # the cell level it truly reaches
+        # a top between two levels carries nothing: the box enters one level lower, so no
+        # box planned on the (rounded-up) height map finds it as a support
+        top = occupied if level >= occupied else occupied - 1
+        return _Raster(ix0, iy0, ix1 - ix0, iy1 - iy0, zg, top - zg, occupied,
+                       ox0, ox1, oy0, oy1)
 
     def status(self) -> dict:
         return {"pallet": self.spec.pallet, "bin_cm": list(self.spec.bin_cm),
@@ -272,8 +291,8 @@ class Pallet:
 
 @dataclass(frozen=True)
 class _Raster:
-    """A reported box on the grid: support rectangle (x, y, a, b) at height z, grid height h,
-    and the occupied cells [ox0, ox1) × [oy0, oy1)."""
+    """A reported box on the grid: support rectangle (x, y, a, b) at height z with grid height
+    h (≤ 0: not on the grid), the occupied cells [ox0, ox1) × [oy0, oy1) up to ``occupied``."""
 
     x: int
     y: int
@@ -281,6 +300,7 @@ class _Raster:
     b: int
     z: int
     h: int
+    occupied: int
     ox0: int
     ox1: int
     oy0: int

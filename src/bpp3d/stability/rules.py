@@ -173,6 +173,33 @@ class StackingTreeRule(KernelRule):
         return bool(one[x, y])
 
 
+def lazy_act(policy, rule: "StackingTreeRule", bin: Bin, item, obs: dict, mass=None,
+             max_rejects: int = 64):
+    """``policy``'s action on the full ``stacking_tree`` mask without computing it: the
+    policy picks on the centroid screen (a superset), each pick is checked with the tree on
+    its LP alone, a rejected pick is dropped and the policy picks again. Exact for policies
+    with ``argmin_over_mask`` (the pick on a superset that turns out feasible is the minimum
+    over the feasible set too). Returns ``(action, checks)``, action None when no LP is
+    feasible; after ``max_rejects`` rejections it falls back to the full mask."""
+    z = np.empty((2, bin.L, bin.W), dtype=np.int32)
+    screen = KernelRule.mask(rule, bin, item, None, z)
+    l, w = int(item[0]), int(item[1])
+    checks = 0
+    while screen.any():
+        o, x, y = policy.act({**obs, "mask": screen})
+        checks += 1
+        if rule.feasible(bin, item, o, x, y, mass=mass):
+            return (int(o), int(x), int(y)), checks
+        screen[o, x, y] = 0
+        if l == w:
+            screen[1 - o, x, y] = 0
+        if checks >= max_rejects:
+            full = rule.mask(bin, item, mass=mass)
+            return ((tuple(int(v) for v in policy.act({**obs, "mask": full})), checks)
+                    if full.any() else (None, checks))
+    return None, checks
+
+
 def none_rule() -> Rule:
     return KernelRule(K.RULE_NONE, np.zeros(3), "none")
 
