@@ -267,3 +267,58 @@ def test_lazy_act_picks_what_the_full_mask_picks(seed, name):
         assert action is None
     else:
         assert action == tuple(int(v) for v in pol.act({**obs, "mask": full}))
+
+
+# A candidate from the physics audit (seed 1): statically indeterminate, the tree's lever
+# split tips an item beneath, physics keeps everything in place (0.007 cell, 0.1°).
+INDETERMINATE = {"boxes": [[1, 2, 0, 3, 4, 1], [1, 0, 0, 5, 1, 3], [3, 6, 0, 3, 3, 2],
+                           [8, 2, 0, 2, 4, 2], [2, 6, 2, 4, 3, 5], [5, 1, 0, 4, 1, 2],
+                           [5, 1, 2, 4, 3, 1]],
+                 "item": (5, 3, 5), "o": 0, "x": 1, "y": 0}
+
+
+def _scene(case):
+    b = Bin()
+    for x, y, z, a, bb, h in case["boxes"]:
+        b.place((a, bb, h), 0, x, y)
+        assert b.boxes[b.n - 1, 2] == z
+    return b
+
+
+def test_equilibrium_lp_accepts_an_indeterminate_stack_physics_keeps():
+    c = INDETERMINATE
+    b = _scene(c)
+    args = (c["item"], c["o"], c["x"], c["y"])
+    assert not TREE.feasible(b, *args)
+    assert get_rule("stacking_tree:lp=2").feasible(b, *args)
+    assert get_rule("stacking_tree:lp=2").mask(b, c["item"])[c["o"], c["x"], c["y"]]
+    pytest.importorskip("pybullet")
+    from bpp3d.stability.physics import PhysicsChecker
+
+    with PhysicsChecker() as chk:
+        assert chk.check_state(b, (c["item"], c["o"], c["x"], c["y"])).stable
+
+
+def test_equilibrium_lp_rejects_a_plain_overhang():
+    """No force distribution holds a box whose centroid is off its only support."""
+    b = Bin()
+    b.place((2, 2, 2), 0, 0, 0)
+    lp = get_rule("stacking_tree:lp=2")
+    assert not lp.feasible(b, (5, 2, 1), 0, 0, 0)      # centroid 2.5 beyond the post's 2
+    assert lp.feasible(b, (3, 2, 1), 0, 0, 0)          # centroid 1.5: on it
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from(["stacking_tree:lp=1", "stacking_tree:lp=2"]))
+def test_lp_mask_iff_feasible_and_only_adds_to_the_tree(seed, name):
+    rng = np.random.default_rng(seed)
+    b = random_bin(rng, n_items=int(rng.integers(5, 25)), rule="stacking_tree")
+    item = rng.integers(1, 6, 3)
+    r = get_rule(name)
+    m, t = r.mask(b, item), TREE.mask(b, item)
+    assert (m >= t).all()                                      # the LP only rescues
+    assert (m <= get_rule("centroid", margin=TREE.margin).mask(b, item)).all()
+    for o in (0, 1):
+        for x in range(10):
+            for y in range(10):
+                assert bool(m[o, x, y]) == r.feasible(b, item, o, x, y)

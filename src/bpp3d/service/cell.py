@@ -22,6 +22,7 @@ the nudge (up to 1.5 cm) covers with the detection's size error on top.
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -249,7 +250,7 @@ def run_cell(client, cfg: CellConfig, progress=None, camera: DepthCamera | None 
     episodes, rtts, server_ms, size_err, rejected = [], [], [], [], []
     placements_out = []
     for e, seq in enumerate(sequences_cm(cfg)):
-        pid = f"cell-{cfg.seed}-{e}-{time.monotonic_ns()}"
+        pid = f"cell-{cfg.seed}-{e}-{os.getpid()}-{time.monotonic_ns()}"  # unique per run
         client.call("open", pallet=pid, bin_cm=[cfg.bin_cm] * 3, cell_cm=cell)
         world = World((cfg.bin_cm,) * 3)
         measured: list = []

@@ -13,7 +13,6 @@ import ipaddress
 import json
 import math
 import sys
-import zlib
 
 from bpp3d.service.journal import Journal, JournalError
 from bpp3d.service.pallet import Pallet, PalletError, PalletSpec, _vec3
@@ -165,7 +164,11 @@ class PlanningService:
 
     def op_plan(self, req) -> dict:
         p = self._pallet(req)
-        seed = zlib.crc32(p.spec.pallet.encode()) + len(p.boxes)
+        if self.policy_grid is not None and p.bin.size != self.policy_grid:  # a resumed pallet
+            raise PalletError("bad_request", f"policy {self.policy_name!r} plans "
+                              f"{'×'.join(map(str, self.policy_grid))} grids; pallet "
+                              f"{p.spec.pallet!r} is {'×'.join(map(str, p.bin.size))} cells")
+        seed = len(p.boxes)  # the search's seed: the same requests get the same plans
         return {"pallet": p.spec.pallet,
                 **p.plan(req.get("items_cm"), self.policy, self.rule, self.search, seed)}
 

@@ -111,7 +111,7 @@ class StackingTreeRule(KernelRule):
     """
 
     def __init__(self, mass_coef: float = 1.0, margin: float = TREE_MARGIN,
-                 tilt_deg: float = 0.0, cop: bool = True):
+                 tilt_deg: float = 0.0, cop: bool = True, lp: int = 0):
         if margin < 0:
             raise ValueError(f"margin must be ≥ 0, got {margin}")
         if not 0 <= tilt_deg < 45:
@@ -122,6 +122,9 @@ class StackingTreeRule(KernelRule):
         self.tilt_deg = float(tilt_deg)
         self.tilt = float(np.tan(np.radians(tilt_deg)))
         self.cop = bool(cop)
+        # lp: LPs the tree rejects get a second chance, a static-equilibrium LP over the stack
+        # beneath (bpp3d.stability.equilibrium); ~1 ms each, so off by default
+        self.lp = int(lp)  # 1: the stack under the new item; 2: every box of the bin
 
     def tree_of(self, bin: Bin):
         """The bin's stacking tree, built (or rebuilt for another margin) when needed."""
@@ -143,6 +146,7 @@ class StackingTreeRule(KernelRule):
         t = self.tree_of(bin)
         m = float(l * w * h) if mass is None else float(mass)
         m *= self.mass_coef
+        screen = out.copy() if self.lp else None
         for o in (0, 1):
             if o == 1 and l == w:
                 out[1] = out[0]
@@ -151,6 +155,17 @@ class StackingTreeRule(KernelRule):
             tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m, out[o], z_out[o],
                           t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
                           t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop)
+        if self.lp:
+            from bpp3d.stability.equilibrium import equilibrium_exists
+
+            for o, x, y in zip(*np.nonzero(screen & (out == 0))):
+                if o == 1 and l == w:
+                    continue
+                if equilibrium_exists(bin, t, item, int(o), int(x), int(y), m, self.margin,
+                                      self.lp == 2):
+                    out[o, x, y] = 1
+            if l == w:
+                out[1] = out[0]
         return out
 
     def feasible(self, bin, item, o, x, y, mass=None):
@@ -170,6 +185,11 @@ class StackingTreeRule(KernelRule):
         tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m * self.mass_coef, one,
                       z, t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
                       t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop)
+        if not one[x, y] and self.lp:
+            from bpp3d.stability.equilibrium import equilibrium_exists
+
+            return equilibrium_exists(bin, t, item, o, x, y, m * self.mass_coef, self.margin,
+                                      self.lp == 2)
         return bool(one[x, y])
 
 
