@@ -1,5 +1,10 @@
-"""Strip a training checkpoint to what a policy needs (network config, weights, provenance):
-python scripts/export_model.py runs/NAME/best.pt src/bpp3d/models/rs-10.pt"""
+#!/usr/bin/env python
+"""Strip a training checkpoint to what a policy needs: scripts/export_model.py CKPT OUT.pt
+
+Keeps the network config, the weights, the training config and the evaluation history
+(drops the optimizer, whose K-FAC factors are most of the file). The result loads with
+``torch.load(weights_only=True)`` and works as ``bpp3d evaluate --policy OUT.pt``.
+"""
 
 import sys
 
@@ -7,10 +12,10 @@ import torch
 
 from bpp3d.io import atomic_write
 
-src, dst = sys.argv[1], sys.argv[2]
-ck = torch.load(src, map_location="cpu", weights_only=True)
-st = ck["state"]
-out = {"net": ck["net"], "model": ck["model"], "config": ck["config"],
-       "state": {"step": st["step"], "best": st["best"], "history": st["history"]}}
-atomic_write(dst, lambda f: torch.save(out, f))
-print(f"{dst}: step {st['step']}, held-out utilization {st['best']:.4f} (100 episodes)")
+ck = torch.load(sys.argv[1], map_location="cpu", weights_only=True)
+slim = {"config": ck["config"], "net": ck["net"], "model": ck["model"],
+        "state": {"step": ck["state"]["step"], "best": ck["state"]["best"],
+                  "history": ck["state"]["history"]}}
+atomic_write(sys.argv[2], lambda f: torch.save(slim, f))
+print(f"{sys.argv[2]}: step {slim['state']['step']}, best held-out utilization "
+      f"{slim['state']['best']:.4f}")
