@@ -6,16 +6,18 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 POLICY=${1:-br}; TAG=${2:-br}; GRIDS=${3:-"10 100"}; EP=${4:-50}
+SERVE_ARGS=${SERVE_ARGS:-}; NONUNIT=${NONUNIT:-"unit nonunit"}
 OUT=${OUT:-runs/cell}; mkdir -p "$OUT"
 BIN=.venv/bin/bpp3d
-$BIN serve --policy "$POLICY" --search none --port 0 > "$OUT/server-$TAG.port" 2> "$OUT/server-$TAG.log" &
+$BIN serve --policy "$POLICY" --search none --port 0 $SERVE_ARGS > "$OUT/server-$TAG.port" 2> "$OUT/server-$TAG.log" &
 SRV=$!
 trap 'kill $SRV 2>/dev/null || true' EXIT
 for _ in $(seq 100); do grep -q listening "$OUT/server-$TAG.port" && break; sleep 0.5; done
 PORT=$(awk '/listening/{print $2}' "$OUT/server-$TAG.port")
 for R in $GRIDS; do
   CELL=$(python3 -c "print(100 / $R)")
-  for NU in "" "--nonunit"; do
+  for U in $NONUNIT; do
+    NU=""; [ "$U" = nonunit ] && NU="--nonunit"
     for DRIFT in "0 0" "5 0.2"; do
       set -- $DRIFT
       name="$TAG-g$R${NU:+-nonunit}-d$1"

@@ -7,7 +7,9 @@ rows = []
 for f in sys.argv[1:]:
     d = json.load(open(f))
     c = d["config"]
-    rows.append((f, d["server"]["policy"], c["cell_cm"], "non-unit" if c["nonunit"] else "unit",
+    pol = d["server"]["policy"] + ("" if d["server"].get("support", "levels") == "levels"
+                                   else f" (twin: {d['server']['support']} tops)")
+    rows.append((f, pol, c["cell_cm"], "non-unit" if c["nonunit"] else "unit",
                  f"±{c['drift_cm']:g} cm, p={c['drift_prob']:g}" if c["drift_prob"] else "none",
                  c["episodes"], d))
 print("| policy | grid | items | drift | pallets | utilization | items | physics-stable pallets "

@@ -416,3 +416,9 @@ def test_twin_top_between_levels_supports_nothing():
     tree = get_rule("stacking_tree")
     assert not tree.feasible(p.bin, (4, 2, 1), 0, 0, 0)  # would hang on the 20 cm box's edge
     assert tree.feasible(p.bin, (2, 2, 1), 0, 2, 0)      # on the 20 cm box: fine
+
+
+def test_rounded_support_model_carries_at_the_rounded_level():
+    p = Pallet(PalletSpec("r", (100.0, 100.0, 100.0), 10.0, support="rounded"))
+    p.apply(p.validate_place([20, 20, 15], [0, 0, 0], 0))
+    assert p.bin.boxes[0].tolist() == [0, 0, 0, 2, 2, 2]  # the paper's grid: a 20 cm box

@@ -441,6 +441,9 @@ def serve(
     search: str = typer.Option("mcts", "--search", help="BPP-k requests: mcts | brute | none"),
     simulations: int = typer.Option(100, "--simulations", min=1),
     tol_cm: float = typer.Option(1.0, "--tol-cm", min=0.0, help="pose and size tolerance"),
+    support: str = typer.Option("levels", "--support", help="twin: a box top between grid "
+                                "levels carries nothing (levels) or carries at the rounded-up "
+                                "level (rounded, the paper's grid)"),
 ):
     """The planning terminal of a robot cell (section 4.1): NDJSON over TCP (docs/protocol.md)."""
     def go():
@@ -460,8 +463,10 @@ def serve(
             cfg = SearchConfig(method=search, simulations=simulations)
         if journal is not None and journal.is_dir():
             raise UserError(f"journal {journal} is a directory")
+        if support not in ("levels", "rounded"):
+            raise UserError(f"unknown --support {support!r}; choose levels or rounded")
         svc = PlanningService(policy, stability, str(journal) if journal else None, token,
-                              cfg, tol_cm)
+                              cfg, tol_cm, support)
         svc.warm_up()
 
         def ready(p):

@@ -38,6 +38,8 @@ class PalletSpec:
     tol_cm: float = 1.0
     origin_cm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     yaw_deg: float = 0.0
+    support: str = "levels"  # levels: a top between grid levels carries nothing (safe);
+    #                          rounded: it carries at its rounded-up level (the paper's grid)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -49,7 +51,7 @@ class PalletSpec:
         return cls(str(d["pallet"]), tuple(float(v) for v in d["bin_cm"]), float(d["cell_cm"]),
                    float(d.get("tol_cm", 1.0)), tuple(float(v) for v in d.get("origin_cm",
                                                                               (0, 0, 0))),
-                   float(d.get("yaw_deg", 0.0)))
+                   float(d.get("yaw_deg", 0.0)), str(d.get("support", "levels")))
 
     def grid(self) -> tuple[int, int, int]:
         """Bin size in cells; every side must be a whole number of cells."""
@@ -278,7 +280,7 @@ class Pallet:
         level = math.floor((z + h + tol) / c)             # the cell level it truly reaches
         # a top between two levels carries nothing: the box enters one level lower, so no
         # box planned on the (rounded-up) height map finds it as a support
-        top = occupied if level >= occupied else occupied - 1
+        top = occupied if level >= occupied or self.spec.support == "rounded" else occupied - 1
         return _Raster(ix0, iy0, ix1 - ix0, iy1 - iy0, zg, top - zg, occupied,
                        ox0, ox1, oy0, oy1)
 

@@ -47,7 +47,7 @@ class PlanningService:
 
     def __init__(self, policy: str = "bph", stability: str = "stacking_tree",
                  journal: str | None = None, token: str | None = None, search=None,
-                 tol_cm: float = 1.0):
+                 tol_cm: float = 1.0, support: str = "levels"):
         from bpp3d.agents.registry import get_policy
         from bpp3d.stability.rules import get_rule
 
@@ -59,6 +59,9 @@ class PlanningService:
         if not (tol_cm >= 0 and math.isfinite(tol_cm)):
             raise ValueError(f"tol_cm must be ≥ 0, got {tol_cm}")
         self.tol_cm = float(tol_cm)
+        if support not in ("levels", "rounded"):
+            raise ValueError(f"unknown support model {support!r}; choose levels or rounded")
+        self.support = support
         self.search = None
         if search is not None:
             from bpp3d.search.lookahead import Planner
@@ -125,7 +128,7 @@ class PlanningService:
 
         return {"service": "bpp3d", "version": __version__, "policy": self.policy_name,
                 "stability": self.rule_name, "pallets": len(self.pallets),
-                "lookahead": self.search is not None,
+                "lookahead": self.search is not None, "support": self.support,
                 "grid": list(self.policy_grid) if self.policy_grid else None}
 
     def op_list(self, req) -> dict:
@@ -150,7 +153,8 @@ class PlanningService:
         yaw = pose.get("yaw_deg", 0.0)
         if isinstance(yaw, bool) or not isinstance(yaw, (int, float)) or not math.isfinite(yaw):
             raise PalletError("bad_request", f"pose.yaw_deg must be a number, got {yaw!r}")
-        spec = PalletSpec(pid, bin_cm, float(cell), self.tol_cm, origin, float(yaw))
+        spec = PalletSpec(pid, bin_cm, float(cell), self.tol_cm, origin, float(yaw),
+                          self.support)
         grid = spec.grid()
         if self.policy_grid is not None and grid != self.policy_grid:
             raise PalletError("bad_request", f"policy {self.policy_name!r} plans "
