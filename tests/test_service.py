@@ -157,6 +157,7 @@ def test_bad_items_and_poses(server):
         assert code(op="plan", items_cm=[[10, 10]]) == "bad_request"
         assert code(op="plan", items_cm=[["a", 10, 10]]) == "bad_request"
         assert code(op="plan", items_cm=[]) == "bad_request"
+        assert code(op="plan", items_cm=[[10, 10, 10]] * 21) == "bad_request"
         assert code(op="plan", items_cm="box") == "bad_request"
         assert code(op="place", item_cm=[10, 10, 10], pos_cm=[0, 0, 5], orientation=0) \
             == "floating"

@@ -19,6 +19,9 @@ import numpy as np
 from bpp3d.core.bin import Bin, check_bin_size, oriented
 
 
+MAX_VISIBLE = 20  # boxes a plan request may show (the search is exponential in them)
+
+
 class PalletError(ValueError):
     """A request the pallet cannot honour; ``code`` is the machine-readable kind."""
 
@@ -142,6 +145,9 @@ class Pallet:
         t0 = time.perf_counter()
         if not isinstance(items_cm, list) or not items_cm:
             raise PalletError("bad_request", "items_cm must be a non-empty list of [l, w, h]")
+        if len(items_cm) > MAX_VISIBLE:
+            raise PalletError("bad_request", f"at most {MAX_VISIBLE} visible items, got "
+                              f"{len(items_cm)}")
         items = [self.check_item(it, f"item {i}") for i, it in enumerate(items_cm)]
         grid = np.array([self.item_cells(it) for it in items], dtype=np.int32)
         from bpp3d.stability.rules import StackingTreeRule, lazy_act
@@ -160,7 +166,7 @@ class Pallet:
                 raise PalletError("no_fit", f"item {list(items[0])} cm has no stable "
                                   f"placement left on pallet {self.spec.pallet!r}")
             mask = None
-            info = {"tree_checks": checks}
+            info = {"tree_checks": checks}  # picks the tree checked (1: the first was stable)
         else:
             mask = rule.mask(self.bin, first, mass=mass)
             if not mask.any():
@@ -186,7 +192,9 @@ class Pallet:
         pos = [x * self.c, y * self.c, z * self.c]
         out = {"pos_cm": pos, "orientation": o, "size_cm": list(size), "cell": [x, y],
                "z_cell": z, "k": len(grid), "robot": self.robot_pose(pos, size, o)}
-        if info:
+        if "tree_checks" in info:
+            out["tree_checks"] = info["tree_checks"]
+        elif info:
             out["search"] = {k: v for k, v in info.items() if isinstance(v, (int, float, str))}
         out["decision_ms"] = round((time.perf_counter() - t0) * 1e3, 3)
         return out
