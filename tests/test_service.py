@@ -423,3 +423,10 @@ def test_rounded_support_model_carries_at_the_rounded_level():
     p = Pallet(PalletSpec("r", (100.0, 100.0, 100.0), 10.0, support="rounded"))
     p.apply(p.validate_place([20, 20, 15], [0, 0, 0], 0))
     assert p.bin.boxes[0].tolist() == [0, 0, 0, 2, 2, 2]  # the paper's grid: a 20 cm box
+
+
+def test_tree_margin_is_a_length_on_every_grid():
+    svc = PlanningService()
+    assert svc.rules_for(10.0)[0].margin == pytest.approx(0.05)  # 5 mm on 10 cm cells
+    assert svc.rules_for(1.0)[0].margin == pytest.approx(0.5)    # 5 mm on 1 cm cells
+    assert PlanningService(stability="stacking_tree:margin=0.2").rules_for(1.0)[0].margin == 0.2

@@ -19,6 +19,7 @@ from bpp3d.service.pallet import Pallet, PalletError, PalletSpec, _vec3
 
 MAX_LINE = 64 * 1024          # bytes per request line, newline excluded
 MAX_ID = 128                  # characters of a pallet id
+EDGE_CM = 0.5                 # a carton's rounded edge: the stacking tree's hull margin
 OPS = ("hello", "open", "plan", "place", "status", "close", "list")
 
 
@@ -62,11 +63,10 @@ class PlanningService:
         if support not in ("levels", "rounded"):
             raise ValueError(f"unknown support model {support!r}; choose levels or rounded")
         self.support = support
-        self.search = None
-        if search is not None:
-            from bpp3d.search.lookahead import Planner
-
-            self.search = (Planner(self.policy, stability, search.mass_coef), search)
+        self.search_cfg = search
+        self.search = None  # the (Planner, SearchConfig) of the default grid (10 cm cells)
+        self._per_cell: dict[float, tuple] = {}
+        self.search = self.rules_for(10.0)[1]
         self.pallets: dict[str, Pallet] = {}
         self.journal = Journal(journal) if journal else None
         self.resumed = 0
@@ -79,6 +79,27 @@ class PlanningService:
                 self.resumed += 1
         model = getattr(self.policy, "model", None)
         self.policy_grid = None if model is None else (model.cfg.L, model.cfg.W, model.cfg.H)
+
+    def rules_for(self, cell_cm: float) -> tuple:
+        """(rule, search) for a grid of ``cell_cm`` cells. The stacking tree's hull margin is
+        a length — the 5 mm rounded edge of a carton (0.05 cell at 10 cm) — so unless the
+        rule name sets it, it is scaled to the grid: 0.5 cell at 1 cm."""
+        from bpp3d.stability.rules import StackingTreeRule, get_rule
+
+        key = float(cell_cm)
+        if key not in self._per_cell:
+            rule = self.rule
+            if isinstance(rule, StackingTreeRule) and "margin=" not in self.rule_name:
+                sep = "," if ":" in self.rule_name else ":"
+                rule = get_rule(f"{self.rule_name}{sep}margin={EDGE_CM / key:.6g}")
+            search = None
+            if self.search_cfg is not None:
+                from bpp3d.search.lookahead import Planner
+
+                search = (Planner(self.policy, rule, self.search_cfg.mass_coef),
+                          self.search_cfg)
+            self._per_cell[key] = (rule, search)
+        return self._per_cell[key]
 
     # -- entry points ------------------------------------------------------------------------
     def handle_line(self, line: bytes) -> dict:
@@ -174,7 +195,7 @@ class PlanningService:
                               f"{p.spec.pallet!r} is {'×'.join(map(str, p.bin.size))} cells")
         seed = len(p.boxes)  # the search's seed: the same requests get the same plans
         return {"pallet": p.spec.pallet,
-                **p.plan(req.get("items_cm"), self.policy, self.rule, self.search, seed)}
+                **p.plan(req.get("items_cm"), self.policy, *self.rules_for(p.c), seed)}
 
     def op_place(self, req) -> dict:
         p = self._pallet(req)
@@ -189,7 +210,7 @@ class PlanningService:
             raise PalletError("seq_mismatch", f"seq {seq} but pallet {p.spec.pallet!r} "
                               f"holds {len(p.boxes)} boxes")
         p.check_place(box)
-        stable = p.stable(box, self.rule)
+        stable = p.stable(box, self.rules_for(p.c)[0])
         n = len(p.boxes)
         if self.journal is not None:
             self.journal.place(p.spec.pallet, n, box)  # before the state and the reply
@@ -216,7 +237,7 @@ class PlanningService:
         p = Pallet(PalletSpec("__warm_up__", (float(L), float(W), float(H)), 1.0, self.tol_cm))
         items = [[max(1, L // 5), max(1, W // 4), max(1, H // 5)]] * 2
         for _ in range(3):
-            r = p.plan(items, self.policy, self.rule, self.search)
+            r = p.plan(items, self.policy, *self.rules_for(1.0))
             p.apply(p.validate_place(items[0], r["pos_cm"], r["orientation"]))
 
     def close(self) -> None:
