@@ -15,7 +15,7 @@ for f in sys.argv[1:]:
 print("| policy | grid | items | drift | pallets | utilization | items | physics-stable pallets "
       "| collision rate | latency median / p99 (ms) | size error mean / max (cm) |")
 print("|---|---|---|---|---|---|---|---|---|---|---|")
-for f, pol, cell, items, drift, ep, d in sorted(rows, key=lambda r: (r[1], -r[2], r[3], r[4])):
+for f, pol, cell, items, drift, ep, d in sorted(rows, key=lambda r: (r[1], r[3] != "unit", r[4] != "none", -r[2])):
     grid = int(round(100 / cell))
     st = d["physics_stable_bins"]
     print(f"| {pol} | {grid}×{grid} | {items} | {drift} | {ep} | "

@@ -48,7 +48,15 @@ def test_unknown_policy():
     with pytest.raises(ValueError, match="unknown policy"):
         get_policy("genius")
     with pytest.raises(ValueError, match="not available"):
-        get_policy("pretrained:rs-10")
+        get_policy("pretrained:rs-100")  # no 100×100 model ships (yet)
+
+
+def test_shipped_model_loads_and_plays():
+    p = get_policy("pretrained:rs-10")
+    env = OnlineBPPEnv(resolution=10, stability="stacking_tree")
+    obs, _ = env.reset(seed=0)
+    o, x, y = p.act(obs)
+    assert obs["mask"][o, x, y]
 
 
 def test_evaluate_workers_identical_to_serial():
