@@ -1,4 +1,5 @@
-"""``bpp3d demo``: the best available policy against DBLF on RS sequences, plus a picture."""
+"""``bpp3d demo``: the shipped model against the best heuristic (``br``) and DBLF on RS
+sequences, plus a picture of a bin packed by whichever did best."""
 
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ def run_demo(episodes: int, out: Path) -> dict:
     ss = datasets.test_set("rs", 10)
     best = best_policy()
     rows = {}
-    for name in dict.fromkeys((best, "dblf")):
+    for name in dict.fromkeys((best, "br", "dblf")):  # the model against the best heuristic
         rows[name] = evaluate(name, ss, rule="centroid", episodes=episodes, record=True)
     t = Table(title=f"RS 10×10×10, first {episodes} test sequences, centroid rule")
     for c in ("policy", "utilization", "items", "decision ms (median)"):
@@ -44,6 +45,7 @@ def run_demo(episodes: int, out: Path) -> dict:
                   f"{s['decision_ms_median']:.3f}")
     console.print(t)
     out.mkdir(parents=True, exist_ok=True)
+    best = max(rows, key=lambda k: rows[k]["summary"]["utilization_mean"])
     ep = rows[best]["episodes"][0]
     png = out / "demo_bin.png"
     save_png((10, 10, 10), ep.placements, png,
