@@ -56,6 +56,18 @@ def test_health_and_pages(client):
     assert client.get("/static/nope.js").status_code == 404
 
 
+def test_policies_list_the_shipped_model_and_the_heuristics(client):
+    p = client.get("/api/policies").json()
+    assert "pretrained:rs-10" in p["policies"] and "br" in p["policies"]
+    assert p["default"]["10"] == "pretrained:rs-10" and p["default"]["20"] == "br"
+    g = client.post("/api/games", json={"player": "p", "seed": 1, "length": 3,
+                                        "policy": "dblf"}).json()
+    assert g["policy"] == "dblf"
+    r = client.post("/api/games", json={"player": "p", "resolution": 20,
+                                        "policy": "pretrained:rs-10"})
+    assert r.status_code == 422 and "10×10" in r.json()["detail"]
+
+
 def test_game_round_trip_and_stats(client):
     g = client.post("/api/games", json={"player": "ann", "seed": 4, "length": 6}).json()
     assert g["placed"] == 0 and len(g["items"]) == 1 and not g["done"]
@@ -231,6 +243,8 @@ def test_browser_game_by_clicking_then_stats(page, live_app, tmp_path):
     page.fill("#player", "e2e")
     page.fill("#length", "5")
     page.fill("#seed", "11")
+    page.wait_for_selector("#policy option[value='br']", state="attached")
+    page.select_option("#policy", "br")
     page.click("#start")
     page.wait_for_selector(".cell.feasible")
     # an infeasible cell: the page says why and nothing is placed
@@ -251,7 +265,7 @@ def test_browser_game_by_clicking_then_stats(page, live_app, tmp_path):
     page.screenshot(path=str(SHOTS(tmp_path) / "game.png"), full_page=True)
     gid = page.evaluate("new URLSearchParams(location.search).get('game')")
     rec = json.loads(page.evaluate(f"fetch('/api/games/{gid}/record').then(r => r.text())"))
-    assert rec["player"] == "e2e" and rec["human_items"] == clicks == 5
+    assert rec["player"] == "e2e" and rec["human_items"] == clicks == 5 and rec["policy"] == "br"
     page.goto(f"{live_app}/stats")
     page.wait_for_function("document.getElementById('outcomes').textContent.includes('games')")
     assert page.inner_text("#outcomes").startswith("1 games")

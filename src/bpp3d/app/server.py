@@ -24,7 +24,7 @@ from pathlib import Path
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 
-from bpp3d.app.games import GameError, GameStore
+from bpp3d.app.games import GameError, GameStore, default_policy
 
 MAX_UPLOAD = 20 * 1024 * 1024
 STATIC = Path(str(resources.files("bpp3d") / "app" / "static"))
@@ -139,6 +139,17 @@ def create_app(db: str, service: str | None = None) -> FastAPI:
     @app.get("/api/games/{gid}/record")
     def record(gid: str):
         return store.record(gid)
+
+    @app.get("/api/policies")
+    def policies():
+        """The AI opponents: the shipped models, then the heuristics."""
+        from bpp3d.agents.registry import policy_names
+
+        models = sorted(f"pretrained:{f.name[:-3]}"
+                        for f in (resources.files("bpp3d") / "models").iterdir()
+                        if f.name.endswith(".pt"))
+        return {"policies": models + policy_names(), "default": {
+            str(R): default_policy(R) for R in (10, 20)}}
 
     @app.get("/api/stats")
     def stats():

@@ -91,6 +91,7 @@ document.getElementById("start").onclick = async () => {
   const body = {player: v("player"), resolution: +v("resolution"), lookahead: +v("lookahead")};
   if (v("length")) body.length = +v("length");
   if (v("seed")) body.seed = +v("seed");
+  if (v("policy")) body.policy = v("policy");
   try {
     game = await api("POST", "/api/games", body);
     orient = 0; cursor = [0, 0];
@@ -113,6 +114,15 @@ document.addEventListener("keydown", (ev) => {
   } else if (ev.key === "r") { orient = 1 - orient; render(); }
   else if (ev.key === "Enter" || ev.key === " ") { place(cursor[0], cursor[1]); ev.preventDefault(); }
 });
+(async () => {  // the AI opponents
+  try {
+    const p = await api("GET", "/api/policies");
+    const sel = document.getElementById("policy");
+    for (const name of p.policies) {
+      const o = document.createElement("option"); o.value = name; o.textContent = name; sel.add(o);
+    }
+  } catch (e) { say(e.message, true); }
+})();
 (async () => {  // resume a game from the address bar
   const id = new URLSearchParams(location.search).get("game");
   if (!id) return;
