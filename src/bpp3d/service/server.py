@@ -79,6 +79,10 @@ class PlanningService:
                 self.resumed += 1
         model = getattr(self.policy, "model", None)
         self.policy_grid = None if model is None else (model.cfg.L, model.cfg.W, model.cfg.H)
+        if model is not None:  # one small forward pass a decision: intra-op threads only
+            import torch        # contend with the event loop and the other clients
+
+            torch.set_num_threads(1)
 
     def rules_for(self, cell_cm: float) -> tuple:
         """(rule, search) for a grid of ``cell_cm`` cells. The stacking tree's hull margin is
