@@ -216,6 +216,8 @@ class GameStore:
                     "placements": json.loads(row[12] or "[]")}
         with self.lock:
             self.live[gid] = g
+        if g.done and g.ai is None:  # the app stopped between the last move and the AI's turn
+            self._finish(g)
         return g
 
     def move(self, gid: str, o, x, y) -> Game:
