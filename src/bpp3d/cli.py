@@ -526,15 +526,17 @@ def cell(
                     f"{ep['collisions']} collisions · stable {ep['stable']}", err=True))
             except ServiceError as e:
                 raise UserError(f"planning service: {e}") from None
-        lat = res["latency_ms"]
-        typer.echo(f"{episodes} pallets: utilization {100 * res['utilization_mean']:.1f}% · "
-                   f"{res['items_mean']:.1f} items · collision rate "
-                   f"{100 * res['collision_rate']:.1f}% · physics-stable pallets "
-                   + (f"{100 * res['physics_stable_bins']:.0f}%" if physics else "n/a")
-                   + f" · latency median {lat['median']:.1f} ms, p99 {lat['p99']:.1f} ms · "
-                   f"size error {res['size_error_cm']['mean']:.2f} cm mean, "
-                   f"{res['size_error_cm']['max']:.2f} max · {res['rejected_reports']} "
-                   "pose report(s) refused")
+        lat, err = res["latency_ms"], res["size_error_cm"]
+        parts = [f"{episodes} pallets: utilization {100 * res['utilization_mean']:.1f}%",
+                 f"{res['items_mean']:.1f} items",
+                 f"collision rate {100 * res['collision_rate']:.1f}%",
+                 "physics-stable pallets " + (f"{100 * res['physics_stable_bins']:.0f}%"
+                                              if physics else "n/a"),
+                 (f"latency median {lat['median']:.1f} ms, p99 {lat['p99']:.1f} ms"
+                  if lat["median"] is not None else "no decisions"),
+                 f"size error {err['mean']:.2f} cm mean, {err['max']:.2f} max",
+                 f"{res['rejected_reports']} pose report(s) refused"]
+        typer.echo(" · ".join(parts))
         if json_out is not None:
             write_text_atomic(json_out, json.dumps(res, indent=1))
     _run(go)
