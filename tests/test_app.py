@@ -275,3 +275,50 @@ def test_browser_game_by_clicking_then_stats(page, live_app, tmp_path):
     page.goto(f"{live_app}/play?game=doesnotexist")
     page.wait_for_selector("#message.error")
     assert "no game" in page.inner_text("#message")
+
+
+def test_browser_follows_a_live_pallet(page, tmp_path):
+    """The viewer shows a pallet of a running planning service and keeps up as boxes land."""
+    import uvicorn
+
+    from bpp3d.service.client import ServiceClient
+
+    proc = subprocess.Popen([sys.executable, "-m", "bpp3d.cli", "serve", "--port", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    server = None
+    try:
+        port = int(proc.stdout.readline().split()[1])
+        server = uvicorn.Server(uvicorn.Config(
+            create_app(str(tmp_path / "g.db"), service=f"127.0.0.1:{port}"), log_level="warning"))
+        threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True).start()
+        while not server.started:
+            time.sleep(0.05)
+        with ServiceClient(port=port) as s:
+            s.call("open", pallet="LIVE", bin_cm=[100, 100, 100], cell_cm=10)
+
+            def put(item):
+                p = s.call("plan", pallet="LIVE", items_cm=[item])
+                s.call("place", pallet="LIVE", item_cm=item, pos_cm=p["pos_cm"],
+                       orientation=p["orientation"])
+
+            put([30, 20, 10])
+            page.goto(f"http://127.0.0.1:{sock.getsockname()[1]}/viewer")
+            page.fill("#pallet", "LIVE")
+            page.click("#live")
+            page.wait_for_function("document.getElementById('step').textContent === '1 / 1'")
+            put([20, 20, 20])
+            put([40, 30, 20])
+            page.wait_for_function("document.getElementById('step').textContent === '3 / 3'",
+                                   timeout=10_000)
+            assert "3 boxes" in page.inner_text("#message")
+        page.fill("#pallet", "NOPE")
+        page.click("#live")
+        page.wait_for_selector("#message.error")
+        assert "no open pallet" in page.inner_text("#message")
+    finally:
+        if server is not None:
+            server.should_exit = True
+        proc.terminate()
+        proc.wait(30)

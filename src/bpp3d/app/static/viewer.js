@@ -50,12 +50,30 @@ document.getElementById("file").addEventListener("change", async (ev) => {
     load(data); say(`${f.name}: ${data.bins.length} bin(s)`);
   } catch (e) { say(e.message, true); }
 });
+let timer = null;
+async function refresh(id, first) {
+  try {
+    const data = await api("GET", `/api/live/${encodeURIComponent(id)}`);
+    const atEnd = !bins.length || step >= bins[cur].placements.length;
+    if (first) { load(data); }
+    else {  // keep the step the user is looking at, unless they were watching the last box
+      bins = data.bins; cur = 0;
+      if (atEnd) step = bins[0].placements.length;
+      show();
+    }
+    say(`live pallet ${id}: ${bins[0].placements.length} boxes`);
+  } catch (e) { say(e.message, true); if (timer) { clearInterval(timer); timer = null; } }
+}
 document.getElementById("live").addEventListener("click", async () => {
   const id = document.getElementById("pallet").value.trim();
+  if (timer) { clearInterval(timer); timer = null; }
   if (!id) { say("enter a pallet id", true); return; }
-  try { load(await api("GET", `/api/live/${encodeURIComponent(id)}`)); say(`live pallet ${id}`); }
-  catch (e) { say(e.message, true); }
+  await refresh(id, true);
+  if (document.getElementById("follow").checked && bins.length)
+    timer = setInterval(() => refresh(id, false), 1000);
 });
+document.getElementById("file").addEventListener("click", () => {
+  if (timer) { clearInterval(timer); timer = null; } });
 document.getElementById("bin").addEventListener("change", (ev) => {
   cur = +ev.target.value; step = bins[cur].placements.length; show(); });
 document.getElementById("first").onclick = () => { step = 0; show(); };
