@@ -322,3 +322,32 @@ def test_browser_follows_a_live_pallet(page, tmp_path):
             server.should_exit = True
         proc.terminate()
         proc.wait(30)
+
+
+def test_app_cli_serves_and_refuses_bad_options(tmp_path):
+    import urllib.request
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()
+    proc = subprocess.Popen([sys.executable, "-m", "bpp3d.cli", "app", "--port", str(port),
+                             "--db", str(tmp_path / "g.db")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(200):
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/health",
+                                            timeout=1) as r:
+                    assert json.loads(r.read()) == {"ok": True}
+                    break
+            except OSError:
+                time.sleep(0.1)
+        else:
+            raise AssertionError("bpp3d app did not come up")
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    r = subprocess.run([sys.executable, "-m", "bpp3d.cli", "app", "--db", str(tmp_path)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "is a directory" in r.stderr and "Traceback" not in r.stderr

@@ -430,3 +430,22 @@ def test_tree_margin_is_a_length_on_every_grid():
     assert svc.rules_for(10.0)[0].margin == pytest.approx(0.05)  # 5 mm on 10 cm cells
     assert svc.rules_for(1.0)[0].margin == pytest.approx(0.5)    # 5 mm on 1 cm cells
     assert PlanningService(stability="stacking_tree:margin=0.2").rules_for(1.0)[0].margin == 0.2
+
+
+def test_a_failed_journal_write_changes_nothing(tmp_path, monkeypatch):
+    """The journal is written before the state: if it fails, the reply says so and the pallet
+    is as it was."""
+    from bpp3d.service.journal import JournalError
+
+    svc = PlanningService(journal=str(tmp_path / "j.db"))
+    assert svc.handle({"op": "open", "pallet": "j", "bin_cm": [100] * 3, "cell_cm": 10})["ok"]
+
+    def fail(*a, **k):
+        raise JournalError("journal write failed: disk full")
+
+    monkeypatch.setattr(svc.journal, "place", fail)
+    r = svc.handle({"op": "place", "pallet": "j", "item_cm": [30, 20, 10],
+                    "pos_cm": [0, 0, 0], "orientation": 0})
+    assert r["code"] == "journal" and "disk full" in r["error"]
+    st = svc.handle({"op": "status", "pallet": "j"})
+    assert st["items"] == 0 and svc.pallets["j"].bin.n == 0
