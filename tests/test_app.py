@@ -129,8 +129,6 @@ def test_bad_requests_get_4xx_with_a_message(client):
 
 
 def test_live_pallet_from_the_planning_service(tmp_path):
-    from bpp3d.service.server import PlanningService
-
     proc = subprocess.Popen([sys.executable, "-m", "bpp3d.cli", "serve", "--port", "0"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -149,12 +147,9 @@ def test_live_pallet_from_the_planning_service(tmp_path):
     finally:
         proc.terminate()
         proc.wait(30)
-    assert PlanningService  # imported for the type only
 
 
 def test_render_cli(tmp_path):
-    from bpp3d.evaluate import evaluate  # noqa: F401 - the CLI below writes the file
-
     f = tmp_path / "p.jsonl"
     r = subprocess.run([sys.executable, "-m", "bpp3d.cli", "evaluate", "--policy", "dblf",
                         "--dataset", "rs", "--episodes", "2", "--save-placements", str(f)],

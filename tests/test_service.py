@@ -16,7 +16,7 @@ from hypothesis import given, settings, strategies as st
 
 from bpp3d.service.cell import CellConfig, DepthCamera, World, run_cell
 from bpp3d.service.client import ServiceClient, ServiceError
-from bpp3d.service.pallet import Box, Pallet, PalletSpec
+from bpp3d.service.pallet import Pallet, PalletSpec
 from bpp3d.service.server import MAX_LINE, PlanningService
 
 BPP3D = [sys.executable, "-m", "bpp3d.cli"]
