@@ -120,6 +120,10 @@ class Pallet:
                               f"{list(self.spec.bin_cm)} cm pallet in any orientation")
         return vals
 
+    def _mass(self, item_cm) -> float:
+        """A box's mass in the grid's units: its true volume in cells (uniform density)."""
+        return float(np.prod(item_cm)) / self.c ** 3
+
     @property
     def utilization(self) -> float:
         """Packed (reported) volume over the pallet's volume."""
@@ -153,7 +157,9 @@ class Pallet:
         from bpp3d.stability.rules import StackingTreeRule, lazy_act
 
         first = grid[0]
-        mass = float(np.prod(items[0])) / self.c ** 3
+        mass = self._mass(items[0])
+        no_fit = PalletError("no_fit", f"item {list(items[0])} cm has no stable placement "
+                             f"left on pallet {self.spec.pallet!r}")
         obs = {"heightmap": self.bin.heightmap.copy(), "items": grid}
         action = None
         info: dict = {}
@@ -163,15 +169,13 @@ class Pallet:
             # exact, and the tree runs on the picks only (see lazy_act)
             action, checks = lazy_act(policy, rule, self.bin, first, obs, mass)
             if action is None:
-                raise PalletError("no_fit", f"item {list(items[0])} cm has no stable "
-                                  f"placement left on pallet {self.spec.pallet!r}")
+                raise no_fit
             mask = None
             info = {"tree_checks": checks}  # picks the tree checked (1: the first was stable)
         else:
             mask = rule.mask(self.bin, first, mass=mass)
             if not mask.any():
-                raise PalletError("no_fit", f"item {list(items[0])} cm has no stable placement "
-                                  f"left on pallet {self.spec.pallet!r}")
+                raise no_fit
             obs["mask"] = mask
         if multi:
             from bpp3d.search.lookahead import search as run_search
@@ -245,16 +249,9 @@ class Pallet:
 
     def stable(self, box: Box, rule) -> bool:
         """The rule's verdict on the reported box, as the grid sees it (before it is added)."""
-        from bpp3d.stability.rules import StackingTreeRule
-
         r = self._raster(box)
-        if r.h <= 0:
-            return False
-        item = (r.a, r.b, r.h)
-        if isinstance(rule, StackingTreeRule):  # with the box's true mass
-            mass = float(np.prod(box.item_cm)) / self.c ** 3
-            return bool(rule.feasible(self.bin, item, 0, r.x, r.y, mass=mass))
-        return bool(rule.feasible(self.bin, item, 0, r.x, r.y))
+        return r.h > 0 and bool(rule.feasible(self.bin, (r.a, r.b, r.h), 0, r.x, r.y,
+                                               mass=self._mass(box.item_cm)))
 
     def apply(self, box: Box) -> None:
         """Add a validated box to both views.
@@ -265,9 +262,9 @@ class Pallet:
         *occupancy*, every cell it touches, raised to its top rounded up. Boxes planned later
         thus never collide with it, and never count on support it does not give."""
         r = self._raster(box)
-        mass = float(np.prod(box.item_cm)) / self.c ** 3
         hm = self.bin.heightmap
         if r.h > 0:
+            mass = self._mass(box.item_cm)
             self.bin.place((r.a, r.b, r.h), 0, r.x, r.y, mass=mass, volume=mass)
         # else: no room for it on the grid's levels (the grid is rounded up beneath it, or
         # its top lies within one level of its bottom): it only raises the height map

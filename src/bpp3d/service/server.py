@@ -64,9 +64,7 @@ class PlanningService:
             raise ValueError(f"unknown support model {support!r}; choose levels or rounded")
         self.support = support
         self.search_cfg = search
-        self.search = None  # the (Planner, SearchConfig) of the default grid (10 cm cells)
         self._per_cell: dict[float, tuple] = {}
-        self.search = self.rules_for(10.0)[1]
         self.pallets: dict[str, Pallet] = {}
         self.journal = Journal(journal) if journal else None
         self.resumed = 0
@@ -153,7 +151,7 @@ class PlanningService:
 
         return {"service": "bpp3d", "version": __version__, "policy": self.policy_name,
                 "stability": self.rule_name, "pallets": len(self.pallets),
-                "lookahead": self.search is not None, "support": self.support,
+                "lookahead": self.search_cfg is not None, "support": self.support,
                 "grid": list(self.policy_grid) if self.policy_grid else None}
 
     def op_list(self, req) -> dict:

@@ -667,10 +667,11 @@ class PhysicsRule(Rule):
             out[o, x, y] = sc.label((np.asarray(item), int(o), int(x), int(y)), mass=mass).stable
         return out
 
-    def feasible(self, bin, item, o, x, y):
+    def feasible(self, bin, item, o, x, y, mass=None):
         if not bin.fits(item, o, x, y):
             return False
-        return self.checker.check_state(bin, (np.asarray(item), int(o), int(x), int(y))).stable
+        return self.checker.scene(bin).label((np.asarray(item), int(o), int(x), int(y)),
+                                             mass=mass).stable
 
     def close(self) -> None:
         if self._checker is not None:

@@ -50,11 +50,13 @@ class Rule:
         """
         raise NotImplementedError
 
-    def feasible(self, bin: Bin, item, o: int, x: int, y: int) -> bool:
-        """Whether one placement is feasible; the same answer as the mask at ``[o, x, y]``."""
+    def feasible(self, bin: Bin, item, o: int, x: int, y: int,
+                 mass: float | None = None) -> bool:
+        """Whether one placement is feasible; the same answer as the mask at ``[o, x, y]``
+        (``mass`` as for :meth:`mask`)."""
         if not bin.fits(item, o, x, y):
             return False
-        return bool(self.mask(bin, item)[o, x, y])
+        return bool(self.mask(bin, item, mass=mass)[o, x, y])
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
@@ -78,7 +80,7 @@ class KernelRule(Rule):
                     bin.H, self.kind, self.params, out, z_out)
         return out
 
-    def feasible(self, bin, item, o, x, y):
+    def feasible(self, bin, item, o, x, y, mass=None):  # these rules weigh nothing
         if not bin.fits(item, o, x, y):
             return False
         if self.kind == K.RULE_NONE:
