@@ -195,3 +195,44 @@ def test_model_policy_with_worker_processes(tmp_path):
                        check=True, timeout=180, capture_output=True)
         out[w] = json.loads(js.read_text())["utilization_mean"]
     assert out[1] == out[2] > 0
+
+
+def test_imitation_demos_are_the_teachers_feasible_choices():
+    from bpp3d.agents.actor_critic import imitation
+    from bpp3d.agents.vec import BatchEnv
+
+    envs = BatchEnv(3, seed=5, sequences="rs", stability="centroid")
+    d = imitation.collect(envs, get_policy("br"), 6)
+    assert len(d) > 6 * 5
+    a = d.action
+    assert d.mask[np.arange(len(a)), a[:, 0], a[:, 1], a[:, 2]].all()   # feasible labels
+    # returns are rewards-to-go (γ = 1): positive, falling within an episode, so each of
+    # the 6 episodes starts where the return jumps up
+    assert (d.ret > 0).all()
+    assert len(np.flatnonzero(np.r_[True, d.ret[1:] > d.ret[:-1]])) == 6
+
+
+def test_imitation_fit_learns_the_teacher(tmp_path):
+    from bpp3d.agents.actor_critic import imitation
+    from bpp3d.agents.vec import BatchEnv
+
+    torch.manual_seed(0)
+    envs = BatchEnv(4, seed=1, sequences="rs", stability="centroid")
+    d = imitation.collect(envs, get_policy("dblf"), 4)
+    net = ActorCritic(NetConfig(channels=16, hidden=64))
+    first = imitation.fit(net, d, 10, epochs=1, batch=32, log=lambda s: None)
+    last = imitation.fit(net, d, 10, epochs=25, batch=32, log=lambda s: None)
+    assert last["actor_nll"] < 0.6 * first["actor_nll"]
+    assert last["teacher_agreement"] > max(0.4, first["teacher_agreement"] + 0.2)
+
+
+def test_train_with_imitation_warm_start(tmp_path):
+    from bpp3d.agents.actor_critic.train import TrainConfig, train
+
+    cfg = TrainConfig(steps=200, envs=4, eval_every=200, checkpoint_every=200, eval_episodes=2,
+                      channels=8, hidden=16, stability="centroid", bc="dblf", bc_episodes=4,
+                      bc_epochs=1)
+    train(cfg, tmp_path / "run", log=lambda m: None)
+    bc = torch.load(tmp_path / "run" / "bc.pt", weights_only=True)
+    assert bc["state"]["history"][0]["bc"] == "dblf"
+    assert (tmp_path / "run" / "checkpoint.pt").is_file()

@@ -322,3 +322,49 @@ def test_lp_mask_iff_feasible_and_only_adds_to_the_tree(seed, name):
         for x in range(10):
             for y in range(10):
                 assert bool(m[o, x, y]) == r.feasible(b, item, o, x, y)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_fast_whole_bin_lp_equals_one_highs_lp_per_placement(seed):
+    """``rescue`` (rigid-group and stored collapse certificates before HiGHS) answers every
+    tree-rejected LP exactly as a fresh whole-bin LP for that placement alone."""
+    from bpp3d.stability.equilibrium import equilibrium_exists, rescue
+    from bpp3d.stability.rules import KernelRule
+
+    rng = np.random.default_rng(seed)
+    b = random_bin(rng, n_items=int(rng.integers(5, 30)), rule="stacking_tree")
+    item = rng.integers(1, 6, 3)
+    t = TREE.tree_of(b)
+    screen = KernelRule.mask(TREE, b, item).copy()
+    lps = np.argwhere(screen & (TREE.mask(b, item) == 0))
+    m = float(np.prod(item))
+    got = rescue(b, t, item, lps, m, TREE.margin)
+    want = [equilibrium_exists(b, t, item, int(o), int(x), int(y), m, TREE.margin, whole=True)
+            for o, x, y in lps]
+    assert got.tolist() == want
+
+
+def test_rigid_group_certificate_rejects_a_tower_tipped_from_above():
+    """A post with a plank balanced on it: a heavy box on the plank's end moves the centroid
+    of plank and box (5.07) past the post (4 to 5); a light one (4.75) does not."""
+    from bpp3d.stability.equilibrium import rescue
+
+    b = Bin()
+    b.place((1, 1, 3), 0, 4, 4)         # a thin post
+    b.place((3, 1, 1), 0, 3, 4)         # a plank centred on it
+    t = TREE.tree_of(b)
+    assert not rescue(b, t, (1, 1, 4), [(0, 5, 4)], 4.0, TREE.margin)[0]
+    assert not get_rule("stacking_tree:lp=2").feasible(b, (1, 1, 4), 0, 5, 4)
+    assert rescue(b, t, (1, 1, 1), [(0, 5, 4)], 1.0, TREE.margin)[0]
+    assert get_rule("stacking_tree:lp=2").feasible(b, (1, 1, 1), 0, 5, 4)
+
+
+def test_hull_depth_sign_and_degenerate_hulls():
+    from bpp3d.core.kernels import hull_depth
+
+    sq = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
+    assert hull_depth(1.0, 1.0, sq, 4) == pytest.approx(1.0)
+    assert hull_depth(3.0, 1.0, sq, 4) == pytest.approx(-1.0)
+    line = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+    assert np.isnan(hull_depth(1.0, 0.0, line, 3))

@@ -265,6 +265,10 @@ def train(
                                         help="worker processes for the envs (0: in-process)"),
     ray: Optional[str] = typer.Option(None, "--ray", help="Ray address: env shards and "
                                       "evaluation on the cluster; 'local' starts one"),
+    bc: Optional[str] = typer.Option(None, "--bc", help="warm start: imitate this policy "
+                                     "(e.g. br) before RL; kept as OUT/bc.pt"),
+    bc_episodes: int = typer.Option(4000, "--bc-episodes", min=1),
+    bc_epochs: int = typer.Option(10, "--bc-epochs", min=1),
 ):
     """Train the decoupled actor-critic (section 3.3) on CPU."""
     def go():
@@ -286,6 +290,10 @@ def train(
         datasets.generate(dataset, 1, resolution, 0)  # validates the resolution
         if init is not None and not init.is_file():
             raise UserError(f"--init: no checkpoint at {init}")
+        if bc is not None:
+            from bpp3d.agents.registry import get_policy
+
+            get_policy(bc)  # unknown names fail here, with the choices
         cfg = TrainConfig(dataset=dataset, resolution=resolution, algo=algo, steps=steps,
                           envs=envs, stability=stability, seed=seed, eval_every=eval_every,
                           checkpoint_every=eval_every, reward_beta=reward_beta,
@@ -294,6 +302,7 @@ def train(
                           action_space=action_space,
                           n_steps=n_steps, rollout_workers=rollout_workers, ray=ray or "",
                           init=str(init) if init else "", anneal=anneal, kl_clip=kl_clip,
+                          bc=bc or "", bc_episodes=bc_episodes, bc_epochs=bc_epochs,
                           lr=lr if lr is not None else {"acktr": 0.25, "a2c": 7e-4,
                                                         "ppo": 2.5e-4}[algo])
         console = Console(stderr=True)

@@ -68,15 +68,12 @@ def window_max(hm: np.ndarray, a: int, b: int) -> np.ndarray:
 
 
 @nb.njit(cache=True)
-def inside_hull(px: float, py: float, pts: np.ndarray, m: int, margin: float) -> bool:
-    """Is (px, py) inside the convex hull of ``pts[:m]`` by at least ``margin``?
-
-    ``margin = 0`` admits the boundary (a centroid exactly over a support edge is in
-    equilibrium, as the physics reference finds); ``margin > 0`` asks for a safety band.
-    The hull is built by Andrew's monotone chain; the test is the signed distance to each edge.
-    """
+def hull_depth(px: float, py: float, pts: np.ndarray, m: int) -> float:
+    """Signed distance of (px, py) into the convex hull of ``pts[:m]``: the least distance to
+    an edge, positive inside, negative outside; NaN when the hull has no area (fewer than
+    three points, or all on a line). Andrew's monotone chain."""
     if m < 3:
-        return False
+        return np.nan
     idx = np.argsort(pts[:m, 0] * 1e6 + pts[:m, 1])
     hull = np.empty((2 * m, 2))
     k = 0
@@ -99,7 +96,8 @@ def inside_hull(px: float, py: float, pts: np.ndarray, m: int, margin: float) ->
         k += 1
     k -= 1  # last point repeats the first
     if k < 3:
-        return False
+        return np.nan
+    depth = np.inf
     for e in range(k):
         ax, ay = hull[e, 0], hull[e, 1]
         bx, by = hull[(e + 1) % k, 0], hull[(e + 1) % k, 1]
@@ -107,9 +105,19 @@ def inside_hull(px: float, py: float, pts: np.ndarray, m: int, margin: float) ->
         ln = math.sqrt(ex * ex + ey * ey)
         if ln < _EPS:
             continue
-        if (ex * (py - ay) - ey * (px - ax)) / ln < margin - _EPS:
-            return False
-    return True
+        depth = min(depth, (ex * (py - ay) - ey * (px - ax)) / ln)
+    return depth
+
+
+@nb.njit(cache=True)
+def inside_hull(px: float, py: float, pts: np.ndarray, m: int, margin: float) -> bool:
+    """Is (px, py) inside the convex hull of ``pts[:m]`` by at least ``margin``?
+
+    ``margin = 0`` admits the boundary (a centroid exactly over a support edge is in
+    equilibrium, as the physics reference finds); ``margin > 0`` asks for a safety band.
+    A hull without area holds nothing.
+    """
+    return hull_depth(px, py, pts, m) >= margin - _EPS  # False for NaN
 
 
 @nb.njit(cache=True)

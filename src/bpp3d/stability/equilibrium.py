@@ -13,11 +13,22 @@ the placement). The rule runs this only on LPs the tree rejects.
 Variables: four non-negative corner forces per contact edge (any distribution over a
 rectangle is a convex combination of its corners). Rows: per body, vertical force and the
 two moments. Feasibility by HiGHS (:func:`scipy.optimize.linprog`).
+
+With every box a body (``lp=2``) only the new item's rows and columns change from one LP to
+the next, and the LPs a mask asks about are mostly infeasible. :class:`WholeBinEquilibrium`
+builds the bin's part of the system once and keeps the *collapse certificates* of the LPs it
+found infeasible: a Farkas vector y with Aᵀy ≤ 0 and bᵀy > 0 — physically, a virtual motion of
+the bodies that opens every contact while the weights descend. Such a y stays a proof for any
+other LP of the same bin state whose new-item columns it still opens and whose load still
+descends; that check costs a few dot products, so HiGHS runs only for the LPs no stored
+certificate settles.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+import numba as nb
 
 from bpp3d.core import kernels as K
 from bpp3d.core.bin import oriented
@@ -111,3 +122,272 @@ def equilibrium_exists(bin, tree, item, o: int, x: int, y: int, mass: float,
             A[r + 2, cols] -= pts[:, 1]
     res = linprog(np.zeros(A.shape[1]), A_eq=A, b_eq=rhs, bounds=(0, None), method="highs")
     return res.status == 0
+
+
+def _sup_rows(bin, item, o: int, x: int, y: int):
+    """The new item's contact edges at LP (x, y): lower box index per edge, rects, and z."""
+    a, b, _ = oriented(item, o)
+    n = bin.n
+    z = bin.z_at(x, y, a, b)
+    order, tops = K.sorted_tops(bin.boxes, n)
+    sup = np.empty(n + 1, dtype=np.int64)
+    rects = np.empty((n + 1, 4))
+    k = K.contact_rects(x, y, a, b, z, bin.boxes, n, order, tops, sup, rects)
+    return sup[:k].copy(), rects[:k].copy(), z, a, b
+
+
+class WholeBinEquilibrium:
+    """``equilibrium_exists(..., whole=True)`` for many LPs of one bin state (see the module
+    docstring): the bin's columns built once, collapse certificates reused."""
+
+    TOL = 1e-9
+
+    def __init__(self, bin, tree, margin: float):
+        n = bin.n
+        boxes = bin.boxes
+        self.bin, self.margin, self.n = bin, float(margin), n
+        cols_up, cols_dn, pts = [], [], []  # per corner column: upper body, lower body, point
+        for i in range(n):
+            if boxes[i, 2] == 0:
+                bx = boxes[i]
+                edges = [(-1, (bx[0], bx[1], bx[0] + bx[3], bx[1] + bx[4]))]
+            else:
+                edges = [(j, r) for j, r, _ in tree.supports(i)]
+            for j, r in edges:
+                for p in _corners(r, margin):
+                    cols_up.append(i)
+                    cols_dn.append(j)
+                    pts.append(p)
+        m = 3 * (n + 1)
+        A = np.zeros((m, len(pts)))
+        for c, (u, d, p) in enumerate(zip(cols_up, cols_dn, pts)):
+            A[3 * u:3 * u + 3, c] += (1.0, p[0], p[1])
+            if d >= 0:
+                A[3 * d:3 * d + 3, c] -= (1.0, p[0], p[1])
+        b = np.zeros(m)
+        for i in range(n):
+            mi = float(bin.mass[i])
+            cx, cy = boxes[i, 0] + 0.5 * boxes[i, 3], boxes[i, 1] + 0.5 * boxes[i, 4]
+            b[3 * i:3 * i + 3] = (mi, mi * cx, mi * cy)
+        self.A_base, self.b_base = A, b
+        self.certs: list[np.ndarray] = []
+        self.lp_solves = 0
+
+    def _new_columns(self, sup, rects) -> np.ndarray:
+        n = self.n
+        cols = np.zeros((3 * (n + 1), 4 * len(sup)))
+        for e, (d, r) in enumerate(zip(sup, rects)):
+            for q, p in enumerate(_corners(r, self.margin)):
+                c = 4 * e + q
+                cols[3 * n:3 * n + 3, c] = (1.0, p[0], p[1])
+                cols[3 * int(d):3 * int(d) + 3, c] -= (1.0, p[0], p[1])
+        return cols
+
+    def exists(self, item, o: int, x: int, y: int, mass: float) -> bool:
+        sup, rects, z, a, b = _sup_rows(self.bin, item, o, x, y)
+        if z == 0:
+            return True
+        if len(sup) == 0:
+            return False
+        n = self.n
+        cols = self._new_columns(sup, rects)
+        bn = np.array([mass, mass * (x + 0.5 * a), mass * (y + 0.5 * b)])
+        for yv in self.certs:  # a stored collapse motion that still opens this LP's contacts
+            if (yv @ cols).max() <= self.TOL and self.b_base @ yv + bn @ yv[3 * n:] > 1e-7:
+                return False
+        from scipy.optimize import linprog
+
+        A = np.hstack([self.A_base, cols])
+        rhs = self.b_base.copy()
+        rhs[3 * n:] = bn
+        m = len(rhs)
+        # phase 1: min Σ(s⁺ + s⁻) s.t. A f + s⁺ − s⁻ = b; its duals are the certificate
+        A1 = np.hstack([A, np.eye(m), -np.eye(m)])
+        c1 = np.concatenate([np.zeros(A.shape[1]), np.ones(2 * m)])
+        self.lp_solves += 1
+        res = linprog(c1, A_eq=A1, b_eq=rhs, bounds=(0, None), method="highs")
+        if res.status != 0:  # pragma: no cover - phase 1 is always feasible and bounded
+            return False
+        scale = max(1.0, float(np.abs(rhs).max()))
+        if res.fun <= 1e-9 * scale:
+            return True
+        yv = np.asarray(res.eqlin.marginals, dtype=float)
+        if (yv @ A).max() <= self.TOL and rhs @ yv > 1e-7:
+            self.certs.append(yv)
+        return False
+
+
+@nb.njit(cache=True)
+def _certified(lps, dims, z_at, mass, margin, boxes, n, order, tops, cert, cert_b, tol,
+               out):
+    """``out[i] = True`` where the collapse certificate ``cert`` (with ``cert_b`` = its dot
+    with the bin's loads) proves LP ``lps[i] = (o, x, y)`` infeasible: every corner column of
+    the new item's contacts satisfies ``yᵀA ≤ tol`` and its load descends (``yᵀb > 1e-7``)."""
+    sup = np.empty(n + 1, dtype=np.int64)
+    rects = np.empty((n + 1, 4))
+    yn0, yn1, yn2 = cert[3 * n], cert[3 * n + 1], cert[3 * n + 2]
+    px = np.empty(2)
+    py = np.empty(2)
+    for i in range(lps.shape[0]):
+        if out[i]:
+            continue
+        o, x, y = lps[i, 0], lps[i, 1], lps[i, 2]
+        a, b = dims[o, 0], dims[o, 1]
+        cx, cy = x + 0.5 * a, y + 0.5 * b
+        if cert_b + mass * (yn0 + yn1 * cx + yn2 * cy) <= 1e-7:
+            continue
+        k = K.contact_rects(x, y, a, b, z_at[i], boxes, n, order, tops, sup, rects)
+        ok = k > 0
+        for e in range(k):
+            x0, y0, x1, y1 = rects[e, 0], rects[e, 1], rects[e, 2], rects[e, 3]
+            if x1 - x0 > 2 * margin:
+                px[0], px[1] = x0 + margin, x1 - margin
+            else:
+                px[0] = px[1] = 0.5 * (x0 + x1)
+            if y1 - y0 > 2 * margin:
+                py[0], py[1] = y0 + margin, y1 - margin
+            else:
+                py[0] = py[1] = 0.5 * (y0 + y1)
+            d = sup[e]
+            for u in range(2):
+                for v in range(2):
+                    val = (yn0 + yn1 * px[u] + yn2 * py[v]
+                           - (cert[3 * d] + cert[3 * d + 1] * px[u] + cert[3 * d + 2] * py[v]))
+                    if val > tol:
+                        ok = False
+                        break
+                if not ok:
+                    break
+            if not ok:
+                break
+        out[i] = ok
+
+
+@nb.njit(cache=True)
+def _add_corners(pts, m, x0, y0, x1, y1, margin):
+    if x1 - x0 > 2 * margin:
+        x0, x1 = x0 + margin, x1 - margin
+    else:
+        x0 = x1 = 0.5 * (x0 + x1)
+    if y1 - y0 > 2 * margin:
+        y0, y1 = y0 + margin, y1 - margin
+    else:
+        y0 = y1 = 0.5 * (y0 + y1)
+    pts[m, 0], pts[m, 1] = x0, y0
+    pts[m + 1, 0], pts[m + 1, 1] = x1, y0
+    pts[m + 2, 0], pts[m + 2, 1] = x1, y1
+    pts[m + 3, 0], pts[m + 3, 1] = x0, y1
+    return m + 4
+
+
+@nb.njit(cache=True)
+def _group_collapse(lps, dims, z_at, mass, margin, boxes, n, bmass, e_start, e_cnt, e_dst,
+                    e_rect, order, tops, delta, out):
+    """``out[i] = True`` where a *rigid group* tips at LP ``lps[i]``: some box j under the new
+    item, with everything resting on it (directly or not, the new item included), has its
+    combined centroid more than ``delta`` outside the hull of the group's contacts with the
+    rest of the bin and the floor (shrunk by ``margin``). Tipping that group about the hull
+    edge opens every one of those contacts while its weight descends — a collapse
+    certificate of the whole-bin LP, so the LP is infeasible. (Groups whose contact hull has no
+    area are left to the LP.)"""
+    sup = np.empty(n + 1, dtype=np.int64)
+    rects = np.empty((n + 1, 4))
+    inS = np.zeros(n, dtype=np.bool_)
+    under = np.zeros(n, dtype=np.bool_)
+    stack = np.empty(n + 1, dtype=np.int64)
+    n_pts = 4 * (n + 1)
+    for u in range(n):
+        n_pts += 4 * e_cnt[u]
+    pts = np.empty((n_pts, 2))
+    for i in range(lps.shape[0]):
+        if out[i]:
+            continue
+        o, x, y = lps[i, 0], lps[i, 1], lps[i, 2]
+        a, b = dims[o, 0], dims[o, 1]
+        k = K.contact_rects(x, y, a, b, z_at[i], boxes, n, order, tops, sup, rects)
+        # the boxes under the new item, directly or not
+        under[:] = False
+        top = 0
+        for e in range(k):
+            stack[top] = sup[e]
+            top += 1
+        while top > 0:
+            top -= 1
+            j = stack[top]
+            if under[j]:
+                continue
+            under[j] = True
+            for e in range(e_start[j], e_start[j] + e_cnt[j]):
+                if e_dst[e] >= 0 and not under[e_dst[e]]:
+                    stack[top] = e_dst[e]
+                    top += 1
+        for j in range(n):
+            if not under[j]:
+                continue
+            inS[:] = False
+            inS[j] = True
+            M = bmass[j]
+            gx = bmass[j] * (boxes[j, 0] + 0.5 * boxes[j, 3])
+            gy = bmass[j] * (boxes[j, 1] + 0.5 * boxes[j, 4])
+            for u in range(j + 1, n):  # supports come before what they support
+                for e in range(e_start[u], e_start[u] + e_cnt[u]):
+                    if e_dst[e] >= 0 and inS[e_dst[e]]:
+                        inS[u] = True
+                        M += bmass[u]
+                        gx += bmass[u] * (boxes[u, 0] + 0.5 * boxes[u, 3])
+                        gy += bmass[u] * (boxes[u, 1] + 0.5 * boxes[u, 4])
+                        break
+            M += mass
+            gx += mass * (x + 0.5 * a)
+            gy += mass * (y + 0.5 * b)
+            m = 0
+            for u in range(n):
+                if not inS[u]:
+                    continue
+                if boxes[u, 2] == 0:
+                    m = _add_corners(pts, m, boxes[u, 0], boxes[u, 1], boxes[u, 0] + boxes[u, 3],
+                                     boxes[u, 1] + boxes[u, 4], margin)
+                for e in range(e_start[u], e_start[u] + e_cnt[u]):
+                    if e_dst[e] < 0 or not inS[e_dst[e]]:
+                        m = _add_corners(pts, m, e_rect[e, 0], e_rect[e, 1], e_rect[e, 2],
+                                         e_rect[e, 3], margin)
+            for e in range(k):
+                if not inS[sup[e]]:
+                    m = _add_corners(pts, m, rects[e, 0], rects[e, 1], rects[e, 2],
+                                     rects[e, 3], margin)
+            d = K.hull_depth(gx / M, gy / M, pts, m)
+            if d < -delta:  # False for NaN (no area)
+                out[i] = True
+                break
+
+
+def rescue(bin, tree, item, lps: np.ndarray, mass: float, margin: float) -> np.ndarray:
+    """For LPs (rows ``(o, x, y)``) the tree rejected, whether a whole-bin equilibrium exists
+    (``equilibrium_exists(..., whole=True)`` for each, via :class:`WholeBinEquilibrium`: each
+    new collapse certificate is tried on every LP still open before HiGHS runs again)."""
+    lps = np.asarray(lps, dtype=np.int64).reshape(-1, 3)
+    res = np.zeros(len(lps), dtype=bool)
+    if len(lps) == 0:
+        return res
+    l, w = int(item[0]), int(item[1])
+    dims = np.array([[l, w], [w, l]], dtype=np.int64)
+    z = np.array([bin.z_at(x, y, dims[o, 0], dims[o, 1]) for o, x, y in lps], dtype=np.int64)
+    order, tops = K.sorted_tops(bin.boxes, bin.n)
+    settled = np.zeros(len(lps), dtype=bool)
+    _group_collapse(lps, dims, z, float(mass), float(margin), bin.boxes, bin.n,
+                    np.asarray(bin.mass, dtype=np.float64), tree.e_start, tree.e_cnt, tree.e_dst,
+                    tree.e_rect, order, tops, 1e-7, settled)
+    eq = None
+    for i in range(len(lps)):
+        if settled[i]:
+            continue
+        if eq is None:
+            eq = WholeBinEquilibrium(bin, tree, margin)
+        o, x, y = (int(v) for v in lps[i])
+        before = len(eq.certs)
+        res[i] = eq.exists(item, o, x, y, mass)
+        settled[i] = True
+        for yv in eq.certs[before:]:
+            _certified(lps, dims, z, float(mass), float(margin), bin.boxes, bin.n, order, tops,
+                       yv, float(eq.b_base @ yv), eq.TOL, settled)
+    return res

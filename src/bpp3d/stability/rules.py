@@ -158,14 +158,18 @@ class StackingTreeRule(KernelRule):
                           t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
                           t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop)
         if self.lp:
-            from bpp3d.stability.equilibrium import equilibrium_exists
+            from bpp3d.stability.equilibrium import equilibrium_exists, rescue
 
-            for o, x, y in zip(*np.nonzero(screen & (out == 0))):
-                if o == 1 and l == w:
-                    continue
-                if equilibrium_exists(bin, t, item, int(o), int(x), int(y), m, self.margin,
-                                      self.lp == 2):
-                    out[o, x, y] = 1
+            lps = np.argwhere(screen & (out == 0))
+            if l == w:
+                lps = lps[lps[:, 0] == 0]
+            if self.lp == 2:
+                for (o, x, y), ok in zip(lps, rescue(bin, t, item, lps, m, self.margin)):
+                    out[o, x, y] = ok
+            else:
+                for o, x, y in lps:
+                    out[o, x, y] = equilibrium_exists(bin, t, item, int(o), int(x), int(y), m,
+                                                      self.margin)
             if l == w:
                 out[1] = out[0]
         return out
@@ -187,11 +191,14 @@ class StackingTreeRule(KernelRule):
         tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m * self.mass_coef, one,
                       z, t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
                       t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop)
-        if not one[x, y] and self.lp:
+        if not one[x, y] and self.lp == 2:
+            from bpp3d.stability.equilibrium import rescue
+
+            return bool(rescue(bin, t, item, [(o, x, y)], m * self.mass_coef, self.margin)[0])
+        if not one[x, y] and self.lp == 1:
             from bpp3d.stability.equilibrium import equilibrium_exists
 
-            return equilibrium_exists(bin, t, item, o, x, y, m * self.mass_coef, self.margin,
-                                      self.lp == 2)
+            return equilibrium_exists(bin, t, item, o, x, y, m * self.mass_coef, self.margin)
         return bool(one[x, y])
 
 

@@ -61,6 +61,10 @@ class TrainConfig:
     ray: str = ""                  # Ray address: rollout shards and evaluation on the cluster
     init: str = ""                 # start from this checkpoint's weights (a fine-tuning run)
     anneal: bool = False           # lr and kl_clip decay linearly to 0 over `steps`
+    bc: str = ""                   # warm start: imitate this policy first (imitation.py)
+    bc_episodes: int = 4000        # teacher episodes collected for it
+    bc_epochs: int = 10
+    bc_lr: float = 1e-3
 
     def net(self) -> NetConfig:
         R = self.resolution
@@ -137,6 +141,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
         model.load_state_dict(init["model"])
         log(f"weights from {cfg.init} (step {init['state']['step']})")
     R = cfg.resolution
+    if ck is None and cfg.bc:
+        _warm_start(cfg, model, optimizer, out, log)
     envs = _load_envs(out / "envs.pkl", step) if resume else None
     if envs is None:
         envs = BatchEnv(cfg.envs, seed=cfg.seed + step, bin_size=(R, R, R),
@@ -240,6 +246,31 @@ def _loop(cfg, out, model, optimizer, envs, step, best, history, progress, log) 
     if writer is not None:
         writer.close()
     return {"step": step, "best_eval_utilization": best, "history": history}
+
+
+def _warm_start(cfg: TrainConfig, model, optimizer, out: Path, log) -> None:
+    """Imitation of ``cfg.bc`` (imitation.py) before the RL loop; the result is kept as
+    ``bc.pt`` (a step-0 checkpoint) with its held-out utilization in its history."""
+    from bpp3d.agents.actor_critic import imitation
+    from bpp3d.agents.registry import get_policy
+    from bpp3d.core import datasets
+
+    R = cfg.resolution
+    t0 = time.time()
+    envs = BatchEnv(cfg.envs, seed=cfg.seed + 1_000_003, bin_size=(R, R, R),
+                    sequences=cfg.dataset, stability=cfg.stability,
+                    reward_beta=cfg.reward_beta, entrance=cfg.entrance, safe_lps=cfg.safe_lps)
+    demos = imitation.collect(envs, get_policy(cfg.bc), cfg.bc_episodes)
+    log(f"imitation of {cfg.bc}: {len(demos)} states from {cfg.bc_episodes} episodes")
+    fit = imitation.fit(model, demos, R, epochs=cfg.bc_epochs, lr=cfg.bc_lr, seed=cfg.seed,
+                        log=lambda d: log(json.dumps(d)))
+    val = datasets.generate(cfg.dataset, cfg.eval_episodes, R, 10_000 + cfg.seed)
+    ev = evaluate_model(model, cfg, val, cfg.eval_episodes)
+    rec = {"step": 0, "bc": cfg.bc, "eval_utilization": ev["utilization_mean"],
+           "eval_items": ev["items_mean"], "teacher_agreement": fit["teacher_agreement"],
+           "minutes": (time.time() - t0) / 60}
+    log(json.dumps(rec))
+    save_checkpoint(out / "bc.pt", model, optimizer, cfg, _state(0, -1.0, [rec]))
 
 
 def _ac_update(cfg: TrainConfig, model, optimizer, s, m, a, returns):
