@@ -1,5 +1,7 @@
 """Decoupled actor-critic: masking, log-probs, checkpoints, policy wrapper."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -30,9 +32,10 @@ def batch(rng, B=32, R=10):
     return np.stack(hm), np.stack(it), np.stack(mk)
 
 
-def test_masked_sampling_never_infeasible(rng):
+@pytest.mark.parametrize("heads", ["mlp", "spatial"])
+def test_masked_sampling_never_infeasible(rng, heads):
     torch.manual_seed(0)
-    net = ActorCritic(NetConfig())
+    net = ActorCritic(NetConfig(heads=heads))
     for _ in range(3):
         hm, it, mk = batch(rng)
         s = state_tensor(hm, it, mk, 10)
@@ -42,19 +45,20 @@ def test_masked_sampling_never_infeasible(rng):
             assert mk[np.arange(len(a)), a[:, 0], a[:, 1], a[:, 2]].all()
 
 
-@pytest.mark.parametrize("cond", [True, False])
-def test_fast_greedy_is_the_mode(rng, cond):
+@pytest.mark.parametrize("cond,heads", [(True, "mlp"), (False, "mlp"), (True, "spatial")])
+def test_fast_greedy_is_the_mode(rng, cond, heads):
     torch.manual_seed(1)
-    net = ActorCritic(NetConfig(conditional=cond))
+    net = ActorCritic(NetConfig(conditional=cond, heads=heads))
     hm, it, mk = batch(rng)
     s, m = state_tensor(hm, it, mk, 10), torch.as_tensor(mk, dtype=torch.bool)
     with torch.no_grad():
         assert torch.equal(net.greedy(s, m), net(s, m, greedy=True)["action"])
 
 
-def test_logp_of_given_action_matches_sampling(rng):
+@pytest.mark.parametrize("heads", ["mlp", "spatial"])
+def test_logp_of_given_action_matches_sampling(rng, heads):
     torch.manual_seed(1)
-    net = ActorCritic(NetConfig())
+    net = ActorCritic(NetConfig(heads=heads))
     hm, it, mk = batch(rng, B=8)
     s, m = state_tensor(hm, it, mk, 10), torch.as_tensor(mk, dtype=torch.bool)
     out = net(s, m)
@@ -162,6 +166,45 @@ def test_other_action_spaces_sample_feasible(rng, space):
 def test_unknown_action_space():
     with pytest.raises(ValueError, match="action space"):
         ActorCritic(NetConfig(action_space="polar"))
+    with pytest.raises(ValueError, match="heads"):
+        ActorCritic(NetConfig(heads="deep"))
+    with pytest.raises(ValueError, match="spatial heads"):
+        ActorCritic(NetConfig(heads="spatial", action_space="unified"))
+
+
+def test_spatial_heads_factorise_a_joint_softmax_over_feasible_lps(rng):
+    """x | o by logsumexp over feasible y, y | (o, x) the row of scores: the product is the
+    softmax of orientation o's score map over its feasible LPs."""
+    torch.manual_seed(3)
+    net = ActorCritic(NetConfig(heads="spatial"))
+    hm, it, mk = batch(rng, B=4)
+    s, m = state_tensor(hm, it, mk, 10), torch.as_tensor(mk, dtype=torch.bool)
+    with torch.no_grad():
+        h, S = net._encode(s)
+        for b in range(4):
+            o = int(m[b].any(2).any(1).float().argmax())
+            lps = torch.nonzero(m[b, o])
+            acts = torch.cat([torch.full((len(lps), 1), o), lps], 1)
+            lp = net(s[b:b + 1].expand(len(lps), -1, -1, -1),
+                     m[b:b + 1].expand(len(lps), -1, -1, -1), action=acts)["logp"]
+            lp_o = torch.log_softmax(net.head_o(h[b]), 0)
+            feasible_o = m[b].flatten(1).any(1)
+            lp_o = torch.where(feasible_o, lp_o, torch.tensor(math.log(1e-20)))
+            lp_o = lp_o - torch.logsumexp(lp_o, 0)
+            joint = torch.log_softmax(S[b, o][m[b, o]], 0)
+            assert torch.allclose(lp - lp_o[o], joint, atol=1e-5)
+
+
+def test_training_runs_with_spatial_heads(tmp_path):
+    from bpp3d.agents.actor_critic.train import TrainConfig, train
+
+    cfg = TrainConfig(steps=400, envs=4, eval_every=400, checkpoint_every=400, eval_episodes=2,
+                      channels=8, hidden=16, heads="spatial")
+    r = train(cfg, tmp_path / "sp", log=lambda m: None)
+    assert r["step"] == 400 and 0 < r["best_eval_utilization"] <= 1
+    from bpp3d.agents.policy import NetPolicy
+
+    assert NetPolicy.load(tmp_path / "sp" / "checkpoint.pt").model.cfg.heads == "spatial"
 
 
 @pytest.mark.parametrize("space", ["unified", "continuous"])

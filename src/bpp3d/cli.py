@@ -254,6 +254,8 @@ def train(
     no_cond: bool = typer.Option(False, "--no-cond", help="ablation: unconditioned heads"),
     action_space: str = typer.Option("decomposed", "--action-space",
                                      help="decomposed | unified (one 2·L·W head) | continuous"),
+    heads: str = typer.Option("mlp", "--heads", help="decomposed x/y heads: mlp (the "
+                              "paper's) | spatial (score maps over the grid)"),
     out: Path = typer.Option(..., "--out", help="run folder (checkpoints, TensorBoard logs)"),
     resume: bool = typer.Option(False, "--resume"),
     init: Optional[Path] = typer.Option(None, "--init", help="start from this checkpoint's "
@@ -288,6 +290,8 @@ def train(
                             "unified or continuous")
         get_rule(stability)
         datasets.generate(dataset, 1, resolution, 0)  # validates the resolution
+        if heads not in ("mlp", "spatial"):
+            raise UserError(f"unknown heads {heads!r}; choose mlp or spatial")
         if init is not None and not init.is_file():
             raise UserError(f"--init: no checkpoint at {init}")
         if bc is not None:
@@ -299,7 +303,7 @@ def train(
                           checkpoint_every=eval_every, reward_beta=reward_beta,
                           entrance=entrance, use_mask=not no_mask, conditional=not no_cond,
                           omega=0.0 if no_einf else 0.01, psi=0.0 if no_entropy else 0.01,
-                          action_space=action_space,
+                          action_space=action_space, heads=heads,
                           n_steps=n_steps, rollout_workers=rollout_workers, ray=ray or "",
                           init=str(init) if init else "", anneal=anneal, kl_clip=kl_clip,
                           bc=bc or "", bc_episodes=bc_episodes, bc_epochs=bc_epochs,

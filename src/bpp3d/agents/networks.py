@@ -34,9 +34,13 @@ class NetConfig:
     conditional: bool = True      # feed earlier heads' choices to later heads ("Cond.")
     eps: float = 1e-20
     action_space: str = "decomposed"  # decomposed | unified (one 2·L·W head) | continuous
+    heads: str = "mlp"            # decomposed x, y heads: "mlp" (paper) or "spatial"
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if d["heads"] == "mlp":  # checkpoints from before the option keep their config
+            del d["heads"]
+        return d
 
 
 def _stem(L: int, channels: int) -> tuple[nn.Module, int]:
@@ -85,7 +89,20 @@ class ActorCritic(nn.Module):
         hdim = cfg.hidden
         L, W = cfg.L, cfg.W
         cond = cfg.conditional
-        if cfg.action_space == "decomposed":
+        if cfg.heads not in ("mlp", "spatial"):
+            raise ValueError(f"unknown heads {cfg.heads!r}; choose mlp or spatial")
+        if cfg.heads == "spatial" and (cfg.action_space != "decomposed" or len(self.stem)):
+            raise ValueError("spatial heads need the decomposed action space at ≤ 25 cells")
+        if cfg.heads == "spatial":
+            # one score map per orientation over the trunk's feature map, receptive field
+            # ±5 cells (a footprint and its contacts): x | o scores logsumexp_y S_o[x, y] over
+            # the feasible y, y | (o, x) scores S_o[x, :] — the factorised heads of a joint
+            # softmax over the LPs of orientation o
+            self.head_o = nn.Linear(hdim, 2)
+            self.spatial = nn.Sequential(
+                nn.Conv2d(c, c, 3, padding=1), nn.ReLU(), nn.Conv2d(c, c, 3, padding=1),
+                nn.ReLU(), nn.Conv2d(c, c, 3, padding=1), nn.ReLU(), nn.Conv2d(c, 2, 1))
+        elif cfg.action_space == "decomposed":
             self.head_o = nn.Linear(hdim, 2)
             self.head_x = nn.Linear(hdim + (2 if cond else 0), L)
             self.head_y = nn.Linear(hdim + (2 + L if cond else 0), W)
@@ -102,6 +119,20 @@ class ActorCritic(nn.Module):
     def features(self, s: torch.Tensor) -> torch.Tensor:
         return self.trunk(self.stem(s))
 
+    def _encode(self, s: torch.Tensor):
+        """(trunk vector, spatial score maps (B, 2, L, W)) for spatial heads."""
+        convs = self.trunk[0]
+        fmap = convs[:4](self.stem(s))
+        h = self.trunk[2](self.trunk[1](convs[4:](fmap)))
+        return h, self.spatial(fmap)
+
+    def _x_logits(self, So: torch.Tensor, mo: torch.Tensor, use_mask: bool) -> torch.Tensor:
+        """Spatial x-head: logsumexp over y of the orientation's scores (feasible y only)."""
+        if not use_mask:
+            return torch.logsumexp(So, 2)
+        lx = torch.logsumexp(torch.where(mo, So, torch.full_like(So, -math.inf)), 2)
+        return torch.where(mo.any(2), lx, torch.logsumexp(So, 2))
+
     def value(self, s: torch.Tensor) -> torch.Tensor:
         return self.critic(self.features(s)).squeeze(-1)
 
@@ -111,26 +142,40 @@ class ActorCritic(nn.Module):
         """Sample (or score ``action``) with the three heads; returns actions, log-probs,
         entropy over feasible choices, infeasible mass E_inf and the value."""
         cfg = self.cfg
-        h = self.features(s)
-        v = self.critic(h).squeeze(-1)
         B = s.shape[0]
         mask = mask.bool()
+        if cfg.heads == "spatial":
+            h = v = None  # computed with the score maps below
+        else:
+            h = self.features(s)
+            v = self.critic(h).squeeze(-1)
         if cfg.action_space == "unified":
             return self._unified(h, v, mask, action, use_mask, greedy)
         if cfg.action_space == "continuous":
             return self._continuous(h, v, mask, action, use_mask, greedy)
+        spatial = cfg.heads == "spatial"
+        if spatial:
+            h, S = self._encode(s)
+            v = self.critic(h).squeeze(-1)
         m_o = mask.any(dim=(2, 3)) if use_mask else torch.ones(B, 2, dtype=torch.bool)
         lo = self.head_o(h)
         lp_o, raw_o = masked_dist(lo, m_o, cfg.eps)
         o = action[:, 0] if action is not None else _sample(lp_o, m_o, greedy)
         oh_o = F.one_hot(o, 2).float()
-        lx = self.head_x(torch.cat([h, oh_o], 1) if cfg.conditional else h)
         mo = mask[torch.arange(B), o]                       # (B, L, W)
+        if spatial:
+            So = S[torch.arange(B), o]
+            lx = self._x_logits(So, mo, use_mask)
+        else:
+            lx = self.head_x(torch.cat([h, oh_o], 1) if cfg.conditional else h)
         m_x = mo.any(dim=2) if use_mask else torch.ones(B, cfg.L, dtype=torch.bool)
         lp_x, raw_x = masked_dist(lx, m_x, cfg.eps)
         x = action[:, 1] if action is not None else _sample(lp_x, m_x, greedy)
         oh_x = F.one_hot(x, cfg.L).float()
-        ly = self.head_y(torch.cat([h, oh_o, oh_x], 1) if cfg.conditional else h)
+        if spatial:
+            ly = So[torch.arange(B), x]
+        else:
+            ly = self.head_y(torch.cat([h, oh_o, oh_x], 1) if cfg.conditional else h)
         m_y = mo[torch.arange(B), x] if use_mask else torch.ones(B, cfg.W, dtype=torch.bool)
         lp_y, raw_y = masked_dist(ly, m_y, cfg.eps)
         y = action[:, 2] if action is not None else _sample(lp_y, m_y, greedy)
@@ -154,7 +199,6 @@ class ActorCritic(nn.Module):
         cfg = self.cfg
         if cfg.action_space != "decomposed":
             return self.forward(s, mask, greedy=True)["action"]
-        h = self.features(s)
         mask = mask.bool()
         ar = torch.arange(s.shape[0])
 
@@ -162,6 +206,13 @@ class ActorCritic(nn.Module):
             m = m | ~m.any(1, keepdim=True)
             return torch.where(m, logits, torch.full_like(logits, -math.inf)).argmax(1)
 
+        if cfg.heads == "spatial":
+            h, S = self._encode(s)
+            o = pick(self.head_o(h), mask.any(dim=(2, 3)))
+            mo, So = mask[ar, o], S[ar, o]
+            x = pick(self._x_logits(So, mo, True), mo.any(2))
+            return torch.stack([o, x, pick(So[ar, x], mo[ar, x])], 1)
+        h = self.features(s)
         o = pick(self.head_o(h), mask.any(dim=(2, 3)))
         oh_o = F.one_hot(o, 2).float()
         mo = mask[ar, o]

@@ -51,6 +51,7 @@ class TrainConfig:
     hidden: int = 256
     conditional: bool = True
     action_space: str = "decomposed"  # decomposed | unified (the 2020 method) | continuous
+    heads: str = "mlp"             # decomposed x/y heads: mlp (the paper's) | spatial
     use_mask: bool = True
     seed: int = 0
     eval_every: int = 50_000       # env steps between evaluations
@@ -69,7 +70,7 @@ class TrainConfig:
     def net(self) -> NetConfig:
         R = self.resolution
         return NetConfig(R, R, R, self.channels, self.hidden, self.conditional,
-                         action_space=self.action_space)
+                         action_space=self.action_space, heads=self.heads)
 
 
 def save_checkpoint(path: Path, model, optimizer, cfg: TrainConfig, state: dict) -> None:
