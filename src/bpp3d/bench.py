@@ -109,8 +109,11 @@ def env_steps_per_s(resolution: int, seconds: float = 2.0, stability="centroid")
     return steps / (time.perf_counter() - t0)
 
 
-def run(quick: bool = False) -> dict:
-    res = mask_times(reference_resolutions=(10,) if quick else (10, 100))
+DEFAULT_RULES = ("none", "heuristic", "centroid", "stacking_tree")
+
+
+def run(quick: bool = False, rules=DEFAULT_RULES) -> dict:
+    res = mask_times(tuple(rules), reference_resolutions=(10,) if quick else (10, 100))
     secs = 0.5 if quick else 2.0
     res["env_steps_per_s"] = {str(R): env_steps_per_s(R, secs) for R in (10, 100)}
     res["bin_ops_us"] = bin_ops_us()

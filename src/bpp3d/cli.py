@@ -166,6 +166,8 @@ def evaluate(
 def bench(
     json_out: Optional[Path] = typer.Option(None, "--json"),
     quick: bool = typer.Option(False, "--quick", help="shorter env timing"),
+    rules: str = typer.Option("none,heuristic,centroid,stacking_tree", "--rules",
+                              help="comma-separated rules (options allowed: stacking_tree:lp=2)"),
 ):
     """Mask time per rule (10×10, 100×100, ~30 items) and env steps/s; medians, one core."""
     def go():
@@ -173,9 +175,15 @@ def bench(
         from rich.table import Table
 
         from bpp3d import bench as B
+        from bpp3d.stability.rules import get_rule
 
+        names = [r.strip() for r in rules.split(",") if r.strip()]
+        if not names:
+            raise UserError("--rules: name at least one rule")
+        for n in names:
+            get_rule(n)
         _out(json_out)
-        r = B.run(quick=quick)
+        r = B.run(quick=quick, rules=names)
         t = Table(title="feasibility mask, ms (median) — speed-up vs plain-Python reference")
         t.add_column("rule")
         for R in ("10", "100"):

@@ -5,8 +5,7 @@ Not in the paper, which trains from scratch. On two CPU cores ACKTR from scratch
 below the boundary-rule heuristic within the steps we can afford (docs/RESULTS.md), so a run may
 first copy a heuristic and let the actor-critic improve on it. Flat, in the training file's style:
 
-1. *Collect*: ``envs`` environments step the teacher's actions (optionally DAgger rounds, where
-   the student acts and the teacher labels every state it visits). Each state keeps its height
+1. *Collect*: ``envs`` environments step the teacher's actions. Each state keeps its height
    map, item, mask, the teacher's action and the return from there to the end of its episode
    under the environment's reward (γ = 1), the critic's target.
 2. *Fit*: Adam on −log π(a_teacher | s) over the masked factorised heads (the same
@@ -43,27 +42,16 @@ class Demos:
                        for f in ("heightmap", "items", "mask", "action", "ret")))
 
 
-def collect(envs: BatchEnv, teacher, episodes: int, student: ActorCritic | None = None,
-            H: int | None = None, seed: int = 0) -> Demos:
-    """Step ``envs`` until ``episodes`` episodes have ended; every visited state is labelled
-    with ``teacher.act(obs)``. With a ``student`` the student's sampled action is the one taken
-    (DAgger); without, the teacher's. Episodes cut off by the end of collection are dropped
-    (their returns are unknown)."""
-    gen = torch.Generator().manual_seed(seed)
+def collect(envs: BatchEnv, teacher, episodes: int) -> Demos:
+    """Step ``envs`` with ``teacher.act(obs)`` until ``episodes`` episodes have ended.
+    Episodes cut off by the end of collection are dropped (their returns are unknown)."""
     n = envs.n
     open_ = [[] for _ in range(n)]  # per env: (hm, item, mask, action, reward) of its episode
     done_eps: list[list] = []
     while len(done_eps) < episodes:
         obs = list(envs._obs)
         labels = np.array([teacher.act(o) for o in obs], dtype=np.int64)
-        taken = labels
-        if student is not None:
-            hm, it, mk = envs.observations()
-            s = state_tensor(hm, it, mk, H)
-            with torch.no_grad():
-                torch.manual_seed(int(torch.randint(1 << 30, (1,), generator=gen)))
-                taken = student(s, torch.as_tensor(mk), greedy=False)["action"].numpy()
-        r, d = envs.step(taken)
+        r, d = envs.step(labels)
         for i, o in enumerate(obs):
             open_[i].append((o["heightmap"], o["items"][:1], o["mask"], labels[i], r[i]))
             if d[i]:
