@@ -35,16 +35,12 @@ from bpp3d.core.bin import oriented
 
 
 def _corners(rect, margin: float) -> np.ndarray:
+    """The four corners of a contact rect ``[x0, y0, x1, y1]`` shrunk by ``margin`` (a side
+    shorter than 2·margin collapses to its midline)."""
+    pts = np.empty((4, 2))
     x0, y0, x1, y1 = (float(v) for v in rect)
-    if x1 - x0 > 2 * margin:
-        x0, x1 = x0 + margin, x1 - margin
-    else:
-        x0 = x1 = 0.5 * (x0 + x1)
-    if y1 - y0 > 2 * margin:
-        y0, y1 = y0 + margin, y1 - margin
-    else:
-        y0 = y1 = 0.5 * (y0 + y1)
-    return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    _add_corners(pts, 0, x0, y0, x1, y1, float(margin))
+    return pts
 
 
 def equilibrium_exists(bin, tree, item, o: int, x: int, y: int, mass: float,
@@ -265,6 +261,7 @@ def _certified(lps, dims, z_at, mass, margin, boxes, n, order, tops, cert, cert_
 
 @nb.njit(cache=True)
 def _add_corners(pts, m, x0, y0, x1, y1, margin):
+    """Writes the shrunk rect's corners into ``pts[m:m + 4]``; returns m + 4."""
     if x1 - x0 > 2 * margin:
         x0, x1 = x0 + margin, x1 - margin
     else:
