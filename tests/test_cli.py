@@ -104,6 +104,13 @@ def test_bench_json(tmp_path):
                                          "place_undo_with_tree"}
 
 
+def test_bench_bad_rules():
+    r = run("bench", "--rules", "stacking_tree,gravity")
+    assert r.exit_code == 2 and "unknown stability rule 'gravity'" in r.output
+    r = run("bench", "--rules", ",")
+    assert r.exit_code == 2 and "at least one rule" in r.output
+
+
 def test_demo(tmp_path):
     r = run("demo", "--episodes", "3", "--out", tmp_path)
     assert r.exit_code == 0, r.output
@@ -155,6 +162,8 @@ def test_train_smoke_and_resume(tmp_path):
     (["train", "--dataset", "zz", "--out", "r"], "unknown dataset"),
     (["train", "--algo", "sgd", "--out", "r"], "unknown algorithm"),
     (["train", "--resolution", "7", "--out", "r"], "divisible by 10"),
+    (["train", "--heads", "deep", "--out", "r"], "unknown heads"),
+    (["train", "--bc", "oracle", "--out", "r"], "unknown policy"),
 ])
 def test_train_bad_input(tmp_path, args, msg):
     os.chdir(tmp_path)
