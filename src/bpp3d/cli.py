@@ -269,6 +269,8 @@ def train(
     init: Optional[Path] = typer.Option(None, "--init", help="start from this checkpoint's "
                                         "weights (fine-tuning; a fresh optimizer)"),
     kl_clip: float = typer.Option(1e-4, "--kl-clip", help="ACKTR trust region"),
+    fisher: str = typer.Option("raw", "--fisher", help="ACKTR's Fisher: of the raw heads "
+                               "(raw) or of the masked distributions (masked)"),
     anneal: bool = typer.Option(False, "--anneal", help="lr (and ACKTR's kl_clip) decay "
                                 "linearly to 0 over --steps"),
     rollout_workers: int = typer.Option(0, "--rollout-workers", min=0,
@@ -300,6 +302,8 @@ def train(
         datasets.generate(dataset, 1, resolution, 0)  # validates the resolution
         if heads not in ("mlp", "spatial"):
             raise UserError(f"unknown heads {heads!r}; choose mlp or spatial")
+        if fisher not in ("raw", "masked"):
+            raise UserError(f"unknown fisher {fisher!r}; choose raw or masked")
         if init is not None and not init.is_file():
             raise UserError(f"--init: no checkpoint at {init}")
         if bc is not None:
@@ -315,6 +319,7 @@ def train(
                           n_steps=n_steps, rollout_workers=rollout_workers, ray=ray or "",
                           init=str(init) if init else "", anneal=anneal, kl_clip=kl_clip,
                           bc=bc or "", bc_episodes=bc_episodes, bc_epochs=bc_epochs,
+                          fisher=fisher,
                           lr=lr if lr is not None else {"acktr": 0.25, "a2c": 7e-4,
                                                         "ppo": 2.5e-4}[algo])
         console = Console(stderr=True)
