@@ -368,3 +368,8 @@ def test_hull_depth_sign_and_degenerate_hulls():
     assert hull_depth(3.0, 1.0, sq, 4) == pytest.approx(-1.0)
     line = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
     assert np.isnan(hull_depth(1.0, 0.0, line, 3))
+
+
+def test_lp_option_is_0_1_or_2():
+    with pytest.raises(ValueError, match="lp must be 0, 1 or 2"):
+        get_rule("stacking_tree:lp=3")

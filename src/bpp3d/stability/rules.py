@@ -118,6 +118,8 @@ class StackingTreeRule(KernelRule):
             raise ValueError(f"margin must be ≥ 0, got {margin}")
         if not 0 <= tilt_deg < 45:
             raise ValueError(f"tilt_deg must be in [0, 45), got {tilt_deg}")
+        if lp not in (0, 1, 2):
+            raise ValueError(f"lp must be 0, 1 or 2, got {lp}")
         super().__init__(K.RULE_CENTROID, np.array([margin, 0.0, 0.0]), "stacking_tree")
         self.mass_coef = float(mass_coef)
         self.margin = float(margin)
