@@ -21,7 +21,9 @@ found infeasible: a Farkas vector y with Aᵀy ≤ 0 and bᵀy > 0 — physicall
 the bodies that opens every contact while the weights descend. Such a y stays a proof for any
 other LP of the same bin state whose new-item columns it still opens and whose load still
 descends; that check costs a few dot products, so HiGHS runs only for the LPs no stored
-certificate settles.
+certificate settles. Before any solve, :func:`rescue` tries the simplest certificate of all on
+every LP (``_group_collapse``): a box under the new item, with all that rests on it, tipping
+as one rigid group about the edge of its contact hull.
 """
 
 from __future__ import annotations
