@@ -4,7 +4,8 @@ and how many HiGHS solves the equilibrium LP needed:
 
     scripts/mask_cost.py --rules stacking_tree,stacking_tree:lp=2 --policy br --episodes 200
 
-Prints one line per rule: masks timed, median / mean / p99 ms, solves per mask, utilization.
+Prints one line per rule: masks timed, median / mean / p99 ms, HiGHS solves per mask and the
+share of them that found the LP feasible, utilization.
 """
 
 import argparse
@@ -27,14 +28,16 @@ ap.add_argument("--episodes", type=int, default=200)
 ap.add_argument("--seed", type=int, default=5)
 args = ap.parse_args()
 
-solves = [0]
+solves = [0, 0]  # solves, of which feasible
 _exists = eq.WholeBinEquilibrium.exists
 
 
 def counted(self, *a, **k):
     before = self.lp_solves
     r = _exists(self, *a, **k)
-    solves[0] += self.lp_solves - before
+    if self.lp_solves > before:
+        solves[0] += 1
+        solves[1] += bool(r)
     return r
 
 
@@ -44,7 +47,8 @@ seqs = datasets.generate(args.dataset, args.episodes, R, args.seed)
 for name in args.rules.split(","):
     rule, pol = get_rule(name), get_policy(args.policy)
     rule.mask(Bin(R, R, R), np.array([1, 1, 1]))  # compile outside the timings
-    ts, util, solves[0] = [], [], 0
+    ts, util = [], []
+    solves[:] = [0, 0]
     for s in seqs:
         b = Bin(R, R, R)
         for it in s:
@@ -58,5 +62,6 @@ for name in args.rules.split(","):
         util.append(b.utilization)
     ts = np.array(ts) * 1e3
     print(f"{name}: {len(ts)} masks, median {np.median(ts):.4f} ms, mean {ts.mean():.4f} ms, "
-          f"p99 {np.percentile(ts, 99):.3f} ms, HiGHS solves per mask {solves[0] / len(ts):.3f}, "
+          f"p99 {np.percentile(ts, 99):.3f} ms, HiGHS solves per mask {solves[0] / len(ts):.3f} "
+          f"({100 * solves[1] / max(1, solves[0]):.0f}% feasible), "
           f"utilization {100 * np.mean(util):.1f}%")
