@@ -51,22 +51,16 @@ def equilibrium_exists(bin, tree, item, o: int, x: int, y: int, mass: float,
     equilibrium of compressive contact forces (see the module docstring)."""
     from scipy.optimize import linprog
 
-    a, b, h = oriented(item, o)
     n = bin.n
     boxes = bin.boxes
-    z = bin.z_at(x, y, a, b)
+    sup, rects, z, a, b = _sup_rows(bin, item, o, x, y)
     if z == 0:
         return True
-    order, tops = K.sorted_tops(boxes, n)
-    sup = np.empty(n + 1, dtype=np.int64)
-    rects = np.empty((n + 1, 4))
-    k = K.contact_rects(x, y, a, b, z, boxes, n, order, tops, sup, rects)
-    if k == 0:
+    if len(sup) == 0:
         return False
     # bodies: the new item (index n) and everything under it
-    edges: list[tuple[int, int, np.ndarray]] = [(n, int(sup[e]), rects[e].copy())
-                                                for e in range(k)]
-    active, todo = set(), [int(sup[e]) for e in range(k)]
+    edges: list[tuple[int, int, np.ndarray]] = [(n, int(d), r) for d, r in zip(sup, rects)]
+    active, todo = set(), [int(d) for d in sup]
     if whole:  # every box of the bin is a body: loads of items not under n may shift too
         todo = list(range(n))
     while todo:
@@ -224,8 +218,7 @@ def _certified(lps, dims, z_at, mass, margin, boxes, n, order, tops, cert, cert_
     sup = np.empty(n + 1, dtype=np.int64)
     rects = np.empty((n + 1, 4))
     yn0, yn1, yn2 = cert[3 * n], cert[3 * n + 1], cert[3 * n + 2]
-    px = np.empty(2)
-    py = np.empty(2)
+    pts = np.empty((4, 2))
     for i in range(lps.shape[0]):
         if out[i]:
             continue
@@ -237,24 +230,13 @@ def _certified(lps, dims, z_at, mass, margin, boxes, n, order, tops, cert, cert_
         k = K.contact_rects(x, y, a, b, z_at[i], boxes, n, order, tops, sup, rects)
         ok = k > 0
         for e in range(k):
-            x0, y0, x1, y1 = rects[e, 0], rects[e, 1], rects[e, 2], rects[e, 3]
-            if x1 - x0 > 2 * margin:
-                px[0], px[1] = x0 + margin, x1 - margin
-            else:
-                px[0] = px[1] = 0.5 * (x0 + x1)
-            if y1 - y0 > 2 * margin:
-                py[0], py[1] = y0 + margin, y1 - margin
-            else:
-                py[0] = py[1] = 0.5 * (y0 + y1)
+            _add_corners(pts, 0, rects[e, 0], rects[e, 1], rects[e, 2], rects[e, 3], margin)
             d = sup[e]
-            for u in range(2):
-                for v in range(2):
-                    val = (yn0 + yn1 * px[u] + yn2 * py[v]
-                           - (cert[3 * d] + cert[3 * d + 1] * px[u] + cert[3 * d + 2] * py[v]))
-                    if val > tol:
-                        ok = False
-                        break
-                if not ok:
+            for q in range(4):
+                px, py = pts[q, 0], pts[q, 1]
+                if (yn0 + yn1 * px + yn2 * py
+                        - (cert[3 * d] + cert[3 * d + 1] * px + cert[3 * d + 2] * py)) > tol:
+                    ok = False
                     break
             if not ok:
                 break
@@ -307,17 +289,17 @@ def _group_collapse(lps, dims, z_at, mass, margin, boxes, n, bmass, e_start, e_c
         # the boxes under the new item, directly or not
         under[:] = False
         top = 0
-        for e in range(k):
-            stack[top] = sup[e]
-            top += 1
+        for e in range(k):  # marked when pushed: each box enters the stack at most once
+            if not under[sup[e]]:
+                under[sup[e]] = True
+                stack[top] = sup[e]
+                top += 1
         while top > 0:
             top -= 1
             j = stack[top]
-            if under[j]:
-                continue
-            under[j] = True
             for e in range(e_start[j], e_start[j] + e_cnt[j]):
                 if e_dst[e] >= 0 and not under[e_dst[e]]:
+                    under[e_dst[e]] = True
                     stack[top] = e_dst[e]
                     top += 1
         for j in range(n):
