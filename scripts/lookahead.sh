@@ -2,6 +2,7 @@
 # BPP-k lookahead results (docs/RESULTS.md, "Lookahead"): the first N RS test sequences
 # (the node-sampling rows on the first N/2).
 # Usage: scripts/lookahead.sh MODEL [EPISODES] [OUTDIR]   then   scripts/lookahead_table.py OUTDIR
+# BATCH (default 1: serial UCT, as the rows in RESULTS were run) sets --search-batch.
 set -euo pipefail
 model=$1
 n=${2:-20}
@@ -12,7 +13,7 @@ ev() {  # name, episodes, then evaluate options
   local name=$1 eps=$2; shift 2
   [ -f "$out/$name.json" ] && return 0
   "$bpp3d" evaluate --policy "$model" --dataset rs --resolution 10 --stability stacking_tree \
-    --episodes "$eps" --json "$out/$name.json" "$@" > /dev/null
+    --episodes "$eps" --json "$out/$name.json" --search-batch "${BATCH:-1}" "$@" > /dev/null
 }
 ev k1 "$n"
 for k in 2 3; do ev "brute-k$k" "$n" --lookahead $k --search brute; done

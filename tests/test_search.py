@@ -78,15 +78,16 @@ def test_k1_is_the_plain_policy():
     assert act == get_policy("br").act(obs)
 
 
+@pytest.mark.parametrize("batch", [1, 4])
 @pytest.mark.parametrize("seed", range(4))
-def test_mcts_with_enough_simulations_finds_the_brute_force_optimum(seed):
+def test_mcts_with_enough_simulations_finds_the_brute_force_optimum(seed, batch):
     b, items = _state(seed)
     items = items[:3]
     planner = Planner(get_policy("br"), "stacking_tree")
     v_b, act_b, _, _, _ = brute_force(planner, b.copy(), items)
     for sampling in ("normal", "random", "fixed"):
-        t = MCTS(planner, b.copy(), items, SearchConfig(simulations=200, node_sampling=sampling),
-                 seed)
+        t = MCTS(planner, b.copy(), items,
+                 SearchConfig(simulations=200, node_sampling=sampling, batch=batch), seed)
         t.run(200)
         v_m, act_m, _ = t.best
         if act_b is None:
@@ -182,6 +183,83 @@ def test_lookahead_policy_with_a_network(tmp_path):
         if term:
             break
     assert np.isfinite(lp.last_info["value"])
+
+
+def _tiny_net_policy(seed=0):
+    import torch
+
+    from bpp3d.agents.networks import ActorCritic, NetConfig
+    from bpp3d.agents.policy import NetPolicy
+
+    torch.manual_seed(seed)
+    return NetPolicy(ActorCritic(NetConfig(channels=8, hidden=16, heads="spatial")), 10)
+
+
+def test_net_policy_batched_calls_equal_single_calls():
+    pol = _tiny_net_policy()
+    rule = get_rule("stacking_tree")
+    obs, bins = [], []
+    for seed in range(6):
+        b, items = _state(seed)
+        m = rule.mask(b, items[0])
+        if m.any():
+            bins.append((b, items))
+            obs.append({"heightmap": b.heightmap, "items": items[:1].astype(np.int32),
+                        "mask": m})
+    assert pol.act_batch(obs) == [pol.act(o) for o in obs]
+    items = bins[0][1]
+    masks = [np.stack([rule.mask(b, it) for it in items]) for b, _ in bins]
+    vals = pol.values([b.heightmap for b, _ in bins], items, masks)
+    one = [pol.value(b.heightmap, items, m) for (b, _), m in zip(bins, masks)]
+    assert vals == pytest.approx(one, rel=1e-5, abs=1e-6)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_batched_mcts_builds_the_same_states_as_the_serial_planner(seed):
+    """Every memoized prefix of a batched search equals placing its order one item at a time
+    (batching changes how many policy calls share a forward pass, never a placement)."""
+    b, items = _state(seed)
+    planner = Planner(_tiny_net_policy(seed), "stacking_tree")
+    t = MCTS(planner, b.copy(), items, SearchConfig(simulations=40, batch=8), seed)
+    t.run(40)
+    assert t.simulations == 40
+    arrival = np.arange(len(items))
+    checked = 0
+    for order, st in t.memo.items():
+        if not order or len(order) > 3:
+            continue
+        c, ok = b.copy(), True
+        for pos, j in enumerate(order):
+            if planner.place(c, items, arrival, order[:pos], j) is None:
+                ok = False
+                break
+        assert (st is not None) == ok, order
+        if ok:
+            assert (st[0].heightmap == c.heightmap).all() and st[0].n == c.n
+            checked += 1
+    assert checked > 0
+    if t.best[1] is not None:
+        v, act0, order = t.best
+        assert get_rule("stacking_tree").mask(b, items[0])[act0]
+        assert v == pytest.approx(t.values[order])
+
+
+def test_batched_search_policy_with_a_network():
+    pol = _tiny_net_policy()
+    ss = datasets.test_set("rs", 10)
+    for batch in (1, 8):
+        lp = LookaheadPolicy(pol, SearchConfig(simulations=24, batch=batch), "stacking_tree")
+        env = OnlineBPPEnv(stability="stacking_tree", lookahead=5)
+        lp.bind(env)
+        obs, _ = env.reset(options={"sequence": ss[0]})
+        for _ in range(8):
+            a = lp.act(obs)
+            assert obs["mask"][a]
+            obs, _, term, _, info = env.step(a)
+            if term:
+                break
+    with pytest.raises(ValueError):
+        SearchConfig(batch=0)
 
 
 def test_env_reorder_swaps_the_current_item():

@@ -108,6 +108,9 @@ def evaluate(
     simulations: int = typer.Option(200, "--simulations", min=1, help="MCTS simulations"),
     search_workers: int = typer.Option(1, "--search-workers", min=1,
                                        help="root-parallel MCTS processes"),
+    search_batch: int = typer.Option(8, "--search-batch", min=1,
+                                     help="MCTS simulations run in lockstep, the policy's "
+                                     "calls batched (1: plain serial UCT)"),
     node_sampling: str = typer.Option("normal", "--node-sampling",
                                       help="normal | random | 1/x | 5^x | (1/5)^x | fixed"),
     reorder: bool = typer.Option(False, "--reorder", help="with --policy bph: place any of the "
@@ -133,7 +136,8 @@ def evaluate(
             from bpp3d.search.lookahead import SearchConfig
 
             spec = {"method": search or "mcts", "simulations": simulations,
-                    "workers": search_workers, "node_sampling": node_sampling}
+                    "workers": search_workers, "node_sampling": node_sampling,
+                    "batch": search_batch}
             SearchConfig(**spec)  # bad options: one line
         _out(save_placements)
         _out(json_out)
@@ -466,6 +470,8 @@ def serve(
     stability: str = typer.Option("stacking_tree", "--stability"),
     search: str = typer.Option("mcts", "--search", help="BPP-k requests: mcts | brute | none"),
     simulations: int = typer.Option(100, "--simulations", min=1),
+    search_batch: int = typer.Option(8, "--search-batch", min=1,
+                                     help="MCTS simulations in lockstep, policy calls batched"),
     tol_cm: float = typer.Option(1.0, "--tol-cm", min=0.0, help="pose and size tolerance"),
     support: str = typer.Option("levels", "--support", help="twin: a box top between grid "
                                 "levels carries nothing (levels) or carries at the rounded-up "
@@ -486,7 +492,7 @@ def serve(
         if search != "none":
             from bpp3d.search.lookahead import SearchConfig
 
-            cfg = SearchConfig(method=search, simulations=simulations)
+            cfg = SearchConfig(method=search, simulations=simulations, batch=search_batch)
         if journal is not None and journal.is_dir():
             raise UserError(f"journal {journal} is a directory")
         if support not in ("levels", "rounded"):

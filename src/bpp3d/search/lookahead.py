@@ -17,6 +17,14 @@ item by its sorted arrival index ``x`` among the unselected ones with weights ``
 earliest). Root parallelization: ``workers`` trees grown from the same root without
 communication; after every round their root children's statistics are merged
 (:mod:`bpp3d.search.parallel`).
+
+Batching (``batch`` > 1): a tree runs its simulations ``batch`` at a time. The descents are
+made one after another, each raising the visit counts of its path at once (a virtual loss:
+the next descent tends elsewhere); then the rollouts of all of them are built in lockstep,
+depth by depth, the base policy deciding each depth's new placements in one forward pass,
+and their end states are valued in one critic pass. A network decides 8 states in about
+twice the time of one, so a decision costs less than half (RESULTS, "Lookahead").
+``batch=1`` is plain serial UCT.
 """
 
 from __future__ import annotations
@@ -42,6 +50,7 @@ class SearchConfig:
     c_uct: float = 1.0
     mass_coef: float = 1e-6       # virtual items' mass coefficient (section 3.4)
     rounds: int = 4               # merges of the root statistics (root parallelization)
+    batch: int = 8                # simulations in lockstep, policy calls batched (1: serial)
     seed: int = 0
 
     def __post_init__(self):
@@ -50,8 +59,8 @@ class SearchConfig:
         if self.node_sampling not in SAMPLINGS:
             raise ValueError(f"unknown node sampling {self.node_sampling!r}; "
                              f"choose from {', '.join(SAMPLINGS)}")
-        if self.simulations < 1 or self.workers < 1 or self.rounds < 1:
-            raise ValueError("simulations, workers and rounds must be ≥ 1")
+        if self.simulations < 1 or self.workers < 1 or self.rounds < 1 or self.batch < 1:
+            raise ValueError("simulations, workers, rounds and batch must be ≥ 1")
         if not 0 < self.mass_coef <= 1:
             raise ValueError("mass_coef must be in (0, 1]")
 
@@ -115,13 +124,10 @@ class Planner:
         self.has_value = hasattr(policy, "value")
         self.calls = 0
 
-    def place(self, b: Bin, items: np.ndarray, arrival: np.ndarray, order: tuple, j: int):
-        """Place item ``j`` (index into ``items``) on ``b`` in place, after the items of
-        ``order`` (already on ``b``, in that order). Returns (reward, action) or None when it
-        has no legal feasible placement."""
+    def _mask(self, b: Bin, items: np.ndarray, arrival: np.ndarray, order: tuple, j: int):
+        """Feasible and order-legal LPs of item ``j`` on ``b`` (which holds ``order``)."""
         item = items[j]
-        real = j == 0
-        rule = self.rule_real if real else self.rule_virtual
+        rule = self.rule_real if j == 0 else self.rule_virtual
         mask = rule.mask(b, item).astype(bool)
         later = [i for i in order if arrival[i] > arrival[j]]
         if later:  # never above an item that arrives after this one
@@ -134,25 +140,58 @@ class Planner:
             l, w = int(item[0]), int(item[1])
             mask[0] &= ~_blocked_lps(blocked, l, w)
             mask[1] &= ~_blocked_lps(blocked, w, l)
-        if not mask.any():
-            return None
-        obs = {"heightmap": b.heightmap, "items": np.asarray(item, np.int32)[None],
-               "mask": mask.astype(np.uint8)}
-        o, x, y = self.policy.act(obs)
-        self.calls += 1
-        if not mask[o, x, y]:
-            raise RuntimeError(f"base policy chose an infeasible virtual placement {(o, x, y)}")
-        vol = float(np.prod(item))
-        b.place(item, o, x, y, mass=vol * (1.0 if real else self.mass_coef))
-        return self.alpha * vol / (b.L * b.W * b.H), (int(o), int(x), int(y))
+        return mask
+
+    def place_many(self, jobs: list) -> list:
+        """``place`` for several (bin, items, arrival, order, j) at once: the base policy
+        decides all of them in one batched call when it has ``act_batch``."""
+        out: list = [None] * len(jobs)
+        todo, obs = [], []
+        for n, (b, items, arrival, order, j) in enumerate(jobs):
+            mask = self._mask(b, items, arrival, order, j)
+            if mask.any():
+                todo.append(n)
+                obs.append({"heightmap": b.heightmap,
+                            "items": np.asarray(items[j], np.int32)[None],
+                            "mask": mask.astype(np.uint8)})
+        if not todo:
+            return out
+        act_batch = getattr(self.policy, "act_batch", None)
+        acts = act_batch(obs) if act_batch is not None and len(obs) > 1 else \
+            [self.policy.act(o) for o in obs]
+        self.calls += len(obs)
+        for n, ob, (o, x, y) in zip(todo, obs, acts):
+            b, items, _, _, j = jobs[n]
+            if not ob["mask"][o, x, y]:
+                raise RuntimeError(f"base policy chose an infeasible virtual placement "
+                                   f"{(o, x, y)}")
+            item = items[j]
+            vol = float(np.prod(item))
+            b.place(item, o, x, y, mass=vol * (1.0 if j == 0 else self.mass_coef))
+            out[n] = (self.alpha * vol / (b.L * b.W * b.H), (int(o), int(x), int(y)))
+        return out
+
+    def place(self, b: Bin, items: np.ndarray, arrival: np.ndarray, order: tuple, j: int):
+        """Place item ``j`` (index into ``items``) on ``b`` in place, after the items of
+        ``order`` (already on ``b``, in that order). Returns (reward, action) or None when it
+        has no legal feasible placement."""
+        return self.place_many([(b, items, arrival, order, j)])[0]
 
     def end_value(self, b: Bin, items: np.ndarray) -> float:
         """Critic value of the end state, averaged over the k items as stand-ins for the
         unseen next one (the visible items are draws from the same item distribution)."""
-        if not self.has_value:
-            return 0.0
-        masks = np.stack([self.rule_virtual.mask(b, it) for it in items])
-        return float(self.policy.value(b.heightmap, items, masks))
+        return self.end_values([b], items)[0]
+
+    def end_values(self, bins: list, items: np.ndarray) -> list[float]:
+        """``end_value`` of several end states, in one batched critic call when the policy
+        has ``values``."""
+        if not self.has_value or not bins:
+            return [0.0] * len(bins)
+        masks = [np.stack([self.rule_virtual.mask(b, it) for it in items]) for b in bins]
+        batch = getattr(self.policy, "values", None)
+        if batch is not None and len(bins) > 1:
+            return [float(v) for v in batch([b.heightmap for b in bins], items, masks)]
+        return [float(self.policy.value(b.heightmap, items, m)) for b, m in zip(bins, masks)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -249,11 +288,27 @@ class MCTS:
             return min(candidates, key=lambda j: rank[j])
         return candidates[int(self.rng.choice(len(candidates), p=cw / cw.sum()))]
 
-    def _expand(self, node: Node, j: int) -> Node:
-        child = Node(node.order + (j,), self.k)
-        child.dead = self._state(child.order) is None
-        node.children[j] = child
-        return child
+    def _descend(self):
+        """UCT descent from the root to a leaf, expanding one untried child on the way.
+        Returns (path, leaf, the expanded child or None). The child's state is not built
+        yet (its ``dead`` flag is set once it is)."""
+        node, path, fresh = self.root, [self.root], None
+        while len(node.order) < self.k:
+            if node.untried:
+                unselected = [j for j in range(self.k) if j not in node.order]
+                j = self._sample(node.untried, unselected)
+                node.untried.remove(j)
+                fresh = node.children[j] = Node(node.order + (j,), self.k)
+                path.append(fresh)
+                node = fresh
+                break
+            kids = [c for c in node.children.values() if not c.dead]
+            if not kids:
+                node.dead = True  # every continuation is illegal
+                break
+            node = max(kids, key=lambda c: self._uct(path[-1], c))
+            path.append(node)
+        return path, node, fresh
 
     def _rollout(self, node: Node):
         """Complete the order by sampling; (value, act0, order) or None if illegal."""
@@ -279,44 +334,96 @@ class MCTS:
             q *= child.NL / child.N  # illegal completions count as the worst value
         return q + self.cfg.c_uct * math.sqrt(math.log(parent.N + 1) / (child.N + 1e-9))
 
+    def _backup(self, path: list, res) -> None:
+        """Add a simulation's result to its path (visit counts are raised by the caller)."""
+        if res is None:
+            return
+        v, act0, order = res
+        self.legal += 1
+        self.lo, self.hi = min(self.lo, v), max(self.hi, v)
+        if v > self.best[0]:
+            self.best = (v, act0, order)
+        for n in path:
+            n.W += v
+            n.NL += 1
+
     def simulate(self) -> None:
         self.simulations += 1
-        node, path = self.root, [self.root]
-        while True:
-            if len(node.order) == self.k:
-                break
-            if node.untried:
-                unselected = [j for j in range(self.k) if j not in node.order]
-                j = self._sample(node.untried, unselected)
-                node.untried.remove(j)
-                child = self._expand(node, j)
-                path.append(child)
-                node = child
-                break
-            kids = [c for c in node.children.values() if not c.dead]
-            if not kids:
-                node.dead = True  # every continuation is illegal
-                break
-            node = max(kids, key=lambda c: self._uct(path[-1], c))
-            path.append(node)
+        path, node, fresh = self._descend()
+        if fresh is not None:
+            fresh.dead = self._state(fresh.order) is None
         res = None if node.dead else self._rollout(node)
-        if res is not None:
-            v, act0, order = res
-            self.legal += 1
-            self.lo, self.hi = min(self.lo, v), max(self.hi, v)
-            if v > self.best[0]:
-                self.best = (v, act0, order)
         for n in path:
             n.N += 1
-            if res is not None:
-                n.W += res[0]
-                n.NL += 1
+        self._backup(path, res)
 
     def run(self, n: int) -> None:
+        if self.cfg.batch > 1:
+            return self._run_batched(n)
         for _ in range(n):
             if self.root.dead:
                 break
             self.simulate()
+
+    # -- batched simulations ----------------------------------------------------------------
+    def _build(self, orders: list) -> None:
+        """Memoize every prefix of ``orders``, depth by depth, each depth's new placements
+        decided in one batched policy call."""
+        for d in range(1, self.k + 1):
+            keys, jobs = [], []
+            for o in orders:
+                if len(o) < d or o[:d] in self.memo:
+                    continue
+                pre = o[:d]
+                parent = self.memo[pre[:-1]]  # built at depth d − 1, or illegal (None)
+                if parent is None:
+                    self.memo[pre] = None
+                    continue
+                self.memo[pre] = ()  # claimed: a prefix shared by two orders is built once
+                keys.append((pre, parent))
+                jobs.append((parent[0].copy(), self.items, self.arrival, pre[:-1], pre[-1]))
+            for (pre, parent), job, r in zip(keys, jobs, self.p.place_many(jobs)):
+                self.memo[pre] = None if r is None else (
+                    job[0], parent[1] + r[0], r[1] if pre[-1] == 0 else parent[2])
+
+    def _run_batched(self, n: int) -> None:
+        """``n`` simulations, ``cfg.batch`` at a time: descents in sequence, each raising its
+        path's visit counts at once (a virtual loss, so the next descent tends elsewhere),
+        then all their rollouts built in lockstep and their end states valued together."""
+        done = 0
+        while done < n and not self.root.dead:
+            sel, fresh = [], []
+            for _ in range(min(self.cfg.batch, n - done)):
+                if self.root.dead:
+                    break
+                path, node, f = self._descend()
+                done += 1
+                self.simulations += 1
+                for nd in path:
+                    nd.N += 1
+                if f is not None:
+                    fresh.append(f)
+                order = None
+                if not node.dead:
+                    order = node.order
+                    rest = [j for j in range(self.k) if j not in order]
+                    while rest:
+                        j = self._sample(rest, rest)
+                        order = order + (j,)
+                        rest.remove(j)
+                sel.append((path, order))
+            self._build([o for _, o in sel if o is not None])
+            for f in fresh:
+                f.dead = self.memo[f.order] is None
+            ends = list(dict.fromkeys(o for _, o in sel if o is not None
+                                      and self.memo.get(o) is not None
+                                      and o not in self.values))
+            for o, v in zip(ends, self.p.end_values([self.memo[o][0] for o in ends],
+                                                    self.items)):
+                self.values[o] = self.memo[o][1] + v
+            for path, o in sel:
+                ok = o is not None and self.memo.get(o) is not None
+                self._backup(path, (self.values[o], self.memo[o][2], o) if ok else None)
 
     # -- root parallelization ---------------------------------------------------------------
     def root_stats(self) -> dict[int, tuple[int, float, int]]:
