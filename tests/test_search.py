@@ -153,6 +153,30 @@ def test_real_item_mask_in_search_equals_the_real_mask_off_blocked_cells(seed):
                     assert m[o, x, y] == real[o, x, y]
 
 
+def test_unbuildable_plans_see_the_real_mask():
+    """With ``buildable=False`` no LP is blocked by items that arrive later."""
+    b, items = _state(11)
+    seen = []
+
+    class Spy:
+        name = "spy"
+
+        def act(self, obs):
+            seen.append(obs["mask"].astype(bool))
+            return tuple(np.argwhere(obs["mask"])[0])
+
+    planner = Planner(Spy(), "stacking_tree")
+    t = MCTS(planner, b.copy(), items, SearchConfig(simulations=30, buildable=False), 0)
+    t.run(30)
+    for order, st in t.memo.items():
+        if st and order and order[-1] == 0 and len(order) > 1:
+            parent = t.memo[order[:-1]][0]
+            real = get_rule("stacking_tree").mask(parent, items[0]).astype(bool)
+            assert (planner._mask(parent, items, t.arrival_rule, order[:-1], 0) == real).all()
+            return
+    pytest.skip("no order placed the real item after a virtual one")
+
+
 @pytest.mark.parametrize("method, workers", [("brute", 1), ("mcts", 1), ("mcts", 2)])
 def test_search_policy_only_feasible_placements(method, workers):
     ss = datasets.test_set("rs", 10)

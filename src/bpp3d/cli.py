@@ -111,6 +111,8 @@ def evaluate(
     search_batch: int = typer.Option(8, "--search-batch", min=1,
                                      help="MCTS simulations run in lockstep, the policy's "
                                      "calls batched (1: plain serial UCT)"),
+    plans: str = typer.Option("buildable", "--plans", help="virtual plans must be buildable in "
+                              "arrival order (buildable) or not (any: the paper's plain reading)"),
     node_sampling: str = typer.Option("normal", "--node-sampling",
                                       help="normal | random | 1/x | 5^x | (1/5)^x | fixed"),
     reorder: bool = typer.Option(False, "--reorder", help="with --policy bph: place any of the "
@@ -138,6 +140,10 @@ def evaluate(
             spec = {"method": search or "mcts", "simulations": simulations,
                     "workers": search_workers, "node_sampling": node_sampling,
                     "batch": search_batch}
+            if plans not in ("buildable", "any"):
+                raise UserError(f"unknown --plans {plans!r}; choose buildable or any")
+            if plans == "any":
+                spec["buildable"] = False
             SearchConfig(**spec)  # bad options: one line
         _out(save_placements)
         _out(json_out)

@@ -51,6 +51,7 @@ class SearchConfig:
     mass_coef: float = 1e-6       # virtual items' mass coefficient (section 3.4)
     rounds: int = 4               # merges of the root statistics (root parallelization)
     batch: int = 8                # simulations in lockstep, policy calls batched (1: serial)
+    buildable: bool = True        # a virtual plan must be buildable in arrival order
     seed: int = 0
 
     def __post_init__(self):
@@ -197,11 +198,11 @@ class Planner:
 # ---------------------------------------------------------------------------------------------
 # brute force
 # ---------------------------------------------------------------------------------------------
-def brute_force(planner: Planner, b: Bin, items: np.ndarray):
+def brute_force(planner: Planner, b: Bin, items: np.ndarray, buildable: bool = True):
     """Every virtual order, depth-first with shared prefixes. Returns
     (best value, action of item 0, best order, orders evaluated, legal orders)."""
     k = len(items)
-    arrival = np.arange(k)
+    arrival = np.arange(k) if buildable else np.zeros(k, dtype=int)
     best = [-math.inf, None, None]
     counts = [0, 0]
 
@@ -255,6 +256,8 @@ class MCTS:
         self.p, self.items, self.cfg = planner, np.asarray(items), cfg
         self.k = len(items)
         self.arrival = np.arange(self.k)
+        # what the placements see: without the buildability rule no item counts as later
+        self.arrival_rule = self.arrival if cfg.buildable else np.zeros(self.k, dtype=int)
         self.rng = np.random.default_rng(seed)
         self.root = Node((), self.k)
         self.memo: dict[tuple, tuple | None] = {(): (b.copy(), 0.0, None)}
@@ -272,7 +275,7 @@ class MCTS:
         res = None
         if parent is not None:
             b = parent[0].copy()
-            r = self.p.place(b, self.items, self.arrival, order[:-1], order[-1])
+            r = self.p.place(b, self.items, self.arrival_rule, order[:-1], order[-1])
             if r is not None:
                 res = (b, parent[1] + r[0], r[1] if order[-1] == 0 else parent[2])
         self.memo[order] = res
@@ -381,7 +384,7 @@ class MCTS:
                     continue
                 self.memo[pre] = ()  # claimed: a prefix shared by two orders is built once
                 keys.append((pre, parent))
-                jobs.append((parent[0].copy(), self.items, self.arrival, pre[:-1], pre[-1]))
+                jobs.append((parent[0].copy(), self.items, self.arrival_rule, pre[:-1], pre[-1]))
             for (pre, parent), job, r in zip(keys, jobs, self.p.place_many(jobs)):
                 self.memo[pre] = None if r is None else (
                     job[0], parent[1] + r[0], r[1] if pre[-1] == 0 else parent[2])
@@ -446,7 +449,7 @@ def search(planner: Planner, b: Bin, items: np.ndarray, cfg: SearchConfig, seed:
     current item first). Returns (action, info) — action None when no order is legal."""
     items = np.asarray(items, dtype=np.int64)
     if len(items) == 1 or cfg.method == "brute":
-        v, act, order, n_orders, n_legal = brute_force(planner, b, items)
+        v, act, order, n_orders, n_legal = brute_force(planner, b, items, cfg.buildable)
         return act, {"value": v, "order": order, "orders": n_orders, "legal": n_legal}
     if cfg.workers > 1:
         from bpp3d.search.parallel import root_parallel
