@@ -1,25 +1,34 @@
 #!/usr/bin/env python
 """Utilization on a training run's held-out sequences (what `bpp3d train` prints as
-eval_utilization): `scripts/heldout.py DATASET SEED POLICY [POLICY ...]`.
+eval_utilization): `scripts/heldout.py DATASET SEED N POLICY [POLICY ...]`.
 
-The held-out set is `datasets.generate(DATASET, 100, 10, 10_000 + SEED)`, disjoint from the
-test sets, so a checkpoint can be picked on it before the one test-set evaluation.
+The held-out set is the first N of `datasets.generate(DATASET, N, 10, 10_000 + SEED)` (N = 100
+is what a run with the default --eval-episodes sees), disjoint from the test sets, so a
+checkpoint can be picked on it before the one test-set evaluation. Each policy's figure is
+followed by its mean paired difference to the first policy, with its standard error.
 """
 
 import sys
+
+import numpy as np
 
 from bpp3d.core import datasets
 from bpp3d.evaluate import evaluate
 
 
 def main(argv):
-    if len(argv) < 3:
+    if len(argv) < 4:
         sys.exit(__doc__)
-    kind, seed, policies = argv[0], int(argv[1]), argv[2:]
-    val = datasets.generate(kind, 100, 10, 10_000 + seed)
+    kind, seed, n, policies = argv[0], int(argv[1]), int(argv[2]), argv[3:]
+    val = datasets.generate(kind, n, 10, 10_000 + seed)
+    base = None
     for p in policies:
-        s = evaluate(p, val, rule="stacking_tree")["summary"]
-        print(f"{p}\t{100 * s['utilization_mean']:.2f}%\t{s['items_mean']:.2f} items")
+        r = evaluate(p, val, rule="stacking_tree")
+        u = 100 * np.array([e.utilization for e in r["episodes"]])
+        base = u if base is None else base
+        d = u - base
+        print(f"{p}\t{u.mean():.2f}%\t{r['summary']['items_mean']:.2f} items\t"
+              f"{d.mean():+.2f} ± {d.std() / np.sqrt(len(d)):.2f} vs {policies[0]}")
 
 
 if __name__ == "__main__":

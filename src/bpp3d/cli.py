@@ -263,6 +263,8 @@ def train(
                                        help="default: 0.25 acktr, 7e-4 a2c, 2.5e-4 ppo"),
     seed: int = typer.Option(0, "--seed"),
     eval_every: int = typer.Option(50_000, "--eval-every", min=1),
+    eval_episodes: int = typer.Option(100, "--eval-episodes", min=1,
+                                      help="held-out sequences per evaluation"),
     reward_beta: float = typer.Option(0.1, "--reward-beta",
                                       help="collision-free reward weight; 0 = ablation"),
     entrance: str = typer.Option("+x", "--entrance", help="side the arm enters: ±x, ±y"),
@@ -322,7 +324,8 @@ def train(
             get_policy(bc)  # unknown names fail here, with the choices
         cfg = TrainConfig(dataset=dataset, resolution=resolution, algo=algo, steps=steps,
                           envs=envs, stability=stability, seed=seed, eval_every=eval_every,
-                          checkpoint_every=eval_every, reward_beta=reward_beta,
+                          eval_episodes=eval_episodes, checkpoint_every=eval_every,
+                          reward_beta=reward_beta,
                           entrance=entrance, use_mask=not no_mask, conditional=not no_cond,
                           omega=0.0 if no_einf else 0.01, psi=0.0 if no_entropy else 0.01,
                           action_space=action_space, heads=heads,
