@@ -20,8 +20,15 @@ for v in $variants; do
     beta0) flags="--reward-beta 0" ;;
     *) echo "unknown variant $v" >&2; exit 2 ;;
   esac
-  [ -f "$out/$v/checkpoint.pt" ] && continue   # done already (rerun: delete the folder)
-  # shellcheck disable=SC2086
-  "$bpp3d" train --algo acktr --steps "$steps" --eval-every $((steps / 3)) $flags \
-    --out "$out/$v" > "$out/$v.log" 2>&1
+  if [ ! -f "$out/$v.done" ]; then   # an interrupted run resumes from its checkpoint
+    resume=""
+    [ -f "$out/$v/checkpoint.pt" ] && resume="--resume"
+    # shellcheck disable=SC2086
+    "$bpp3d" train --algo acktr --steps "$steps" --eval-every $((steps / 3)) $flags $resume \
+      --out "$out/$v" >> "$out/$v.log" 2>&1
+    touch "$out/$v.done"
+  fi
+  # the best checkpoint (by held-out utilization) on the 2000 RS test sequences
+  [ -f "$out/$v.test.json" ] || "$bpp3d" evaluate --policy "$out/$v/best.pt" --dataset rs \
+    --resolution 10 --stability stacking_tree --json "$out/$v.test.json" > /dev/null
 done

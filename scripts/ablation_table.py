@@ -3,8 +3,10 @@
 
 Per run: held-out utilization (100 RS sequences, greedy, the training rule) at each
 evaluation, the best, the network's parameters and the measured seconds per update
-(rollout + update of 16 envs × 5 steps, from the run's own wall time)."""
+(rollout + update of 16 envs × 5 steps, from the run's own wall time), and the best
+checkpoint's utilization on the 2000 RS test sequences (DIR/VARIANT.test.json) when there."""
 
+import json
 import sys
 from pathlib import Path
 
@@ -26,10 +28,16 @@ for d in sorted(Path(sys.argv[1]).iterdir()):
     # wall time per update, evaluation time included (the same for every run)
     s_per_upd = 60 * h[-1]["minutes"] / (h[-1]["step"] / upd) if h else float("nan")
     curve = " → ".join(f"{100 * r['eval_utilization']:.1f}" for r in h)
+    t = d.parent / f"{d.name}.test.json"
+    test = "–"
+    if t.exists():
+        s = json.loads(t.read_text())
+        s = s.get("summary", s)
+        test = f"{100 * s['utilization_mean']:.1f} ({s['items_mean']:.1f})"
     rows.append((d.name, curve, 100 * c["state"]["best"], h[-1]["step"] if h else 0, n_par,
-                 s_per_upd))
-print("| variant | held-out utilization % per evaluation | best % | steps | parameters "
-      "| s per update |")
-print("|---|---|---|---|---|---|")
-for name, curve, best, steps, n_par, spu in rows:
-    print(f"| {name} | {curve} | {best:.1f} | {steps:,} | {n_par:,} | {spu:.3f} |")
+                 s_per_upd, test))
+print("| variant | held-out utilization % per evaluation | best % | test % (items) | steps "
+      "| parameters | s per update |")
+print("|---|---|---|---|---|---|---|")
+for name, curve, best, steps, n_par, spu, test in rows:
+    print(f"| {name} | {curve} | {best:.1f} | {test} | {steps:,} | {n_par:,} | {spu:.3f} |")
