@@ -51,12 +51,14 @@ def test_unknown_policy():
         get_policy("pretrained:rs-100")  # no 100×100 model ships (yet)
 
 
-def test_shipped_model_loads_and_plays():
-    p = get_policy("pretrained:rs-10")
-    env = OnlineBPPEnv(resolution=10, stability="stacking_tree")
-    obs, _ = env.reset(seed=0)
-    o, x, y = p.act(obs)
-    assert obs["mask"][o, x, y]
+@pytest.mark.parametrize("name, data", [("rs-10", "rs"), ("rs-10-acktr", "rs"),
+                                        ("cut1-10", "cut1"), ("cut2-10", "cut2")])
+def test_shipped_model_loads_and_plays(name, data):
+    p = get_policy(f"pretrained:{name}")
+    assert p.model.cfg.L == 10
+    r = evaluate(p, datasets.test_set(data, 10), rule="stacking_tree", episodes=3)
+    # run_episode raises on an infeasible action; a trained model packs well past random
+    assert r["summary"]["utilization_mean"] > 0.5
 
 
 def test_evaluate_workers_identical_to_serial():
