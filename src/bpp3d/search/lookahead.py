@@ -313,16 +313,22 @@ class MCTS:
             path.append(node)
         return path, node, fresh
 
-    def _rollout(self, node: Node):
-        """Complete the order by sampling; (value, act0, order) or None if illegal."""
-        order = node.order
+    def _completion(self, order: tuple, legal=None):
+        """``order`` completed by node sampling; None as soon as a prefix fails ``legal``."""
         rest = [j for j in range(self.k) if j not in order]
         while rest:
             j = self._sample(rest, rest)
             order = order + (j,)
             rest.remove(j)
-            if self._state(order) is None:
+            if legal is not None and not legal(order):
                 return None
+        return order
+
+    def _rollout(self, node: Node):
+        """Complete the order by sampling; (value, act0, order) or None if illegal."""
+        order = self._completion(node.order, lambda o: self._state(o) is not None)
+        if order is None:
+            return None
         b, ret, act0 = self.memo[order]
         if order not in self.values:
             self.values[order] = ret + self.p.end_value(b, self.items)
@@ -406,15 +412,7 @@ class MCTS:
                     nd.N += 1
                 if f is not None:
                     fresh.append(f)
-                order = None
-                if not node.dead:
-                    order = node.order
-                    rest = [j for j in range(self.k) if j not in order]
-                    while rest:
-                        j = self._sample(rest, rest)
-                        order = order + (j,)
-                        rest.remove(j)
-                sel.append((path, order))
+                sel.append((path, None if node.dead else self._completion(node.order)))
             self._build([o for _, o in sel if o is not None])
             for f in fresh:
                 f.dead = self.memo[f.order] is None
