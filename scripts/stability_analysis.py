@@ -12,6 +12,9 @@
   scripts/stability_analysis.py convergence CASES.jsonl [--n 2000]
       labels again at 240 Hz, 960 Hz (the default) and 960 Hz with 200 solver iterations, all
       with the default tolerances: how many labels change, and the tilt of stable candidates
+  scripts/stability_analysis.py settle CASES.jsonl [CASES.jsonl ...] [--rule R] [--steps 1920,4800]
+      the rule's disagreements labelled again without the early exit, settling the given
+      numbers of 960 Hz steps: does a label hold when physics runs longer?
   scripts/stability_analysis.py packing [--rule stacking_tree] [--episodes 60]
       DBLF on RS test bins under RULE; for each bin physics rejects, the margins at the
       first unstable placement
@@ -154,6 +157,28 @@ def cmd_convergence(a):
           f"test): {int(np.sum(st5 & (tilt5 > 1)))}")
 
 
+def cmd_settle(a):
+    r = get_rule(a.rule)
+    cases = [(f, c, verdict(r, c)) for f in a.cases for c in load_cases(f)]
+    dis = [(f, c, v) for f, c, v in cases if v != c["physics"]]
+    steps = [int(n) for n in a.steps.split(",")]
+    labels = {n: _labels([c for _, c, _ in dis], early_exit=False, settle_steps=n) for n in steps}
+    print(f"{a.rule}: {len(dis)} disagreements in {len(cases)} cases; physics label "
+          f"(max tilt °) with the default protocol, then settling " +
+          ", ".join(f"{n} steps" for n in steps) + " without the early exit")
+    flips = {n: 0 for n in steps}
+    for i, (f, c, v) in enumerate(dis):
+        row = [f"{'FS' if v else 'FU'}", f"{'stable' if c['physics'] else 'unstable'} "
+               f"({c['tilt_deg']:.2f})"]
+        for n in steps:
+            st, tilt = labels[n][0][i], labels[n][1][i]
+            row.append(f"{'stable' if st else 'unstable'} ({tilt:.2f})")
+            flips[n] += int(st == v)
+        print("  ".join(row))
+    for n in steps:
+        print(f"{n} steps: {flips[n]} of {len(dis)} disagreements would turn into agreements")
+
+
 def cmd_packing(a):
     from bpp3d.agents.registry import get_policy
     from bpp3d.core import datasets
@@ -200,12 +225,16 @@ def main():
     p = sub.add_parser("convergence")
     p.add_argument("cases")
     p.add_argument("--n", type=int, default=2000)
+    p = sub.add_parser("settle")
+    p.add_argument("cases", nargs="+")
+    p.add_argument("--rule", default="stacking_tree")
+    p.add_argument("--steps", default="1920,4800")
     p = sub.add_parser("packing")
     p.add_argument("--rule", default="stacking_tree")
     p.add_argument("--episodes", type=int, default=60)
     a = ap.parse_args()
     {"sweep": cmd_sweep, "explain": cmd_explain, "relabel": cmd_relabel, "convergence": cmd_convergence,
-     "packing": cmd_packing}[a.cmd](a)
+     "settle": cmd_settle, "packing": cmd_packing}[a.cmd](a)
 
 
 if __name__ == "__main__":
