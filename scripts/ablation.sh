@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Ablation and action-space runs at a fixed, short budget (docs/RESULTS.md, "Agent").
 # Usage: scripts/ablation.sh [STEPS] [OUTDIR] [VARIANT ...]   then   scripts/ablation_table.py OUTDIR
+# Several instances may share OUTDIR (one per core): a variant is claimed by OUTDIR/VARIANT.lock;
+# after a crash, remove the stale .lock folders and rerun to resume.
 set -euo pipefail
 steps=${1:-150000}
 out=${2:-runs/ablation}
@@ -21,14 +23,18 @@ for v in $variants; do
     *) echo "unknown variant $v" >&2; exit 2 ;;
   esac
   if [ ! -f "$out/$v.done" ]; then   # an interrupted run resumes from its checkpoint
+    mkdir "$out/$v.lock" 2> /dev/null || continue   # another instance is on it
     resume=""
     [ -f "$out/$v/checkpoint.pt" ] && resume="--resume"
     # shellcheck disable=SC2086
     "$bpp3d" train --algo acktr --steps "$steps" --eval-every $((steps / 3)) $flags $resume \
       --out "$out/$v" >> "$out/$v.log" 2>&1
     touch "$out/$v.done"
+    rmdir "$out/$v.lock"
   fi
   # the best checkpoint (by held-out utilization) on the 2000 RS test sequences
-  [ -f "$out/$v.test.json" ] || "$bpp3d" evaluate --policy "$out/$v/best.pt" --dataset rs \
-    --resolution 10 --stability stacking_tree --json "$out/$v.test.json" > /dev/null
+  if [ -f "$out/$v.done" ] && [ ! -f "$out/$v.test.json" ]; then
+    "$bpp3d" evaluate --policy "$out/$v/best.pt" --dataset rs --resolution 10 \
+      --stability stacking_tree --json "$out/$v.test.json" > /dev/null
+  fi
 done
