@@ -458,3 +458,12 @@ def test_validate_message_exact():
     assert str(ei.value) == "sequence 3 item 5: size (11, 2, 3) does not fit the bin (10, 10, 10)"
     with pytest.raises(DatasetError, match="sequence 0: empty sequence"):
         D.validate_items(SequenceSet((10, 10, 10), [np.zeros((0, 3), np.int32)]))
+
+
+def test_atomic_write_gives_the_mode_open_would(tmp_path):
+    from bpp3d.io import write_text_atomic
+
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    write_text_atomic(tmp_path / "atomic.txt", "x")
+    assert (os.stat(tmp_path / "atomic.txt").st_mode & 0o777) == (plain.stat().st_mode & 0o777)
