@@ -169,3 +169,21 @@ def test_train_bad_input(tmp_path, args, msg):
     os.chdir(tmp_path)
     r = run(*args)
     assert r.exit_code == 2 and msg in r.output
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["--lookahead", "3", "--plans", "some"], "unknown --plans 'some'"),
+    (["--lookahead", "3", "--node-sampling", "zipf"], "unknown node sampling"),
+])
+def test_evaluate_bad_search_options(args, msg):
+    r = run("evaluate", "--policy", "br", "--dataset", "rs", "--episodes", "1", *args)
+    assert r.exit_code == 2 and msg in r.output and "Traceback" not in r.output
+
+
+def test_evaluate_lookahead_batched_and_any_plans(tmp_path):
+    out = tmp_path / "la.json"
+    r = run("evaluate", "--policy", "br", "--dataset", "rs", "--episodes", "1", "--lookahead",
+            "3", "--simulations", "8", "--search-batch", "4", "--plans", "any", "--json", str(out))
+    assert r.exit_code == 0, r.output
+    s = json.loads(out.read_text())
+    assert s["search"]["batch"] == 4 and s["search"]["buildable"] is False
