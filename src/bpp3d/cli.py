@@ -133,6 +133,8 @@ def evaluate(
 
         get_policy(policy)
         get_rule(stability)
+        if plans not in ("buildable", "any"):
+            raise UserError(f"unknown --plans {plans!r}; choose buildable or any")
         spec = None
         if search is not None or (lookahead > 1 and not reorder):  # evaluate() checks --reorder
             from bpp3d.search.lookahead import SearchConfig
@@ -140,8 +142,6 @@ def evaluate(
             spec = {"method": search or "mcts", "simulations": simulations,
                     "workers": search_workers, "node_sampling": node_sampling,
                     "batch": search_batch}
-            if plans not in ("buildable", "any"):
-                raise UserError(f"unknown --plans {plans!r}; choose buildable or any")
             if plans == "any":
                 spec["buildable"] = False
             SearchConfig(**spec)  # bad options: one line

@@ -27,13 +27,7 @@ class NetPolicy(Policy):
         return p
 
     def act(self, obs):
-        s = state_tensor(np.asarray(obs["heightmap"])[None], np.asarray(obs["items"])[None],
-                         np.asarray(obs["mask"])[None], self.H)
-        m = torch.as_tensor(np.asarray(obs["mask"])[None], dtype=torch.bool)
-        with torch.no_grad():
-            a = (self.model.greedy(s, m) if self.greedy
-                 else self.model(s, m, greedy=False)["action"])[0]
-        return int(a[0]), int(a[1]), int(a[2])
+        return self.act_batch([obs])[0]
 
     def act_batch(self, obs_list) -> list[tuple[int, int, int]]:
         """``act`` for several observations in one forward pass (lookahead search)."""
@@ -60,9 +54,4 @@ class NetPolicy(Policy):
     def value(self, heightmap, items, masks) -> float:
         """The critic V(s), averaged over ``items`` (k×3) as the current item on the same
         height map; ``masks`` (k×2×L×W) their feasibility masks there (lookahead search)."""
-        K = len(items)
-        hm = np.repeat(np.asarray(heightmap)[None], K, axis=0)
-        s = state_tensor(hm, np.asarray(items)[:, None, :], np.asarray(masks), self.H)
-        with torch.no_grad():
-            return float(self.model.value(s).mean())
-
+        return float(self.values([heightmap], items, [masks])[0])
