@@ -77,13 +77,75 @@ def test_unconditional_and_unmasked_variants(rng):
     assert out["action"].shape == (4, 3)
 
 
+@pytest.mark.parametrize("heads", ["mlp", "spatial"])
 @pytest.mark.parametrize("R", [10, 30, 100])
-def test_network_sizes(R):
-    net = ActorCritic(NetConfig(R, R, R, channels=16, hidden=64))
+def test_network_sizes(R, heads):
+    net = ActorCritic(NetConfig(R, R, R, channels=16, hidden=64, heads=heads))
     s = torch.zeros(2, 6, R, R)
     m = torch.ones(2, 2, R, R, dtype=torch.bool)
     out = net(s, m)
     assert out["action"][:, 1].max() < R and out["value"].shape == (2,)
+    if heads == "spatial":  # full-resolution score maps behind the patchifying stem
+        assert net._encode(s)[1].shape == (2, 2, R, R)
+
+
+def test_spatial_heads_at_100_sample_feasible_fine_lps():
+    """Behind the stem (100 → 25) the pixel-shuffled score maps still give every fine LP its
+    own score: sampling respects a mask that allows single cells off the coarse lattice."""
+    torch.manual_seed(0)
+    net = ActorCritic(NetConfig(100, 100, 100, channels=8, hidden=16, heads="spatial"))
+    rng = np.random.default_rng(0)
+    mk = np.zeros((6, 2, 100, 100), dtype=bool)
+    for b in range(6):
+        for _ in range(3):
+            mk[b, rng.integers(2), rng.integers(100), rng.integers(100)] = True
+    s = state_tensor(np.zeros((6, 100, 100)), np.full((6, 1, 3), 20), mk, 100)
+    m = torch.as_tensor(mk)
+    for _ in range(10):
+        a = net(s, m)["action"].numpy()
+        assert mk[np.arange(6), a[:, 0], a[:, 1], a[:, 2]].all()
+    g = net.greedy(s, m).numpy()
+    assert mk[np.arange(6), g[:, 0], g[:, 1], g[:, 2]].all()
+    assert torch.equal(net.greedy(s, m), net(s, m, greedy=True)["action"])
+
+
+def test_model_plays_integer_multiples_of_its_grid_on_the_lattice():
+    """A 10×10 model on the 100×100 test set (the 10×10 one scaled by 10) plays the same game:
+    its placements are ten times the 10×10 ones."""
+    pol = "pretrained:rs-10"
+    r10 = evaluate(pol, datasets.test_set("rs", 10), rule="stacking_tree", episodes=3,
+                   record=True)["episodes"]
+    r100 = evaluate(pol, datasets.test_set("rs", 100), rule="stacking_tree", episodes=3,
+                    record=True)["episodes"]
+    for a, b in zip(r10, r100):
+        pa = np.array([p["size"] + p["pos"] for p in a.placements])
+        pb = np.array([p["size"] + p["pos"] for p in b.placements])
+        assert pa.shape == pb.shape and np.array_equal(10 * pa, pb)
+        assert a.utilization == pytest.approx(b.utilization)
+
+
+def test_lattice_view_and_fallback():
+    from bpp3d.agents.policy import _lift, coarse_view
+
+    hm = np.zeros((1, 4, 4), dtype=np.int16)
+    hm[0, 1, 0] = 3   # block (0, 0) max 3 → ⌈3/2⌉ = 2
+    hm[0, 2, 3] = 4   # block (1, 1) max 4 → 2
+    mk = np.zeros((1, 2, 4, 4), dtype=bool)
+    mk[0, 1, 2, 0] = True
+    hc, ic, mc = coarse_view(hm, np.array([[[3, 2, 1]]]), mk, 2)
+    assert hc.tolist() == [[[2, 0], [0, 2]]] and ic.tolist() == [[[2, 1, 1]]]
+    assert mc.shape == (1, 2, 2, 2) and mc[0, 1, 1, 0] and mc.sum() == 1
+    assert _lift((1, 1, 0), mk[0], mc[0], 2) == (1, 2, 0)
+    mk[0, 1, 2, 0], mk[0, 0, 3, 1] = False, True   # only an off-lattice LP is feasible
+    assert _lift((1, 1, 0), mk[0], mk[0][:, ::2, ::2], 2) == (0, 3, 1)
+
+
+@pytest.mark.parametrize("bin_size", [(15, 15, 15), (20, 20, 10), (5, 5, 5)])
+def test_model_refuses_bins_off_its_lattice(bin_size):
+    pol = get_policy("pretrained:rs-10")
+    with pytest.raises(ValueError, match="integer multiples"):
+        pol.factor(bin_size)
+    assert pol.factor((30, 30, 30)) == 3
 
 
 def test_checkpoint_roundtrip_and_policy(tmp_path):

@@ -63,9 +63,9 @@ def test_policies_list_the_shipped_model_and_the_heuristics(client):
     g = client.post("/api/games", json={"player": "p", "seed": 1, "length": 3,
                                         "policy": "dblf"}).json()
     assert g["policy"] == "dblf"
-    r = client.post("/api/games", json={"player": "p", "resolution": 20,
-                                        "policy": "pretrained:rs-10"})
-    assert r.status_code == 422 and "10×10" in r.json()["detail"]
+    g = client.post("/api/games", json={"player": "p", "resolution": 20, "length": 3,
+                                        "policy": "pretrained:rs-10"})  # on its lattice
+    assert g.status_code == 200 and g.json()["policy"] == "pretrained:rs-10"
 
 
 def test_game_round_trip_and_stats(client):

@@ -142,6 +142,14 @@ def test_file_keeps_its_bin_size(tmp_path):
     assert r.exit_code == 2 and "differs" in r.output
 
 
+def test_model_off_its_grid_is_one_line(tmp_path):
+    f = tmp_path / "b12.json"
+    f.write_text('{"bin": [12, 12, 12], "sequences": [[[2, 3, 4], [5, 5, 5]]]}')
+    r = run("evaluate", "--dataset", f, "--policy", "pretrained:rs-10")
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    assert "'pretrained:rs-10' plays 10×10×10 bins or integer multiples" in r.output
+
+
 def test_train_smoke_and_resume(tmp_path):
     out = tmp_path / "run"
     args = ["train", "--algo", "a2c", "--steps", "800", "--envs", "4", "--eval-every", "400",

@@ -293,6 +293,9 @@ def train(
                                      "(e.g. br) before RL; kept as OUT/bc.pt"),
     bc_episodes: int = typer.Option(4000, "--bc-episodes", min=1),
     bc_epochs: int = typer.Option(10, "--bc-epochs", min=1),
+    channels: int = typer.Option(64, "--channels", min=1, help="CNN width"),
+    hidden: int = typer.Option(256, "--hidden", min=1, help="trunk vector size"),
+    threads: int = typer.Option(1, "--threads", min=1, help="torch threads for the updates"),
 ):
     """Train the decoupled actor-critic (section 3.3) on CPU."""
     def go():
@@ -321,7 +324,9 @@ def train(
         if bc is not None:
             from bpp3d.agents.registry import get_policy
 
-            get_policy(bc)  # unknown names fail here, with the choices
+            teacher = get_policy(bc)  # unknown names fail here, with the choices
+            if hasattr(teacher, "factor"):  # a model teacher must play this grid
+                teacher.factor((resolution,) * 3)
         cfg = TrainConfig(dataset=dataset, resolution=resolution, algo=algo, steps=steps,
                           envs=envs, stability=stability, seed=seed, eval_every=eval_every,
                           eval_episodes=eval_episodes, checkpoint_every=eval_every,
@@ -332,7 +337,7 @@ def train(
                           n_steps=n_steps, rollout_workers=rollout_workers, ray=ray or "",
                           init=str(init) if init else "", anneal=anneal, kl_clip=kl_clip,
                           bc=bc or "", bc_episodes=bc_episodes, bc_epochs=bc_epochs,
-                          fisher=fisher,
+                          fisher=fisher, channels=channels, hidden=hidden, threads=threads,
                           lr=lr if lr is not None else {"acktr": 0.25, "a2c": 7e-4,
                                                         "ppo": 2.5e-4}[algo])
         console = Console(stderr=True)

@@ -121,7 +121,9 @@ def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | Non
         from bpp3d.search.lookahead import SearchConfig
 
         SearchConfig(**search)  # fail early on bad options
-    get_policy(policy, seed=seed)  # fail early on an unknown name
+    base = get_policy(policy, seed=seed)  # fail early on an unknown name
+    if hasattr(base, "factor"):  # and on a model whose grid does not divide the bin's
+        base.factor(seqset.bin_size)
     if reorder:  # BPP-k with re-ordering: OnlineBPH's relaxed setting
         if policy != "bph" or search:
             raise ValueError("re-ordering is OnlineBPH's setting: use --policy bph --reorder "

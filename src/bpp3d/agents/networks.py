@@ -91,17 +91,22 @@ class ActorCritic(nn.Module):
         cond = cfg.conditional
         if cfg.heads not in ("mlp", "spatial"):
             raise ValueError(f"unknown heads {cfg.heads!r}; choose mlp or spatial")
-        if cfg.heads == "spatial" and (cfg.action_space != "decomposed" or len(self.stem)):
-            raise ValueError("spatial heads need the decomposed action space at ≤ 25 cells")
+        if cfg.heads == "spatial" and cfg.action_space != "decomposed":
+            raise ValueError("spatial heads need the decomposed action space")
         if cfg.heads == "spatial":
             # one score map per orientation over the trunk's feature map, receptive field
             # ±5 cells (a footprint and its contacts): x | o scores logsumexp_y S_o[x, y] over
             # the feasible y, y | (o, x) scores S_o[x, :] — the factorised heads of a joint
-            # softmax over the LPs of orientation o
+            # softmax over the LPs of orientation o. Behind a patchifying stem (factor f) the
+            # last layer scores the f×f fine cells of each coarse cell (2·f² channels, pixel
+            # shuffle): full-resolution maps from a coarse trunk, Conv2d only (K-FAC's layers)
+            f = -(-max(L, W) // 25)
+            last = ([nn.Conv2d(c, 2, 1)] if f <= 1
+                    else [nn.Conv2d(c, 2 * f * f, 1), nn.PixelShuffle(f)])
             self.head_o = nn.Linear(hdim, 2)
             self.spatial = nn.Sequential(
                 nn.Conv2d(c, c, 3, padding=1), nn.ReLU(), nn.Conv2d(c, c, 3, padding=1),
-                nn.ReLU(), nn.Conv2d(c, c, 3, padding=1), nn.ReLU(), nn.Conv2d(c, 2, 1))
+                nn.ReLU(), nn.Conv2d(c, c, 3, padding=1), nn.ReLU(), *last)
         elif cfg.action_space == "decomposed":
             self.head_o = nn.Linear(hdim, 2)
             self.head_x = nn.Linear(hdim + (2 if cond else 0), L)
@@ -124,7 +129,7 @@ class ActorCritic(nn.Module):
         convs = self.trunk[0]
         fmap = convs[:4](self.stem(s))
         h = self.trunk[2](self.trunk[1](convs[4:](fmap)))
-        return h, self.spatial(fmap)
+        return h, self.spatial(fmap)[..., :self.cfg.L, :self.cfg.W]
 
     def _x_logits(self, So: torch.Tensor, mo: torch.Tensor, use_mask: bool) -> torch.Tensor:
         """Spatial x-head: logsumexp over y of the orientation's scores (feasible y only)."""

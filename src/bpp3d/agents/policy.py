@@ -1,4 +1,12 @@
-"""A trained network as a packing policy: ``act(obs) -> (o, x, y)``, greedy over feasible LPs."""
+"""A trained network as a packing policy: ``act(obs) -> (o, x, y)``, greedy over feasible LPs.
+
+A model plays bins of its own grid, or bins whose sides are an integer multiple f of it (a
+10×10 model on a 100×100 bin, f = 10) on the *coarse lattice*: it sees the block maxima of the
+height map (÷ f, rounded up), the item's sides ÷ f rounded up and the fine mask at the lattice
+points, and its choice (o, x, y) is played at (o, f·x, f·y). Block maxima make the coarse
+resting height of an aligned footprint exact, and the fine mask judges every move, so only
+feasible placements come out; when no lattice point is feasible it takes the fine grid's first
+feasible LP (the item fits only off the lattice)."""
 
 from __future__ import annotations
 
@@ -26,6 +34,17 @@ class NetPolicy(Policy):
         p.name = str(path)
         return p
 
+    def factor(self, bin_size) -> int:
+        """The lattice factor f of a bin for this model (1: its own grid). ``ValueError`` when
+        the bin is not an integer multiple of the model's grid in all three sides."""
+        cfg = self.model.cfg
+        L, W, H = (int(v) for v in bin_size)
+        f = L // cfg.L
+        if f < 1 or (L, W, H) != (f * cfg.L, f * cfg.W, f * self.H):
+            raise ValueError(f"model {self.name!r} plays {cfg.L}×{cfg.W}×{self.H} bins or "
+                             f"integer multiples of them, not {L}×{W}×{H}")
+        return f
+
     def act(self, obs):
         return self.act_batch([obs])[0]
 
@@ -34,12 +53,26 @@ class NetPolicy(Policy):
         hm = np.stack([np.asarray(o["heightmap"]) for o in obs_list])
         it = np.stack([np.asarray(o["items"]) for o in obs_list])
         mk = np.stack([np.asarray(o["mask"]) for o in obs_list])
-        s = state_tensor(hm, it, mk, self.H)
-        m = torch.as_tensor(mk, dtype=torch.bool)
+        f = self._factor_of(hm)
+        if f > 1:
+            hm, it, mk_c = coarse_view(hm, it, mk, f)
+        else:
+            mk_c = mk
+        s = state_tensor(hm, it, mk_c, self.H)
+        m = torch.as_tensor(mk_c, dtype=torch.bool)
         with torch.no_grad():
             a = (self.model.greedy(s, m) if self.greedy
                  else self.model(s, m, greedy=False)["action"])
-        return [(int(o), int(x), int(y)) for o, x, y in a.tolist()]
+        out = [(int(o), int(x), int(y)) for o, x, y in a.tolist()]
+        if f > 1:
+            out = [_lift(a, mk[i], mk_c[i], f) for i, a in enumerate(out)]
+        return out
+
+    def _factor_of(self, hm: np.ndarray) -> int:
+        L, W = hm.shape[1:]
+        if (L, W) == (self.model.cfg.L, self.model.cfg.W):
+            return 1
+        return self.factor((L, W, self.H * (L // self.model.cfg.L)))
 
     def values(self, heightmaps, items, masks) -> np.ndarray:
         """``value`` of several height maps (n×L×W) with the same k items, ``masks``
@@ -47,7 +80,11 @@ class NetPolicy(Policy):
         n, K = len(heightmaps), len(items)
         hm = np.repeat(np.stack([np.asarray(h) for h in heightmaps]), K, axis=0)
         it = np.tile(np.asarray(items)[:, None, :], (n, 1, 1))
-        s = state_tensor(hm, it, np.concatenate([np.asarray(m) for m in masks]), self.H)
+        mk = np.concatenate([np.asarray(m) for m in masks])
+        f = self._factor_of(hm)
+        if f > 1:
+            hm, it, mk = coarse_view(hm, it, mk, f)
+        s = state_tensor(hm, it, mk, self.H)
         with torch.no_grad():
             return self.model.value(s).view(n, K).mean(1).numpy()
 
@@ -55,3 +92,24 @@ class NetPolicy(Policy):
         """The critic V(s), averaged over ``items`` (k×3) as the current item on the same
         height map; ``masks`` (k×2×L×W) their feasibility masks there (lookahead search)."""
         return float(self.values([heightmap], items, [masks])[0])
+
+
+def coarse_view(hm: np.ndarray, items: np.ndarray, mask: np.ndarray, f: int):
+    """Batched observations (B×L×W height maps, B×k×3 items, B×2×L×W masks) on the lattice of
+    factor f: block maxima of the heights ÷ f and the item sides ÷ f, both rounded up, and the
+    mask at the lattice points (L, W multiples of f)."""
+    B, L, W = hm.shape
+    blocks = np.asarray(hm).reshape(B, L // f, f, W // f, f).max(axis=(2, 4))
+    hm_c = -(-blocks.astype(np.int64) // f)
+    it_c = -(-np.asarray(items).astype(np.int64) // f)
+    return hm_c, it_c, np.asarray(mask)[:, :, ::f, ::f]
+
+
+def _lift(a: tuple[int, int, int], mask: np.ndarray, mask_c: np.ndarray, f: int):
+    o, x, y = a
+    if mask_c[o, x, y]:
+        return o, f * x, f * y
+    feas = np.argwhere(mask)
+    if len(feas) == 0:  # nothing fits: the environment ends the episode on any action
+        return o, f * x, f * y
+    return tuple(int(v) for v in feas[0])

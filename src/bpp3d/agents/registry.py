@@ -25,7 +25,9 @@ def get_policy(name: str | Policy, seed: int | None = 0) -> Policy:
             raise ValueError(f"policy {name!r} is not available: no trained model {model!r} ships")
         from bpp3d.agents.policy import NetPolicy
 
-        return NetPolicy.load(f)
+        p = NetPolicy.load(f)
+        p.name = name
+        return p
     if name.endswith(".pt"):
         import os
 

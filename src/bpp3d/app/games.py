@@ -180,9 +180,11 @@ class GameStore:
             p = get_policy(policy)
         except ValueError as e:
             raise GameError(422, str(e)) from None
-        model = getattr(p, "model", None)
-        if model is not None and model.cfg.L != resolution:
-            raise GameError(422, f"policy {policy!r} plays {model.cfg.L}×{model.cfg.L} bins")
+        if hasattr(p, "factor"):  # a model plays its grid or integer multiples of it
+            try:
+                p.factor((resolution,) * 3)
+            except ValueError as e:
+                raise GameError(422, str(e)) from None
         seed = int(secrets.randbits(31)) if seed is None else int(seed)
         seq = datasets.generate("rs", 1, resolution, seed).sequences[0]
         if length is not None:
