@@ -3,6 +3,8 @@
 # Usage: scripts/ablation.sh [STEPS] [OUTDIR] [VARIANT ...]   then   scripts/ablation_table.py OUTDIR
 # Several instances may share OUTDIR (one per core): a variant is claimed by OUTDIR/VARIANT.lock;
 # after a crash, remove the stale .lock folders and rerun to resume.
+# Resolution variants (the resolution table): rR (decomposed heads at R×R, e.g. r30) and
+# rR-unified; they are evaluated on the test sequences at their own resolution.
 set -euo pipefail
 steps=${1:-150000}
 out=${2:-runs/ablation}
@@ -11,7 +13,10 @@ variants=${*:-"full unified continuous no-cond no-mask no-einf no-entropy beta0"
 bpp3d=${BPP3D:-.venv/bin/bpp3d}
 mkdir -p "$out"
 for v in $variants; do
+  res=10
   case $v in
+    r[0-9]*-unified) res=${v%-unified}; res=${res#r}; flags="--resolution $res --action-space unified" ;;
+    r[0-9]*) res=${v#r}; flags="--resolution $res" ;;
     full) flags="" ;;
     unified) flags="--action-space unified" ;;
     continuous) flags="--action-space continuous" ;;
@@ -34,7 +39,7 @@ for v in $variants; do
   fi
   # the best checkpoint (by held-out utilization) on the 2000 RS test sequences
   if [ -f "$out/$v.done" ] && [ ! -f "$out/$v.test.json" ]; then
-    "$bpp3d" evaluate --policy "$out/$v/best.pt" --dataset rs --resolution 10 \
+    "$bpp3d" evaluate --policy "$out/$v/best.pt" --dataset rs --resolution "$res" \
       --stability stacking_tree --json "$out/$v.test.json" > /dev/null
   fi
 done

@@ -15,6 +15,11 @@
   scripts/stability_analysis.py settle CASES.jsonl [CASES.jsonl ...] [--rule R] [--steps 1920,4800]
       the rule's disagreements labelled again without the early exit, settling the given
       numbers of 960 Hz steps: does a label hold when physics runs longer?
+  scripts/stability_analysis.py loads CASES.jsonl [CASES.jsonl ...] [--rule R] [--below 0.16]
+      the rule's *stable* verdicts where the candidate or an item under it keeps its loaded
+      centroid less than BELOW cell inside its hull: physics' label against that margin and
+      the item's load ratio (group mass / own mass) — does a load-dependent margin separate
+      the false stables?
   scripts/stability_analysis.py packing [--rule stacking_tree] [--episodes 60]
       DBLF on RS test bins under RULE; for each bin physics rejects, the margins at the
       first unstable placement
@@ -179,6 +184,37 @@ def cmd_settle(a):
         print(f"{n} steps: {flips[n]} of {len(dis)} disagreements would turn into agreements")
 
 
+def cmd_loads(a):
+    r = get_rule(a.rule)
+    rows = []
+    for f in a.cases:
+        for c in load_cases(f):
+            if not verdict(r, c):
+                continue
+            b = build(c)
+            own, _, n = margins_after(b, c["item"], c["o"], c["x"], c["y"], r)
+            t = b.tree
+            below, stack = set(), [n]
+            while stack:
+                for s_, _, _ in t.supports(stack.pop()):
+                    if s_ not in below:
+                        below.add(s_)
+                        stack.append(s_)
+            for i in sorted(below | {n}):
+                m = own if i == n else hull_margin(b, t, i)
+                if 0 <= m < a.below:
+                    rows.append((m, t.group(b, i)[0] / float(b.mass[i]), bool(c["physics"])))
+    rows = np.array(rows, dtype=float).reshape(-1, 3)
+    print(f"{a.rule}: {len(rows)} (verdict stable, item with margin < {a.below}) pairs")
+    edges = [0, 0.06, 0.1, 0.15, a.below]
+    for lo, hi in zip(edges, edges[1:]):
+        for name, ph in (("physics stable", 1), ("physics unstable", 0)):
+            sel = (rows[:, 0] >= lo) & (rows[:, 0] < hi) & (rows[:, 2] == ph)
+            q = np.percentile(rows[sel, 1], [0, 50, 100]) if sel.any() else []
+            print(f"  margin [{lo:.2f}, {hi:.2f}) {name:17s} {int(sel.sum()):4d}  load ratio "
+                  f"min/median/max {' / '.join(f'{v:.2f}' for v in q) or '-'}")
+
+
 def cmd_packing(a):
     from bpp3d.agents.registry import get_policy
     from bpp3d.core import datasets
@@ -229,12 +265,16 @@ def main():
     p.add_argument("cases", nargs="+")
     p.add_argument("--rule", default="stacking_tree")
     p.add_argument("--steps", default="1920,4800")
+    p = sub.add_parser("loads")
+    p.add_argument("cases", nargs="+")
+    p.add_argument("--rule", default="stacking_tree")
+    p.add_argument("--below", type=float, default=0.16)
     p = sub.add_parser("packing")
     p.add_argument("--rule", default="stacking_tree")
     p.add_argument("--episodes", type=int, default=60)
     a = ap.parse_args()
     {"sweep": cmd_sweep, "explain": cmd_explain, "relabel": cmd_relabel, "convergence": cmd_convergence,
-     "settle": cmd_settle, "packing": cmd_packing}[a.cmd](a)
+     "settle": cmd_settle, "loads": cmd_loads, "packing": cmd_packing}[a.cmd](a)
 
 
 if __name__ == "__main__":

@@ -197,10 +197,14 @@ def test_model_policy_rejects_a_foreign_grid(tmp_path):
     save_checkpoint(f, m, torch.optim.SGD(m.parameters(), lr=0.1), cfg,
                     {"step": 0, "best": 0, "history": [], "torch_rng": torch.get_rng_state()})
     svc = PlanningService(str(f))
-    r = svc.handle({"op": "open", "pallet": "p", "bin_cm": [100] * 3, "cell_cm": 1})
-    assert r["code"] == "bad_request" and "10×10×10" in r["error"]
+    r = svc.handle({"op": "open", "pallet": "p", "bin_cm": [100] * 3, "cell_cm": 4})
+    assert r["code"] == "bad_request" and "10×10×10" in r["error"]  # 25 cells: off the lattice
     assert svc.handle({"op": "open", "pallet": "p", "bin_cm": [100] * 3, "cell_cm": 10})["ok"]
     assert svc.handle({"op": "plan", "pallet": "p", "items_cm": [[30, 30, 30]]})["ok"]
+    # 1 cm cells (100×100) are ten times its grid: it plans on the 10 cm lattice
+    assert svc.handle({"op": "open", "pallet": "q", "bin_cm": [100] * 3, "cell_cm": 1})["ok"]
+    r = svc.handle({"op": "plan", "pallet": "q", "items_cm": [[30, 30, 30]]})
+    assert r["ok"], r
 
 
 # ---------------------------------------------------------------------------- durability

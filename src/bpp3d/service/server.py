@@ -82,6 +82,16 @@ class PlanningService:
 
             torch.set_num_threads(1)
 
+    def _plays(self, grid) -> bool:
+        """A model plans its own grid or integer multiples of it (on its coarse lattice)."""
+        if self.policy_grid is None:
+            return True
+        try:
+            self.policy.factor(tuple(grid))
+            return True
+        except ValueError:
+            return False
+
     def rules_for(self, cell_cm: float) -> tuple:
         """(rule, search) for a grid of ``cell_cm`` cells. The stacking tree's hull margin is
         a length — the 5 mm rounded edge of a carton (0.05 cell at 10 cm) — so unless the
@@ -179,9 +189,10 @@ class PlanningService:
         spec = PalletSpec(pid, bin_cm, float(cell), self.tol_cm, origin, float(yaw),
                           self.support)
         grid = spec.grid()
-        if self.policy_grid is not None and grid != self.policy_grid:
+        if not self._plays(grid):
             raise PalletError("bad_request", f"policy {self.policy_name!r} plans "
-                              f"{'×'.join(map(str, self.policy_grid))} grids; this pallet is "
+                              f"{'×'.join(map(str, self.policy_grid))} grids or integer "
+                              f"multiples of them; this pallet is "
                               f"{'×'.join(map(str, grid))} cells")
         p = Pallet(spec)
         if self.journal is not None:
@@ -191,9 +202,10 @@ class PlanningService:
 
     def op_plan(self, req) -> dict:
         p = self._pallet(req)
-        if self.policy_grid is not None and p.bin.size != self.policy_grid:  # a resumed pallet
+        if not self._plays(p.bin.size):  # a resumed pallet
             raise PalletError("bad_request", f"policy {self.policy_name!r} plans "
-                              f"{'×'.join(map(str, self.policy_grid))} grids; pallet "
+                              f"{'×'.join(map(str, self.policy_grid))} grids or integer "
+                              f"multiples of them; pallet "
                               f"{p.spec.pallet!r} is {'×'.join(map(str, p.bin.size))} cells")
         seed = len(p.boxes)  # the search's seed: the same requests get the same plans
         return {"pallet": p.spec.pallet,
