@@ -1,6 +1,7 @@
 """Heuristic baselines: feasible actions only, known choices, evaluation determinism."""
 
 import pytest
+import torch
 
 from bpp3d.agents.heuristics import HEURISTICS
 from bpp3d.agents.registry import get_policy
@@ -59,6 +60,17 @@ def test_shipped_model_loads_and_plays(name, data):
     r = evaluate(p, datasets.test_set(data, 10), rule="stacking_tree", episodes=3)
     # run_episode raises on an infeasible action; a trained model packs well past random
     assert r["summary"]["utilization_mean"] > 0.5
+
+
+def test_aliased_models_are_one_network():
+    from bpp3d.agents.registry import pretrained_names
+
+    names = pretrained_names()
+    assert {"pretrained:rs-10", "pretrained:cut1-10", "pretrained:cut2-10"} <= set(names)
+    a, b = get_policy("pretrained:cut1-10"), get_policy("pretrained:rs-10")
+    assert a.name == "pretrained:cut1-10"
+    sa, sb = a.model.state_dict(), b.model.state_dict()
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
 def test_evaluate_workers_identical_to_serial():

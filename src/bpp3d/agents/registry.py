@@ -9,6 +9,26 @@ def policy_names() -> list[str]:
     return sorted(HEURISTICS)
 
 
+def _models_dir():
+    from importlib import resources
+
+    return resources.files("bpp3d") / "models"
+
+
+def _aliases() -> dict[str, str]:
+    """Shipped names that are the same network as another (models/aliases.json): one file."""
+    import json
+
+    f = _models_dir() / "aliases.json"
+    return json.loads(f.read_text()) if f.is_file() else {}
+
+
+def pretrained_names() -> list[str]:
+    """``pretrained:NAME`` for every shipped model, aliases included."""
+    files = [f.name[:-3] for f in _models_dir().iterdir() if f.name.endswith(".pt")]
+    return sorted(f"pretrained:{n}" for n in {*files, *_aliases()})
+
+
 def get_policy(name: str | Policy, seed: int | None = 0) -> Policy:
     """A policy instance by name. Unknown names raise ``ValueError`` with the choices."""
     if isinstance(name, Policy):
@@ -17,10 +37,8 @@ def get_policy(name: str | Policy, seed: int | None = 0) -> Policy:
         cls = HEURISTICS[name]
         return cls(seed) if name == "random" else cls()
     if name.startswith("pretrained:"):
-        from importlib import resources
-
         model = name.split(":", 1)[1]
-        f = resources.files("bpp3d") / "models" / f"{model}.pt"
+        f = _models_dir() / f"{_aliases().get(model, model)}.pt"
         if not f.is_file():
             raise ValueError(f"policy {name!r} is not available: no trained model {model!r} ships")
         from bpp3d.agents.policy import NetPolicy

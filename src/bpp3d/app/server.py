@@ -143,12 +143,9 @@ def create_app(db: str, service: str | None = None) -> FastAPI:
     @app.get("/api/policies")
     def policies():
         """The AI opponents: the shipped models, then the heuristics."""
-        from bpp3d.agents.registry import policy_names
+        from bpp3d.agents.registry import policy_names, pretrained_names
 
-        models = sorted(f"pretrained:{f.name[:-3]}"
-                        for f in (resources.files("bpp3d") / "models").iterdir()
-                        if f.name.endswith(".pt"))
-        return {"policies": models + policy_names(), "default": {
+        return {"policies": pretrained_names() + policy_names(), "default": {
             str(R): default_policy(R) for R in (10, 20)}}
 
     @app.get("/api/stats")
