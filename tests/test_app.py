@@ -60,6 +60,10 @@ def test_policies_list_the_shipped_model_and_the_heuristics(client):
     p = client.get("/api/policies").json()
     assert "pretrained:rs-10" in p["policies"] and "br" in p["policies"]
     assert p["default"]["10"] == "pretrained:rs-10" and p["default"]["20"] == "br"
+    assert p["default"]["100"] == "pretrained:rs-100" and "pretrained:rs-100" in p["policies"]
+    r = client.post("/api/games", json={"player": "p", "resolution": 10,
+                                        "policy": "pretrained:rs-100"})
+    assert r.status_code == 422 and "100×100×100" in r.json()["detail"]
     g = client.post("/api/games", json={"player": "p", "seed": 1, "length": 3,
                                         "policy": "dblf"}).json()
     assert g["policy"] == "dblf"

@@ -148,6 +148,9 @@ def test_model_off_its_grid_is_one_line(tmp_path):
     r = run("evaluate", "--dataset", f, "--policy", "pretrained:rs-10")
     assert r.exit_code == 2 and "Traceback" not in r.output
     assert "'pretrained:rs-10' plays 10×10×10 bins or integer multiples" in r.output
+    r = run("train", "--resolution", "10", "--bc", "pretrained:rs-100", "--out", tmp_path / "r")
+    assert r.exit_code == 2 and "plays 100×100×100 bins" in r.output  # before anything runs
+    assert not (tmp_path / "r").exists()
 
 
 def test_train_smoke_and_resume(tmp_path):

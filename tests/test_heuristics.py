@@ -49,15 +49,16 @@ def test_unknown_policy():
     with pytest.raises(ValueError, match="unknown policy"):
         get_policy("genius")
     with pytest.raises(ValueError, match="not available"):
-        get_policy("pretrained:rs-100")  # no 100×100 model ships (yet)
+        get_policy("pretrained:rs-200")  # no 200×200 model ships
 
 
-@pytest.mark.parametrize("name, data", [("rs-10", "rs"), ("rs-10-acktr", "rs"),
-                                        ("cut1-10", "cut1"), ("cut2-10", "cut2")])
-def test_shipped_model_loads_and_plays(name, data):
+@pytest.mark.parametrize("name, data, R", [("rs-10", "rs", 10), ("rs-10-acktr", "rs", 10),
+                                           ("cut1-10", "cut1", 10), ("cut2-10", "cut2", 10),
+                                           ("rs-100", "rs", 100)])
+def test_shipped_model_loads_and_plays(name, data, R):
     p = get_policy(f"pretrained:{name}")
-    assert p.model.cfg.L == 10
-    r = evaluate(p, datasets.test_set(data, 10), rule="stacking_tree", episodes=3)
+    assert p.model.cfg.L == R
+    r = evaluate(p, datasets.test_set(data, R), rule="stacking_tree", episodes=3)
     # run_episode raises on an infeasible action; a trained model packs well past random
     assert r["summary"]["utilization_mean"] > 0.5
 

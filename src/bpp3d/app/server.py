@@ -146,7 +146,7 @@ def create_app(db: str, service: str | None = None) -> FastAPI:
         from bpp3d.agents.registry import policy_names, pretrained_names
 
         return {"policies": pretrained_names() + policy_names(), "default": {
-            str(R): default_policy(R) for R in (10, 20)}}
+            str(R): default_policy(R) for R in (10, 20, 50, 100)}}
 
     @app.get("/api/stats")
     def stats():
