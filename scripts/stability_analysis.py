@@ -72,18 +72,24 @@ def hull_margin(b, tree, i) -> float:
     return lo
 
 
+def items_below(tree, n) -> set:
+    """The items that support box n directly or indirectly."""
+    below, stack = set(), [n]
+    while stack:
+        for s, _, _ in tree.supports(stack.pop()):
+            if s not in below:
+                below.add(s)
+                stack.append(s)
+    return below
+
+
 def margins_after(b, item, o, x, y, rule):
     """Place the candidate; its own margin and the two smallest among the items under it."""
     rule.tree_of(b)
     n = b.n
     b.place(item, o, x, y)
     t = b.tree
-    below, stack = set(), [n]
-    while stack:
-        for s, _, _ in t.supports(stack.pop()):
-            if s not in below:
-                below.add(s)
-                stack.append(s)
+    below = items_below(t, n)
     low = sorted((round(hull_margin(b, t, i), 2), i) for i in below)[:2]
     return hull_margin(b, t, n), low, n
 
@@ -194,13 +200,7 @@ def cmd_loads(a):
             b = build(c)
             own, _, n = margins_after(b, c["item"], c["o"], c["x"], c["y"], r)
             t = b.tree
-            below, stack = set(), [n]
-            while stack:
-                for s_, _, _ in t.supports(stack.pop()):
-                    if s_ not in below:
-                        below.add(s_)
-                        stack.append(s_)
-            for i in sorted(below | {n}):
+            for i in sorted(items_below(t, n) | {n}):
                 m = own if i == n else hull_margin(b, t, i)
                 if 0 <= m < a.below:
                     rows.append((m, t.group(b, i)[0] / float(b.mass[i]), bool(c["physics"])))
