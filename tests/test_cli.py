@@ -116,6 +116,7 @@ def test_demo(tmp_path):
     assert r.exit_code == 0, r.output
     assert (tmp_path / "demo_bin.png").stat().st_size > 1000
     assert "dblf" in r.output
+    assert "RS 100×100×100" in r.output and "pretrained:rs-100" in r.output
 
 
 @pytest.mark.parametrize("args, msg", [

@@ -1,5 +1,6 @@
 """``bpp3d demo``: the shipped model against the best heuristic (``br``) and DBLF on RS
-sequences, plus a picture of a bin packed by whichever did best."""
+sequences, plus a picture of a bin packed by whichever did best; then the 100×100 model
+against ``br`` on the 100×100 test sequences."""
 
 from __future__ import annotations
 
@@ -51,4 +52,22 @@ def run_demo(episodes: int, out: Path) -> dict:
     save_png((10, 10, 10), ep.placements, png,
              title=f"{best}: {100 * ep.utilization:.1f}% with {ep.items} items")
     console.print(f"picture of the first bin packed by {best}: {png}")
-    return {k: v["summary"] for k, v in rows.items()}
+    out_rows = {k: v["summary"] for k, v in rows.items()}
+    try:  # the 100×100 model, when one ships, against br on the same physical sequences
+        from bpp3d.agents.registry import get_policy
+
+        get_policy("pretrained:rs-100")
+    except ValueError:
+        return out_rows
+    n = min(episodes, 20)
+    ss = datasets.test_set("rs", 100)
+    t = Table(title=f"RS 100×100×100, first {n} test sequences, stacking_tree rule")
+    for c in ("policy", "utilization", "items", "decision ms (median)"):
+        t.add_column(c, justify="right")
+    for name in ("pretrained:rs-100", "br"):
+        s = evaluate(name, ss, rule="stacking_tree", episodes=n)["summary"]
+        out_rows[f"{name}@100"] = s
+        t.add_row(name, f"{100 * s['utilization_mean']:.1f}%", f"{s['items_mean']:.1f}",
+                  f"{s['decision_ms_median']:.3f}")
+    console.print(t)
+    return out_rows
