@@ -53,12 +53,10 @@ def run_demo(episodes: int, out: Path) -> dict:
              title=f"{best}: {100 * ep.utilization:.1f}% with {ep.items} items")
     console.print(f"picture of the first bin packed by {best}: {png}")
     out_rows = {k: v["summary"] for k, v in rows.items()}
-    try:  # the 100×100 model, when one ships, against br on the same physical sequences
-        from bpp3d.agents.registry import get_policy
+    from bpp3d.agents.registry import pretrained_names
 
-        get_policy("pretrained:rs-100")
-    except ValueError:
-        return out_rows
+    if "pretrained:rs-100" not in pretrained_names():  # the 100×100 model, when one ships,
+        return out_rows                                # against br on the same sequences
     n = min(episodes, 20)
     ss = datasets.test_set("rs", 100)
     t = Table(title=f"RS 100×100×100, first {n} test sequences, stacking_tree rule")

@@ -59,17 +59,37 @@ def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False) -> Ep
 
 _WARMED: set = set()
 _SEARCH_POLICIES: dict = {}
+_MODELS: dict = {}
+
+
+def _model_key(name):
+    """A cache key for a model policy named by string (its file's mtime for a path), else None."""
+    if not isinstance(name, str):
+        return None
+    if name.startswith("pretrained:"):
+        return name
+    if name.endswith(".pt"):
+        import os
+
+        return (name, os.stat(name).st_mtime_ns)
+    return None
 
 
 def _policy(name, seed: int, rule: str, search: dict | None):
     """The episode's policy; a lookahead search wraps one base policy per process (its worker
-    pool, if any, is kept), reset per episode."""
+    pool, if any, is kept), reset per episode. A model (stateless, greedy) is loaded once per
+    process, not once per episode."""
     if name == "bph-reorder":
         from bpp3d.agents.heuristics import ReorderBPH
 
         return ReorderBPH()
     if not search:
-        return get_policy(name, seed=seed)
+        key = _model_key(name)
+        if key is None:
+            return get_policy(name, seed=seed)
+        if key not in _MODELS:
+            _MODELS[key] = get_policy(name, seed=seed)
+        return _MODELS[key]
     from bpp3d.search.lookahead import LookaheadPolicy, SearchConfig
 
     key = (name if isinstance(name, str) else id(name), rule, tuple(sorted(search.items())))

@@ -53,11 +53,7 @@ class NetPolicy(Policy):
         hm = np.stack([np.asarray(o["heightmap"]) for o in obs_list])
         it = np.stack([np.asarray(o["items"]) for o in obs_list])
         mk = np.stack([np.asarray(o["mask"]) for o in obs_list])
-        f = self._factor_of(hm)
-        if f > 1:
-            hm, it, mk_c = coarse_view(hm, it, mk, f)
-        else:
-            mk_c = mk
+        f, hm, it, mk_c = self._view(hm, it, mk)
         s = state_tensor(hm, it, mk_c, self.H)
         m = torch.as_tensor(mk_c, dtype=torch.bool)
         with torch.no_grad():
@@ -68,11 +64,14 @@ class NetPolicy(Policy):
             out = [_lift(a, mk[i], mk_c[i], f) for i, a in enumerate(out)]
         return out
 
-    def _factor_of(self, hm: np.ndarray) -> int:
+    def _view(self, hm: np.ndarray, it: np.ndarray, mk: np.ndarray):
+        """(f, height maps, items, masks) as the network sees them: as given on its own grid,
+        else on the coarse lattice of factor f."""
         L, W = hm.shape[1:]
         if (L, W) == (self.model.cfg.L, self.model.cfg.W):
-            return 1
-        return self.factor((L, W, self.H * (L // self.model.cfg.L)))
+            return 1, hm, it, mk
+        f = self.factor((L, W, self.H * (L // self.model.cfg.L)))
+        return (f, *coarse_view(hm, it, mk, f))
 
     def values(self, heightmaps, items, masks) -> np.ndarray:
         """``value`` of several height maps (n×L×W) with the same k items, ``masks``
@@ -80,10 +79,7 @@ class NetPolicy(Policy):
         n, K = len(heightmaps), len(items)
         hm = np.repeat(np.stack([np.asarray(h) for h in heightmaps]), K, axis=0)
         it = np.tile(np.asarray(items)[:, None, :], (n, 1, 1))
-        mk = np.concatenate([np.asarray(m) for m in masks])
-        f = self._factor_of(hm)
-        if f > 1:
-            hm, it, mk = coarse_view(hm, it, mk, f)
+        _, hm, it, mk = self._view(hm, it, np.concatenate([np.asarray(m) for m in masks]))
         s = state_tensor(hm, it, mk, self.H)
         with torch.no_grad():
             return self.model.value(s).view(n, K).mean(1).numpy()
