@@ -9,8 +9,8 @@ from bpp3d.agents.registry import get_policy
 from bpp3d.core import datasets
 from bpp3d.env.env import OnlineBPPEnv
 from bpp3d.evaluate import evaluate
-from bpp3d.search.lookahead import (MCTS, LookaheadPolicy, Planner, SearchConfig, brute_force,
-                                    sampling_weights, search)
+from bpp3d.search.lookahead import (MCTS, TIE_BREAK, LookaheadPolicy, Planner, SearchConfig,
+                                    brute_force, sampling_weights, search)
 from bpp3d.stability.rules import get_rule
 
 from helpers import random_bin
@@ -96,6 +96,58 @@ def test_mcts_with_enough_simulations_finds_the_brute_force_optimum(seed, batch)
             assert v_m == pytest.approx(v_b)
         else:
             assert v_m <= v_b + 1e-9
+
+
+def test_partial_plans_known_answer():
+    """Item 1 fits only if item 0 does not: no order is legal. A partial plan is worth the
+    items before the first that fails: item 0 alone (10 · 600 / 1000 = 6), plus the tie-break
+    for item 2, which still fits on top (1e-3 · 10 · 8 / 1000)."""
+    from bpp3d.core.bin import Bin
+
+    items = np.array([[10, 10, 6], [10, 10, 6], [2, 2, 2]])
+    planner = Planner(get_policy("br"), "stacking_tree")
+    v, act, *_ = brute_force(planner, Bin(), items, partial=False)
+    assert act is None
+    for cfg in (SearchConfig(method="brute"), SearchConfig(simulations=50, batch=1),
+                SearchConfig(simulations=50, batch=8)):
+        act, info = search(planner, Bin(), items, cfg)
+        assert info["value"] == pytest.approx(6.0 + 1e-3 * 0.08) and info["legal"] == 0
+        assert get_rule("stacking_tree").mask(Bin(), items[0])[act]
+    act, info = search(planner, Bin(), items, SearchConfig(simulations=50, partial=False))
+    assert act is None
+
+
+@pytest.mark.parametrize("seed, hi", [(s, 7) for s in range(8)] + [(s, 8) for s in range(3)])
+def test_partial_plans_agree_with_strict_ones_and_score_what_the_episode_would_place(seed, hi):
+    """Seeds with and without a legal order (2 of the first 8, and all with hi = 8, have none)."""
+    rng = np.random.default_rng(100 + seed)
+    b = random_bin(rng, (10, 10, 10), 4, rule="stacking_tree")
+    items = rng.integers(hi - 4, hi, size=(4, 3))
+    planner = Planner(get_policy("br"), "stacking_tree")  # no critic: a plan's value is its reward
+    v_s, act_s, *_ = brute_force(planner, b.copy(), items, partial=False)
+    v_p, act_p, order, _, legal = brute_force(planner, b.copy(), items, partial=True)
+    if act_s is not None:  # a legal order exists: the same optimum
+        assert legal >= 1 and v_p == pytest.approx(v_s)
+    if act_p is None:
+        assert not get_rule("stacking_tree").mask(b, items[0]).any() or v_p <= 0
+        return
+    assert get_rule("stacking_tree").mask(b, items[0])[act_p]
+    # replay the best order, skipping what does not fit: its value is the reward of the items
+    # that arrive before the first skipped one
+    c, placed, rew, fail = b.copy(), (), {}, len(items)
+    for j in order:
+        r = planner.place(c, items, np.arange(4), placed, j)
+        if r is None:
+            fail = min(fail, j)
+        else:
+            placed += (j,)
+            rew[j] = r[0]
+    assert v_p == pytest.approx(sum(rew.get(j, 0.0) for j in range(fail))
+                                + TIE_BREAK * sum(rew.get(j, 0.0) for j in range(fail + 1, 4)))
+    for batch in (1, 4):  # MCTS finds the same optimum
+        t = MCTS(planner, b.copy(), items, SearchConfig(simulations=300, batch=batch), seed)
+        t.run(300)
+        assert t.best[0] == pytest.approx(v_p)
 
 
 def test_virtual_masses_leave_the_real_verdict_unchanged():
@@ -238,13 +290,16 @@ def test_net_policy_batched_calls_equal_single_calls():
     assert vals == pytest.approx(one, rel=1e-5, abs=1e-6)
 
 
+@pytest.mark.parametrize("partial", [True, False])
 @pytest.mark.parametrize("seed", range(3))
-def test_batched_mcts_builds_the_same_states_as_the_serial_planner(seed):
+def test_batched_mcts_builds_the_same_states_as_the_serial_planner(seed, partial):
     """Every memoized prefix of a batched search equals placing its order one item at a time
-    (batching changes how many policy calls share a forward pass, never a placement)."""
+    (batching changes how many policy calls share a forward pass, never a placement); an
+    item with no placement is skipped (``partial``) or makes the prefix illegal."""
     b, items = _state(seed)
     planner = Planner(_tiny_net_policy(seed), "stacking_tree")
-    t = MCTS(planner, b.copy(), items, SearchConfig(simulations=40, batch=8), seed)
+    t = MCTS(planner, b.copy(), items,
+             SearchConfig(simulations=40, batch=8, partial=partial), seed)
     t.run(40)
     assert t.simulations == 40
     arrival = np.arange(len(items))
@@ -252,14 +307,18 @@ def test_batched_mcts_builds_the_same_states_as_the_serial_planner(seed):
     for order, st in t.memo.items():
         if not order or len(order) > 3:
             continue
-        c, ok = b.copy(), True
-        for pos, j in enumerate(order):
-            if planner.place(c, items, arrival, order[:pos], j) is None:
+        c, placed, ok = b.copy(), (), True
+        for j in order:
+            if planner.place(c, items, arrival, placed, j) is None:
                 ok = False
-                break
-        assert (st is not None) == ok, order
-        if ok:
+                if not partial:
+                    break
+            else:
+                placed += (j,)
+        assert (st is not None) == (ok or partial), order
+        if st is not None:
             assert (st[0].heightmap == c.heightmap).all() and st[0].n == c.n
+            assert st[3] == placed and (st[4] < len(items)) == (not ok)
             checked += 1
     assert checked > 0
     if t.best[1] is not None:

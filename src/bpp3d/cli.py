@@ -113,6 +113,10 @@ def evaluate(
                                      "calls batched (1: plain serial UCT)"),
     plans: str = typer.Option("buildable", "--plans", help="virtual plans must be buildable in "
                               "arrival order (buildable) or not (any: the paper's plain reading)"),
+    partial: bool = typer.Option(True, "--partial-plans/--no-partial-plans",
+                                 help="when no order places all k items, score plans by the "
+                                 "items placed before the first that fails (else the plain "
+                                 "policy decides)"),
     node_sampling: str = typer.Option("normal", "--node-sampling",
                                       help="normal | random | 1/x | 5^x | (1/5)^x | fixed"),
     reorder: bool = typer.Option(False, "--reorder", help="with --policy bph: place any of the "
@@ -141,7 +145,7 @@ def evaluate(
 
             spec = {"method": search or "mcts", "simulations": simulations,
                     "workers": search_workers, "node_sampling": node_sampling,
-                    "batch": search_batch}
+                    "batch": search_batch, "partial": partial}
             if plans == "any":
                 spec["buildable"] = False
             SearchConfig(**spec)  # bad options: one line

@@ -23,6 +23,7 @@ class EpisodeResult:
     items: int
     decision_ms: list[float]
     placements: list[dict] = field(default_factory=list)
+    fallbacks: int = 0  # lookahead decisions left to the plain policy (no order scored)
 
 
 def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False) -> EpisodeResult:
@@ -36,6 +37,7 @@ def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False) -> Ep
     obs, info = env.reset(options={"sequence": seq, "volumes": vol})
     times = []
     reorders = getattr(policy, "reorders", False)
+    fb0 = getattr(policy, "fallbacks", 0)
     terminated = not reorders and not obs["mask"].any()
     while not terminated:
         t0 = time.perf_counter()
@@ -54,7 +56,8 @@ def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False) -> Ep
     placements = [p.to_dict() for p in env.state.bin.placements()] if record else []
     for p in placements:
         p.pop("mass", None)
-    return EpisodeResult(env.state.bin.utilization, env.state.bin.n, times, placements)
+    return EpisodeResult(env.state.bin.utilization, env.state.bin.n, times, placements,
+                         getattr(policy, "fallbacks", 0) - fb0)
 
 
 _WARMED: set = set()
@@ -205,7 +208,12 @@ def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | Non
         "items_std": float(items.std()),
         "decision_ms_median": float(np.median(dms)) if len(dms) else 0.0,
         "decision_ms_p99": float(np.percentile(dms, 99)) if len(dms) else 0.0,
+        # per sequence, in order: paired comparisons of two runs on the same sequences
+        "utilization_per_episode": [round(float(u), 6) for u in util],
+        "items_per_episode": [int(v) for v in items],
     }
+    if search:
+        summary["fallbacks"] = int(sum(r.fallbacks for r in results))
     return {"summary": summary, "episodes": results}
 
 

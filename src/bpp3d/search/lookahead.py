@@ -8,7 +8,12 @@ placement is decided, and a virtual plan must be buildable in arrival order, so 
 never rest on (lie above) an item that arrives after it. Virtual items (every item but the
 current one) enter the stacking tree with mass × ``mass_coef`` (default 1e-6), so they cannot
 make the real item look stable or unstable. An order is legal only if every item gets a
-feasible placement.
+feasible placement. When *no* order is legal (the last several decisions of an episode:
+7–9 of ~30 on RS at k = 10, measured), ``partial`` plans (the default) still decide: an item
+with no placement is skipped, and the plan is worth the rewards of the items that arrive
+before the first skipped one — those the real episode would place before it ends. A legal
+order always beats a partial one (its critic value is clamped at 0, as returns are). With
+``partial=False`` the plain policy decides then, as before.
 
 Search: ``brute`` enumerates every order (depth-first, prefixes shared, illegal prefixes
 pruned); ``mcts`` runs UCT over partial orders whose expansion (and rollout) samples the next
@@ -52,6 +57,8 @@ class SearchConfig:
     rounds: int = 4               # merges of the root statistics (root parallelization)
     batch: int = 8                # simulations in lockstep, policy calls batched (1: serial)
     buildable: bool = True        # a virtual plan must be buildable in arrival order
+    partial: bool = True          # no legal order: score plans by the items placed before
+                                  # the first that fails (False: the plain policy decides)
     seed: int = 0
 
     def __post_init__(self):
@@ -126,7 +133,8 @@ class Planner:
         self.calls = 0
 
     def _mask(self, b: Bin, items: np.ndarray, arrival: np.ndarray, order: tuple, j: int):
-        """Feasible and order-legal LPs of item ``j`` on ``b`` (which holds ``order``)."""
+        """Feasible and order-legal LPs of item ``j`` on ``b`` (which holds the items of
+        ``order``, placed in that order, last on top of the bin's stack)."""
         item = items[j]
         rule = self.rule_real if j == 0 else self.rule_virtual
         mask = rule.mask(b, item).astype(bool)
@@ -198,33 +206,57 @@ class Planner:
 # ---------------------------------------------------------------------------------------------
 # brute force
 # ---------------------------------------------------------------------------------------------
-def brute_force(planner: Planner, b: Bin, items: np.ndarray, buildable: bool = True):
+TIE_BREAK = 1e-3
+
+
+def partial_value(rew, fail: int) -> float:
+    """A partial plan's value: the rewards of the items that arrive before the first skipped
+    one (``fail``), which the real episode places before it ends; plus ``TIE_BREAK`` × the
+    rewards of the later items the plan still fits, so that among plans that end at the same
+    item the one with room to spare wins. The later items fill at most the bin, so the
+    tie-break is at most α · 1e-3: less than the reward of any item larger than a thousandth
+    of the bin, never worth one more item placed."""
+    return float(sum(rew[:fail]) + TIE_BREAK * sum(rew[fail + 1:]))
+
+
+def brute_force(planner: Planner, b: Bin, items: np.ndarray, buildable: bool = True,
+                partial: bool = True):
     """Every virtual order, depth-first with shared prefixes. Returns
-    (best value, action of item 0, best order, orders evaluated, legal orders)."""
+    (best value, action of item 0, best order, orders evaluated, legal orders).
+    Without ``partial`` an illegal prefix is pruned; with it an item that has no placement is
+    skipped and the order is scored as a partial plan (module docstring)."""
     k = len(items)
     arrival = np.arange(k) if buildable else np.zeros(k, dtype=int)
     best = [-math.inf, None, None]
     counts = [0, 0]
 
-    def rec(order: tuple, ret: float, act0):
+    def rec(order: tuple, placed: tuple, rew: tuple, fail: int, act0):
         if len(order) == k:
             counts[0] += 1
-            counts[1] += 1
-            v = ret + planner.end_value(b, items)
-            if v > best[0]:
+            if fail == k:
+                counts[1] += 1
+                v = planner.end_value(b, items)
+                v = sum(rew) + (max(v, 0.0) if partial else v)
+            else:
+                v = partial_value(rew, fail)
+            if v > best[0] and act0 is not None:
                 best[:] = [v, act0, order]
             return
         for j in range(k):
             if j in order:
                 continue
-            r = planner.place(b, items, arrival, order, j)
+            r = planner.place(b, items, arrival, placed, j)
             if r is None:
-                counts[0] += 1  # an illegal prefix: every completion of it is illegal
+                if partial:
+                    rec(order + (j,), placed, rew, min(fail, j), act0)
+                else:
+                    counts[0] += 1  # an illegal prefix: every completion of it is illegal
                 continue
-            rec(order + (j,), ret + r[0], r[1] if j == 0 else act0)
+            rew2 = rew[:j] + (r[0],) + rew[j + 1:]
+            rec(order + (j,), placed + (j,), rew2, fail, r[1] if j == 0 else act0)
             b.undo()
 
-    rec((), 0.0, None)
+    rec((), (), (0.0,) * k, k, None)
     return best[0], best[1], best[2], counts[0], counts[1]
 
 
@@ -249,7 +281,9 @@ class MCTS:
 
     The base policy is deterministic, so a prefix always leads to the same bin: every prefix
     reached (by the tree or by a rollout) is built once and memoized, as is every finished
-    order's value."""
+    order's value. A memoized state is (bin, accumulated reward, item 0's action, the items
+    placed, the first skipped item (k: none), each item's reward), or None for an illegal
+    prefix (only without ``partial``: with it an item with no placement is skipped)."""
 
     def __init__(self, planner: Planner, b: Bin, items: np.ndarray, cfg: SearchConfig,
                  seed: int = 0):
@@ -260,26 +294,45 @@ class MCTS:
         self.arrival_rule = self.arrival if cfg.buildable else np.zeros(self.k, dtype=int)
         self.rng = np.random.default_rng(seed)
         self.root = Node((), self.k)
-        self.memo: dict[tuple, tuple | None] = {(): (b.copy(), 0.0, None)}
+        self.memo: dict[tuple, tuple | None] = {(): (b.copy(), 0.0, None, (), self.k,
+                                                     (0.0,) * self.k)}
         self.values: dict[tuple, float] = {}
         self.best = (-math.inf, None, None)
         self.lo, self.hi = math.inf, -math.inf
         self.legal = 0
         self.simulations = 0
 
+    def _child(self, parent, j: int, b: Bin, r):
+        """The state after ``parent`` and item ``j``, placed on ``b`` (r = (reward, action))
+        or not placeable (r None)."""
+        if r is None:
+            if not self.cfg.partial:
+                return None
+            return (parent[0], parent[1], parent[2], parent[3], min(parent[4], j), parent[5])
+        rew = parent[5][:j] + (r[0],) + parent[5][j + 1:]
+        return (b, parent[1] + r[0], r[1] if j == 0 else parent[2], parent[3] + (j,),
+                parent[4], rew)
+
     def _state(self, order: tuple):
-        """(bin, accumulated reward, item 0's action) after ``order``; None if illegal."""
+        """The memoized state after ``order`` (class docstring); None if illegal."""
         if order in self.memo:
             return self.memo[order]
         parent = self._state(order[:-1])
         res = None
         if parent is not None:
             b = parent[0].copy()
-            r = self.p.place(b, self.items, self.arrival_rule, order[:-1], order[-1])
-            if r is not None:
-                res = (b, parent[1] + r[0], r[1] if order[-1] == 0 else parent[2])
+            r = self.p.place(b, self.items, self.arrival_rule, parent[3], order[-1])
+            res = self._child(parent, order[-1], b, r)
         self.memo[order] = res
         return res
+
+    def _value(self, st, end_value: float) -> float:
+        """A finished order's value: reward + critic when every item is placed (the critic
+        clamped at 0 with ``partial``, so a legal order beats every partial one), else the
+        rewards of the items before the first skipped one."""
+        if st[4] == self.k:
+            return st[1] + (max(end_value, 0.0) if self.cfg.partial else end_value)
+        return partial_value(st[5], st[4])
 
     def _sample(self, candidates: list[int], unselected: list[int]) -> int:
         """An item of ``candidates`` by the node-sampling weights of its sorted arrival index
@@ -329,10 +382,11 @@ class MCTS:
         order = self._completion(node.order, lambda o: self._state(o) is not None)
         if order is None:
             return None
-        b, ret, act0 = self.memo[order]
+        st = self.memo[order]
         if order not in self.values:
-            self.values[order] = ret + self.p.end_value(b, self.items)
-        return self.values[order], act0, order
+            v = self.p.end_value(st[0], self.items) if st[4] == self.k else 0.0
+            self.values[order] = self._value(st, v)
+        return self.values[order], st[2], order
 
     def _uct(self, parent: Node, child: Node) -> float:
         if child.NL == 0:
@@ -348,9 +402,9 @@ class MCTS:
         if res is None:
             return
         v, act0, order = res
-        self.legal += 1
+        self.legal += self.memo[order][4] == self.k  # every item placed
         self.lo, self.hi = min(self.lo, v), max(self.hi, v)
-        if v > self.best[0]:
+        if v > self.best[0] and act0 is not None:
             self.best = (v, act0, order)
         for n in path:
             n.W += v
@@ -390,10 +444,9 @@ class MCTS:
                     continue
                 self.memo[pre] = ()  # claimed: a prefix shared by two orders is built once
                 keys.append((pre, parent))
-                jobs.append((parent[0].copy(), self.items, self.arrival_rule, pre[:-1], pre[-1]))
+                jobs.append((parent[0].copy(), self.items, self.arrival_rule, parent[3], pre[-1]))
             for (pre, parent), job, r in zip(keys, jobs, self.p.place_many(jobs)):
-                self.memo[pre] = None if r is None else (
-                    job[0], parent[1] + r[0], r[1] if pre[-1] == 0 else parent[2])
+                self.memo[pre] = self._child(parent, pre[-1], job[0], r)
 
     def _run_batched(self, n: int) -> None:
         """``n`` simulations, ``cfg.batch`` at a time: descents in sequence, each raising its
@@ -419,9 +472,11 @@ class MCTS:
             ends = list(dict.fromkeys(o for _, o in sel if o is not None
                                       and self.memo.get(o) is not None
                                       and o not in self.values))
-            for o, v in zip(ends, self.p.end_values([self.memo[o][0] for o in ends],
-                                                    self.items)):
-                self.values[o] = self.memo[o][1] + v
+            full = [o for o in ends if self.memo[o][4] == self.k]  # only these need the critic
+            crit = dict(zip(full, self.p.end_values([self.memo[o][0] for o in full],
+                                                    self.items)))
+            for o in ends:
+                self.values[o] = self._value(self.memo[o], crit.get(o, 0.0))
             for path, o in sel:
                 ok = o is not None and self.memo.get(o) is not None
                 self._backup(path, (self.values[o], self.memo[o][2], o) if ok else None)
@@ -447,7 +502,8 @@ def search(planner: Planner, b: Bin, items: np.ndarray, cfg: SearchConfig, seed:
     current item first). Returns (action, info) — action None when no order is legal."""
     items = np.asarray(items, dtype=np.int64)
     if len(items) == 1 or cfg.method == "brute":
-        v, act, order, n_orders, n_legal = brute_force(planner, b, items, cfg.buildable)
+        v, act, order, n_orders, n_legal = brute_force(planner, b, items, cfg.buildable,
+                                                       cfg.partial)
         return act, {"value": v, "order": order, "orders": n_orders, "legal": n_legal}
     if cfg.workers > 1:
         from bpp3d.search.parallel import root_parallel
