@@ -269,6 +269,33 @@ def test_training_runs_with_spatial_heads(tmp_path):
     assert NetPolicy.load(tmp_path / "sp" / "checkpoint.pt").model.cfg.heads == "spatial"
 
 
+def test_training_on_nonunit_items(tmp_path, monkeypatch):
+    """``nonunit`` reaches the training envs and the held-out set, and the checkpoint keeps it."""
+    from bpp3d.agents.actor_critic import train as T
+    from bpp3d.core import datasets
+
+    seen, gen = [], datasets.generate
+
+    def spy_generate(*a, **kw):
+        seen.append((a[1], kw.get("nonunit")))  # (count, nonunit)
+        return gen(*a, **kw)
+
+    monkeypatch.setattr(datasets, "generate", spy_generate)
+    cfg = T.TrainConfig(algo="a2c", lr=7e-4, resolution=20, nonunit=True, steps=200, envs=4,
+                        eval_every=200, checkpoint_every=200, eval_episodes=2, channels=8,
+                        hidden=16)
+    T.train(cfg, tmp_path / "nu", log=lambda m: None)
+    assert (2, True) in seen and (2, False) not in seen  # the held-out set (2 sequences)
+    ck = T.load_checkpoint(tmp_path / "nu" / "checkpoint.pt")
+    assert ck["config"]["nonunit"] is True
+    envs = T._load_envs(tmp_path / "nu" / "envs.pkl", 200)  # the rollout envs, as saved
+    assert all(e.generator.nonunit for e in envs.envs)
+    for nonunit in (True, False):  # non-unit sides (0.15 of the bin: 3 cells) vs unit ones
+        env = T.BatchEnv(1, seed=0, bin_size=(20, 20, 20), sequences="rs", nonunit=nonunit)
+        seq = env.envs[0].generator(np.random.default_rng(0))[0]
+        assert bool((seq % 2).any()) is nonunit
+
+
 @pytest.mark.parametrize("space", ["unified", "continuous"])
 def test_training_runs_with_other_action_spaces(tmp_path, space):
     from bpp3d.agents.actor_critic.train import TrainConfig, train

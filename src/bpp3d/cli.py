@@ -300,6 +300,7 @@ def train(
     channels: int = typer.Option(64, "--channels", min=1, help="CNN width"),
     hidden: int = typer.Option(256, "--hidden", min=1, help="trunk vector size"),
     threads: int = typer.Option(1, "--threads", min=1, help="torch threads for the updates"),
+    nonunit: bool = typer.Option(False, "--nonunit", help="non-unit item sizes (section 5.4)"),
 ):
     """Train the decoupled actor-critic (section 3.3) on CPU."""
     def go():
@@ -318,7 +319,7 @@ def train(
             raise UserError(f"unknown action space {action_space!r}; choose decomposed, "
                             "unified or continuous")
         get_rule(stability)
-        datasets.generate(dataset, 1, resolution, 0)  # validates the resolution
+        datasets.generate(dataset, 1, resolution, 0, nonunit=nonunit)  # validates the resolution
         if heads not in ("mlp", "spatial"):
             raise UserError(f"unknown heads {heads!r}; choose mlp or spatial")
         if fisher not in ("raw", "masked"):
@@ -331,7 +332,8 @@ def train(
             teacher = get_policy(bc)  # unknown names fail here, with the choices
             if hasattr(teacher, "factor"):  # a model teacher must play this grid
                 teacher.factor((resolution,) * 3)
-        cfg = TrainConfig(dataset=dataset, resolution=resolution, algo=algo, steps=steps,
+        cfg = TrainConfig(dataset=dataset, nonunit=nonunit, resolution=resolution, algo=algo,
+                          steps=steps,
                           envs=envs, stability=stability, seed=seed, eval_every=eval_every,
                           eval_episodes=eval_episodes, checkpoint_every=eval_every,
                           reward_beta=reward_beta,

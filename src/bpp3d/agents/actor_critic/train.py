@@ -26,6 +26,7 @@ from bpp3d.io import atomic_write
 @dataclass
 class TrainConfig:
     dataset: str = "rs"            # rs | cut1 | cut2: sequences drawn fresh every episode
+    nonunit: bool = False          # the non-unit item sizes (section 5.4): fine grids only
     resolution: int = 10
     stability: str = "stacking_tree"
     algo: str = "acktr"            # acktr | a2c | ppo
@@ -147,7 +148,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
     envs = _load_envs(out / "envs.pkl", step) if resume else None
     if envs is None:
         envs = BatchEnv(cfg.envs, seed=cfg.seed + step, bin_size=(R, R, R),
-                        sequences=cfg.dataset, stability=cfg.stability,
+                        sequences=cfg.dataset, nonunit=cfg.nonunit, stability=cfg.stability,
                         reward_beta=cfg.reward_beta, entrance=cfg.entrance,
                         safe_lps=cfg.safe_lps)
     if cfg.ray:
@@ -166,7 +167,8 @@ def _loop(cfg, out, model, optimizer, envs, step, best, history, progress, log) 
 
     R = cfg.resolution
     ckpt = out / "checkpoint.pt"
-    val = datasets.generate(cfg.dataset, cfg.eval_episodes, R, 10_000 + cfg.seed)
+    val = datasets.generate(cfg.dataset, cfg.eval_episodes, R, 10_000 + cfg.seed,
+                            nonunit=cfg.nonunit)
     writer = _writer(out)
     B, T = cfg.envs, cfg.n_steps
     next_eval = (step // cfg.eval_every + 1) * cfg.eval_every
@@ -259,13 +261,14 @@ def _warm_start(cfg: TrainConfig, model, optimizer, out: Path, log) -> None:
     R = cfg.resolution
     t0 = time.time()
     envs = BatchEnv(cfg.envs, seed=cfg.seed + 1_000_003, bin_size=(R, R, R),
-                    sequences=cfg.dataset, stability=cfg.stability,
+                    sequences=cfg.dataset, nonunit=cfg.nonunit, stability=cfg.stability,
                     reward_beta=cfg.reward_beta, entrance=cfg.entrance, safe_lps=cfg.safe_lps)
     demos = imitation.collect(envs, get_policy(cfg.bc), cfg.bc_episodes)
     log(f"imitation of {cfg.bc}: {len(demos)} states from {cfg.bc_episodes} episodes")
     fit = imitation.fit(model, demos, R, epochs=cfg.bc_epochs, lr=cfg.bc_lr, seed=cfg.seed,
                         log=lambda d: log(json.dumps(d)))
-    val = datasets.generate(cfg.dataset, cfg.eval_episodes, R, 10_000 + cfg.seed)
+    val = datasets.generate(cfg.dataset, cfg.eval_episodes, R, 10_000 + cfg.seed,
+                            nonunit=cfg.nonunit)
     ev = evaluate_model(model, cfg, val, cfg.eval_episodes)
     rec = {"step": 0, "bc": cfg.bc, "eval_utilization": ev["utilization_mean"],
            "eval_items": ev["items_mean"], "teacher_agreement": fit["teacher_agreement"],
