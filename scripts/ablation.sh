@@ -4,7 +4,9 @@
 # Several instances may share OUTDIR (one per core): a variant is claimed by OUTDIR/VARIANT.lock;
 # after a crash, remove the stale .lock folders and rerun to resume.
 # Resolution variants (the resolution table): rR (decomposed heads at R×R, e.g. r30) and
-# rR-unified; they are evaluated on the test sequences at their own resolution.
+# rR-unified; they are evaluated on the test sequences at their own resolution. From R = 50 on
+# the trunk's map is pooled 2×2 (--pool 2): without it its Linear layer has 10,000 inputs and
+# a K-FAC update costs ~5 s, plus ~65 s every 10th (the 10,001² factor's inverse).
 set -euo pipefail
 steps=${1:-150000}
 out=${2:-runs/ablation}
@@ -27,6 +29,7 @@ for v in $variants; do
     beta0) flags="--reward-beta 0" ;;
     *) echo "unknown variant $v" >&2; exit 2 ;;
   esac
+  if [ "$res" -ge 50 ]; then flags="$flags --pool 2"; fi
   if [ ! -f "$out/$v.done" ]; then   # an interrupted run resumes from its checkpoint
     mkdir "$out/$v.lock" 2> /dev/null || continue   # another instance is on it
     resume=""

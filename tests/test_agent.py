@@ -77,16 +77,23 @@ def test_unconditional_and_unmasked_variants(rng):
     assert out["action"].shape == (4, 3)
 
 
+@pytest.mark.parametrize("pool", [1, 2])
 @pytest.mark.parametrize("heads", ["mlp", "spatial"])
 @pytest.mark.parametrize("R", [10, 30, 100])
-def test_network_sizes(R, heads):
-    net = ActorCritic(NetConfig(R, R, R, channels=16, hidden=64, heads=heads))
+def test_network_sizes(R, heads, pool):
+    net = ActorCritic(NetConfig(R, R, R, channels=16, hidden=64, heads=heads, pool=pool))
     s = torch.zeros(2, 6, R, R)
     m = torch.ones(2, 2, R, R, dtype=torch.bool)
     out = net(s, m)
     assert out["action"][:, 1].max() < R and out["value"].shape == (2,)
     if heads == "spatial":  # full-resolution score maps behind the patchifying stem
         assert net._encode(s)[1].shape == (2, 2, R, R)
+    side = {10: 10, 30: 15, 100: 25}[R]  # after the stem (kernel = stride = ⌈R/25⌉)
+    side = -(-side // pool)              # pooling rounds up
+    assert net.trunk[1].in_features == 16 * side * side
+    assert ("pool" in net.cfg.to_dict()) == (pool > 1)  # older checkpoints: no key, pool 1
+    again = ActorCritic(NetConfig(**net.cfg.to_dict()))
+    again.load_state_dict(net.state_dict())
 
 
 def test_spatial_heads_at_100_sample_feasible_fine_lps():

@@ -301,6 +301,8 @@ def train(
     hidden: int = typer.Option(256, "--hidden", min=1, help="trunk vector size"),
     threads: int = typer.Option(1, "--threads", min=1, help="torch threads for the updates"),
     nonunit: bool = typer.Option(False, "--nonunit", help="non-unit item sizes (section 5.4)"),
+    pool: int = typer.Option(1, "--pool", min=1, help="average-pool the trunk's feature map "
+                             "P×P before its Linear layer (e.g. 2 at 50×50 and 100×100)"),
 ):
     """Train the decoupled actor-critic (section 3.3) on CPU."""
     def go():
@@ -344,6 +346,7 @@ def train(
                           init=str(init) if init else "", anneal=anneal, kl_clip=kl_clip,
                           bc=bc or "", bc_episodes=bc_episodes, bc_epochs=bc_epochs,
                           fisher=fisher, channels=channels, hidden=hidden, threads=threads,
+                          pool=pool,
                           lr=lr if lr is not None else {"acktr": 0.25, "a2c": 7e-4,
                                                         "ppo": 2.5e-4}[algo])
         console = Console(stderr=True)

@@ -35,11 +35,15 @@ class NetConfig:
     eps: float = 1e-20
     action_space: str = "decomposed"  # decomposed | unified (one 2·L·W head) | continuous
     heads: str = "mlp"            # decomposed x, y heads: "mlp" (paper) or "spatial"
+    pool: int = 1                 # average-pool the trunk's 16-channel map before its Linear
+                                  # (≥ 50×50: its K-FAC input factor is (16·cells + 1)²)
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        if d["heads"] == "mlp":  # checkpoints from before the option keep their config
+        if d["heads"] == "mlp":  # checkpoints from before an option keep their config
             del d["heads"]
+        if d["pool"] == 1:
+            del d["pool"]
         return d
 
 
@@ -79,10 +83,13 @@ class ActorCritic(nn.Module):
         c = cfg.channels
         self.stem, _ = _stem(max(cfg.L, cfg.W), 16)
         c_in = 16 if len(self.stem) else 6
+        if cfg.pool < 1:
+            raise ValueError("pool must be ≥ 1")
+        pool = [nn.AvgPool2d(cfg.pool, ceil_mode=True)] if cfg.pool > 1 else []
         convs = nn.Sequential(
             nn.Conv2d(c_in, c, 3, padding=1), nn.ReLU(),
             nn.Conv2d(c, c, 3, padding=1), nn.ReLU(),
-            nn.Conv2d(c, 16, 1), nn.ReLU(), nn.Flatten())
+            nn.Conv2d(c, 16, 1), nn.ReLU(), *pool, nn.Flatten())
         with torch.no_grad():
             n_flat = convs(self.stem(torch.zeros(1, 6, cfg.L, cfg.W))).shape[1]
         self.trunk = nn.Sequential(convs, nn.Linear(n_flat, cfg.hidden), nn.ReLU())

@@ -50,6 +50,7 @@ class TrainConfig:
     fisher: str = "raw"            # acktr: Fisher of the raw heads ("raw") or masked ("masked")
     channels: int = 64
     hidden: int = 256
+    pool: int = 1                  # trunk pooling (NetConfig.pool)
     conditional: bool = True
     action_space: str = "decomposed"  # decomposed | unified (the 2020 method) | continuous
     heads: str = "mlp"             # decomposed x/y heads: mlp (the paper's) | spatial
@@ -71,7 +72,7 @@ class TrainConfig:
     def net(self) -> NetConfig:
         R = self.resolution
         return NetConfig(R, R, R, self.channels, self.hidden, self.conditional,
-                         action_space=self.action_space, heads=self.heads)
+                         action_space=self.action_space, heads=self.heads, pool=self.pool)
 
 
 def save_checkpoint(path: Path, model, optimizer, cfg: TrainConfig, state: dict) -> None:
