@@ -11,9 +11,10 @@ make the real item look stable or unstable. An order is legal only if every item
 feasible placement. When *no* order is legal (the last several decisions of an episode:
 34 of 123 on four RS sequences at k = 10, measured), ``partial`` plans (the default) still
 decide: an item with no placement is skipped, and the plan is worth the rewards of the
-items that arrive before the first skipped one — those the real episode would place before it ends. A legal
-order always beats a partial one (its critic value is clamped at 0, as returns are). With
-``partial=False`` the plain policy decides then, as before.
+items that arrive before the first skipped one — those the real episode would place before
+it ends (plus a small tie-break, ``partial_value``). A legal order always beats a partial
+one (its critic value is clamped at 0, as returns are). With ``partial=False`` the plain
+policy decides then, as before.
 
 Search: ``brute`` enumerates every order (depth-first, prefixes shared, illegal prefixes
 pruned); ``mcts`` runs UCT over partial orders whose expansion (and rollout) samples the next
