@@ -222,7 +222,7 @@ def test_unbuildable_plans_see_the_real_mask():
     t.run(30)
     for order, st in t.memo.items():
         if st and order and order[-1] == 0 and len(order) > 1:
-            parent = t.memo[order[:-1]][0]
+            parent = t.memo[order[:-1]].bin
             real = get_rule("stacking_tree").mask(parent, items[0]).astype(bool)
             assert (planner._mask(parent, items, t.arrival_rule, order[:-1], 0) == real).all()
             return
@@ -317,8 +317,8 @@ def test_batched_mcts_builds_the_same_states_as_the_serial_planner(seed, partial
                 placed += (j,)
         assert (st is not None) == (ok or partial), order
         if st is not None:
-            assert (st[0].heightmap == c.heightmap).all() and st[0].n == c.n
-            assert st[3] == placed and (st[4] < len(items)) == (not ok)
+            assert (st.bin.heightmap == c.heightmap).all() and st.bin.n == c.n
+            assert st.placed == placed and (st.fail < len(items)) == (not ok)
             checked += 1
     assert checked > 0
     if t.best[1] is not None:

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -220,6 +221,16 @@ def partial_value(rew, fail: int) -> float:
     return float(sum(rew[:fail]) + TIE_BREAK * sum(rew[fail + 1:]))
 
 
+def order_value(rew, fail: int, end_value: float, partial: bool) -> float:
+    """A finished order's value from each item's reward (0 if not placed) and the first
+    skipped item ``fail`` (len(rew): none): the rewards plus the critic's ``end_value`` when
+    every item is placed (clamped at 0 with ``partial``, so a legal order beats every partial
+    one), else ``partial_value``."""
+    if fail == len(rew):
+        return float(sum(rew)) + (max(end_value, 0.0) if partial else end_value)
+    return partial_value(rew, fail)
+
+
 def brute_force(planner: Planner, b: Bin, items: np.ndarray, buildable: bool = True,
                 partial: bool = True):
     """Every virtual order, depth-first with shared prefixes. Returns
@@ -234,12 +245,9 @@ def brute_force(planner: Planner, b: Bin, items: np.ndarray, buildable: bool = T
     def rec(order: tuple, placed: tuple, rew: tuple, fail: int, act0):
         if len(order) == k:
             counts[0] += 1
-            if fail == k:
-                counts[1] += 1
-                v = planner.end_value(b, items)
-                v = sum(rew) + (max(v, 0.0) if partial else v)
-            else:
-                v = partial_value(rew, fail)
+            counts[1] += fail == k
+            v = order_value(rew, fail, planner.end_value(b, items) if fail == k else 0.0,
+                            partial)
             if v > best[0] and act0 is not None:
                 best[:] = [v, act0, order]
             return
@@ -277,14 +285,22 @@ class Node:
         self.dead = False
 
 
+class _State(NamedTuple):
+    """A memoized prefix of a virtual order."""
+    bin: Bin
+    act0: tuple | None    # item 0's placement, once placed
+    placed: tuple         # the items on ``bin``, in placement order
+    fail: int             # the first skipped item (arrival index); k: none
+    rew: tuple            # each item's reward, 0 if not placed
+
+
 class MCTS:
     """UCT over partial virtual orders (one tree; root parallelization merges several).
 
     The base policy is deterministic, so a prefix always leads to the same bin: every prefix
     reached (by the tree or by a rollout) is built once and memoized, as is every finished
-    order's value. A memoized state is (bin, accumulated reward, item 0's action, the items
-    placed, the first skipped item (k: none), each item's reward), or None for an illegal
-    prefix (only without ``partial``: with it an item with no placement is skipped)."""
+    order's value. A memoized state is a ``_State``, or None for an illegal prefix (only
+    without ``partial``: with it an item with no placement is skipped)."""
 
     def __init__(self, planner: Planner, b: Bin, items: np.ndarray, cfg: SearchConfig,
                  seed: int = 0):
@@ -295,8 +311,8 @@ class MCTS:
         self.arrival_rule = self.arrival if cfg.buildable else np.zeros(self.k, dtype=int)
         self.rng = np.random.default_rng(seed)
         self.root = Node((), self.k)
-        self.memo: dict[tuple, tuple | None] = {(): (b.copy(), 0.0, None, (), self.k,
-                                                     (0.0,) * self.k)}
+        self.memo: dict[tuple, _State | None] = {(): _State(b.copy(), None, (), self.k,
+                                                            (0.0,) * self.k)}
         self.values: dict[tuple, float] = {}
         self.best = (-math.inf, None, None)
         self.lo, self.hi = math.inf, -math.inf
@@ -309,10 +325,9 @@ class MCTS:
         if r is None:
             if not self.cfg.partial:
                 return None
-            return (parent[0], parent[1], parent[2], parent[3], min(parent[4], j), parent[5])
-        rew = parent[5][:j] + (r[0],) + parent[5][j + 1:]
-        return (b, parent[1] + r[0], r[1] if j == 0 else parent[2], parent[3] + (j,),
-                parent[4], rew)
+            return parent._replace(fail=min(parent.fail, j))
+        return _State(b, r[1] if j == 0 else parent.act0, parent.placed + (j,), parent.fail,
+                      parent.rew[:j] + (r[0],) + parent.rew[j + 1:])
 
     def _state(self, order: tuple):
         """The memoized state after ``order`` (class docstring); None if illegal."""
@@ -321,19 +336,14 @@ class MCTS:
         parent = self._state(order[:-1])
         res = None
         if parent is not None:
-            b = parent[0].copy()
-            r = self.p.place(b, self.items, self.arrival_rule, parent[3], order[-1])
+            b = parent.bin.copy()
+            r = self.p.place(b, self.items, self.arrival_rule, parent.placed, order[-1])
             res = self._child(parent, order[-1], b, r)
         self.memo[order] = res
         return res
 
-    def _value(self, st, end_value: float) -> float:
-        """A finished order's value: reward + critic when every item is placed (the critic
-        clamped at 0 with ``partial``, so a legal order beats every partial one), else the
-        rewards of the items before the first skipped one."""
-        if st[4] == self.k:
-            return st[1] + (max(end_value, 0.0) if self.cfg.partial else end_value)
-        return partial_value(st[5], st[4])
+    def _value(self, st: _State, end_value: float) -> float:
+        return order_value(st.rew, st.fail, end_value, self.cfg.partial)
 
     def _sample(self, candidates: list[int], unselected: list[int]) -> int:
         """An item of ``candidates`` by the node-sampling weights of its sorted arrival index
@@ -385,9 +395,9 @@ class MCTS:
             return None
         st = self.memo[order]
         if order not in self.values:
-            v = self.p.end_value(st[0], self.items) if st[4] == self.k else 0.0
+            v = self.p.end_value(st.bin, self.items) if st.fail == self.k else 0.0
             self.values[order] = self._value(st, v)
-        return self.values[order], st[2], order
+        return self.values[order], st.act0, order
 
     def _uct(self, parent: Node, child: Node) -> float:
         if child.NL == 0:
@@ -403,7 +413,7 @@ class MCTS:
         if res is None:
             return
         v, act0, order = res
-        self.legal += self.memo[order][4] == self.k  # every item placed
+        self.legal += self.memo[order].fail == self.k  # every item placed
         self.lo, self.hi = min(self.lo, v), max(self.hi, v)
         if v > self.best[0] and act0 is not None:
             self.best = (v, act0, order)
@@ -445,7 +455,8 @@ class MCTS:
                     continue
                 self.memo[pre] = ()  # claimed: a prefix shared by two orders is built once
                 keys.append((pre, parent))
-                jobs.append((parent[0].copy(), self.items, self.arrival_rule, parent[3], pre[-1]))
+                jobs.append((parent.bin.copy(), self.items, self.arrival_rule, parent.placed,
+                             pre[-1]))
             for (pre, parent), job, r in zip(keys, jobs, self.p.place_many(jobs)):
                 self.memo[pre] = self._child(parent, pre[-1], job[0], r)
 
@@ -473,14 +484,14 @@ class MCTS:
             ends = list(dict.fromkeys(o for _, o in sel if o is not None
                                       and self.memo.get(o) is not None
                                       and o not in self.values))
-            full = [o for o in ends if self.memo[o][4] == self.k]  # only these need the critic
-            crit = dict(zip(full, self.p.end_values([self.memo[o][0] for o in full],
+            full = [o for o in ends if self.memo[o].fail == self.k]  # only these need the critic
+            crit = dict(zip(full, self.p.end_values([self.memo[o].bin for o in full],
                                                     self.items)))
             for o in ends:
                 self.values[o] = self._value(self.memo[o], crit.get(o, 0.0))
             for path, o in sel:
                 ok = o is not None and self.memo.get(o) is not None
-                self._backup(path, (self.values[o], self.memo[o][2], o) if ok else None)
+                self._backup(path, (self.values[o], self.memo[o].act0, o) if ok else None)
 
     # -- root parallelization ---------------------------------------------------------------
     def root_stats(self) -> dict[int, tuple[int, float, int]]:
