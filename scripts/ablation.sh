@@ -6,7 +6,8 @@
 # Resolution variants (the resolution table): rR (decomposed heads at R×R, e.g. r30) and
 # rR-unified; they are evaluated on the test sequences at their own resolution. From R = 50 on
 # the trunk's map is pooled 2×2 (--pool 2): without it its Linear layer has 10,000 inputs and
-# a K-FAC update costs ~5 s, plus ~65 s every 10th (the 10,001² factor's inverse).
+# a K-FAC step costs 2.6 s, and 35 s every 10th (the 10,001² factor's inverse; idle machine,
+# scripts/kfac_cost.py 50 1).
 set -euo pipefail
 steps=${1:-150000}
 out=${2:-runs/ablation}
