@@ -199,3 +199,14 @@ def test_evaluate_lookahead_batched_and_any_plans(tmp_path):
     assert r.exit_code == 0, r.output
     s = json.loads(out.read_text())
     assert s["search"]["batch"] == 4 and s["search"]["buildable"] is False
+    assert 0 < s["simulations_median"] <= 8
+
+
+def test_evaluate_time_budget(tmp_path):
+    out = tmp_path / "la.json"
+    r = run("evaluate", "--policy", "br", "--dataset", "rs", "--episodes", "1", "--lookahead",
+            "3", "--simulations", "100000", "--time-budget", "1e-6", "--search-batch", "4",
+            "--json", str(out))
+    assert r.exit_code == 0, r.output
+    s = json.loads(out.read_text())  # the budget, not the cap, stopped every search
+    assert s["search"]["time_budget"] == pytest.approx(1e-9) and s["simulations_median"] == 4

@@ -365,3 +365,47 @@ def test_bph_reorder():
     assert k4["summary"]["policy"] == "bph-reorder"  # every placement was feasible (else raise)
     with pytest.raises(ValueError, match="OnlineBPH"):
         evaluate("br", ss, episodes=1, reorder=True)
+
+
+@pytest.mark.parametrize("batch", [1, 4])
+def test_a_passed_deadline_runs_only_the_first_batch(batch):
+    """--time-budget: no simulation begins after the deadline, but the tree's first does, so
+    a search under any budget still decides."""
+    import time
+
+    b, items = _state(0)
+    planner = Planner(get_policy("br"), "stacking_tree")
+    t = MCTS(planner, b.copy(), items, SearchConfig(batch=batch), 0)
+    t.run(10**6, deadline=time.monotonic() - 1.0)
+    assert t.simulations == batch and t.best[1] is not None
+    t.run(10**6, deadline=time.monotonic() - 1.0)  # a later round: nothing more
+    assert t.simulations == batch
+
+
+def test_time_budget_stops_the_search_before_the_simulation_cap():
+    b, items = _state(1)
+    planner = Planner(get_policy("br"), "stacking_tree")
+    cfg = SearchConfig(simulations=10**6, time_budget=1e-9, batch=4)
+    act, info = search(planner, b.copy(), items, cfg)
+    assert info["orders"] == 4 and act is not None
+    assert get_rule("stacking_tree").mask(b, items[0])[act]
+
+
+def test_root_parallel_time_budget_runs_each_workers_first_batch_only():
+    from bpp3d.search.parallel import close_pools, root_parallel
+
+    b, items = _state(2)
+    planner = Planner(get_policy("br"), "stacking_tree")
+    cfg = SearchConfig(simulations=10**6, time_budget=1e-9, batch=4, workers=2)
+    try:
+        act, info = root_parallel(planner, b.copy(), items, cfg)
+    finally:
+        close_pools()
+    assert info["orders"] == 2 * 4 and act is not None
+    assert get_rule("stacking_tree").mask(b, items[0])[act]
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("inf"), float("nan")])
+def test_time_budget_must_be_a_finite_non_negative_number(bad):
+    with pytest.raises(ValueError, match="time_budget"):
+        SearchConfig(time_budget=bad)

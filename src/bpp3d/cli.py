@@ -108,6 +108,9 @@ def evaluate(
     simulations: int = typer.Option(200, "--simulations", min=1, help="MCTS simulations"),
     search_workers: int = typer.Option(1, "--search-workers", min=1,
                                        help="root-parallel MCTS processes"),
+    time_budget: float = typer.Option(0.0, "--time-budget", min=0.0,
+                                      help="MCTS milliseconds per decision (0: none); "
+                                      "--simulations still caps the search"),
     search_batch: int = typer.Option(8, "--search-batch", min=1,
                                      help="MCTS simulations run in lockstep, the policy's "
                                      "calls batched (1: plain serial UCT)"),
@@ -145,7 +148,8 @@ def evaluate(
 
             spec = {"method": search or "mcts", "simulations": simulations,
                     "workers": search_workers, "node_sampling": node_sampling,
-                    "batch": search_batch, "partial": partial}
+                    "batch": search_batch, "partial": partial,
+                    "time_budget": time_budget / 1000.0}
             if plans == "any":
                 spec["buildable"] = False
             SearchConfig(**spec)  # bad options: one line
@@ -495,6 +499,9 @@ def serve(
     simulations: int = typer.Option(100, "--simulations", min=1),
     search_batch: int = typer.Option(8, "--search-batch", min=1,
                                      help="MCTS simulations in lockstep, policy calls batched"),
+    time_budget: float = typer.Option(0.0, "--time-budget", min=0.0,
+                                      help="MCTS milliseconds per decision (0: none); "
+                                      "--simulations still caps the search"),
     tol_cm: float = typer.Option(1.0, "--tol-cm", min=0.0, help="pose and size tolerance"),
     support: str = typer.Option("levels", "--support", help="twin: a box top between grid "
                                 "levels carries nothing (levels) or carries at the rounded-up "
@@ -515,7 +522,8 @@ def serve(
         if search != "none":
             from bpp3d.search.lookahead import SearchConfig
 
-            cfg = SearchConfig(method=search, simulations=simulations, batch=search_batch)
+            cfg = SearchConfig(method=search, simulations=simulations, batch=search_batch,
+                               time_budget=time_budget / 1000.0)
         if journal is not None and journal.is_dir():
             raise UserError(f"journal {journal} is a directory")
         if support not in ("levels", "rounded"):

@@ -24,6 +24,7 @@ class EpisodeResult:
     decision_ms: list[float]
     placements: list[dict] = field(default_factory=list)
     fallbacks: int = 0  # lookahead decisions left to the plain policy (no order scored)
+    simulations: list[int] = field(default_factory=list)  # per lookahead search
 
 
 def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False) -> EpisodeResult:
@@ -38,6 +39,7 @@ def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False) -> Ep
     times = []
     reorders = getattr(policy, "reorders", False)
     fb0 = getattr(policy, "fallbacks", 0)
+    sims0 = len(getattr(policy, "simulations", ()))
     terminated = not reorders and not obs["mask"].any()
     while not terminated:
         t0 = time.perf_counter()
@@ -57,7 +59,8 @@ def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False) -> Ep
     for p in placements:
         p.pop("mass", None)
     return EpisodeResult(env.state.bin.utilization, env.state.bin.n, times, placements,
-                         getattr(policy, "fallbacks", 0) - fb0)
+                         getattr(policy, "fallbacks", 0) - fb0,
+                         list(getattr(policy, "simulations", []))[sims0:])
 
 
 _WARMED: set = set()
@@ -214,6 +217,8 @@ def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | Non
     }
     if search:
         summary["fallbacks"] = int(sum(r.fallbacks for r in results))
+        sims = [n for r in results for n in r.simulations]
+        summary["simulations_median"] = float(np.median(sims)) if sims else 0.0
     return {"summary": summary, "episodes": results}
 
 

@@ -36,6 +36,7 @@ twice the time of one, so a decision costs less than half (RESULTS, "Lookahead")
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -61,6 +62,8 @@ class SearchConfig:
     buildable: bool = True        # a virtual plan must be buildable in arrival order
     partial: bool = True          # no legal order: score plans by the items placed before
                                   # the first that fails (False: the plain policy decides)
+    time_budget: float = 0.0      # seconds of search per decision (0: none); ``simulations``
+                                  # still caps it. A batch, once begun, is finished.
     seed: int = 0
 
     def __post_init__(self):
@@ -73,6 +76,8 @@ class SearchConfig:
             raise ValueError("simulations, workers, rounds and batch must be ≥ 1")
         if not 0 < self.mass_coef <= 1:
             raise ValueError("mass_coef must be in (0, 1]")
+        if not (self.time_budget >= 0 and math.isfinite(self.time_budget)):
+            raise ValueError("time_budget must be ≥ 0 seconds")
 
 
 def sampling_weights(kind: str, n: int) -> np.ndarray:
@@ -431,11 +436,13 @@ class MCTS:
             n.N += 1
         self._backup(path, res)
 
-    def run(self, n: int) -> None:
+    def run(self, n: int, deadline: float = math.inf) -> None:
+        """Up to ``n`` simulations, none begun after ``deadline`` (``time.monotonic()``) but
+        the tree's first, so that a search always decides."""
         if self.cfg.batch > 1:
-            return self._run_batched(n)
+            return self._run_batched(n, deadline)
         for _ in range(n):
-            if self.root.dead:
+            if self.root.dead or (self.simulations and time.monotonic() >= deadline):
                 break
             self.simulate()
 
@@ -460,12 +467,14 @@ class MCTS:
             for (pre, parent), job, r in zip(keys, jobs, self.p.place_many(jobs)):
                 self.memo[pre] = self._child(parent, pre[-1], job[0], r)
 
-    def _run_batched(self, n: int) -> None:
+    def _run_batched(self, n: int, deadline: float = math.inf) -> None:
         """``n`` simulations, ``cfg.batch`` at a time: descents in sequence, each raising its
         path's visit counts at once (a virtual loss, so the next descent tends elsewhere),
-        then all their rollouts built in lockstep and their end states valued together."""
+        then all their rollouts built in lockstep and their end states valued together.
+        No batch is begun after ``deadline`` but the tree's first."""
         done = 0
-        while done < n and not self.root.dead:
+        while done < n and not self.root.dead and (not self.simulations
+                                                     or time.monotonic() < deadline):
             sel, fresh = [], []
             for _ in range(min(self.cfg.batch, n - done)):
                 if self.root.dead:
@@ -509,6 +518,14 @@ class MCTS:
         self.lo, self.hi = min(self.lo, lo), max(self.hi, hi)
 
 
+def deadline(cfg: SearchConfig, start: float | None = None) -> float:
+    """The ``time.monotonic()`` by which a search that began at ``start`` (now) stops
+    beginning simulations: ``cfg.time_budget`` later, or never."""
+    if cfg.time_budget <= 0:
+        return math.inf
+    return (time.monotonic() if start is None else start) + cfg.time_budget
+
+
 def search(planner: Planner, b: Bin, items: np.ndarray, cfg: SearchConfig, seed: int = 0):
     """The current item's placement after searching virtual orders of ``items`` (k×3, the
     current item first). Returns (action, info) — action None when no order is legal."""
@@ -522,7 +539,7 @@ def search(planner: Planner, b: Bin, items: np.ndarray, cfg: SearchConfig, seed:
 
         return root_parallel(planner, b, items, cfg, seed)
     t = MCTS(planner, b, items, cfg, seed)
-    t.run(cfg.simulations)
+    t.run(cfg.simulations, deadline(cfg))
     v, act, order = t.best
     return act, {"value": v, "order": order, "orders": t.simulations, "legal": t.legal}
 
@@ -543,6 +560,7 @@ class LookaheadPolicy(Policy):
         self.env = None
         self.seed, self.t = self.cfg.seed, 0
         self.fallbacks = 0
+        self.simulations: list[int] = []  # per search: MCTS simulations (brute: orders)
         self.last_info: dict = {}
 
     def bind(self, env) -> None:
@@ -561,6 +579,7 @@ class LookaheadPolicy(Policy):
         act, info = search(self.planner, self.env.state.bin.copy(), items, self.cfg,
                            seed=self.seed * 100_003 + self.t)
         self.last_info = info
+        self.simulations.append(int(info["orders"]))
         if act is None or not obs["mask"][act]:  # no legal order: the plain policy decides
             self.fallbacks += 1
             return self.base.act(obs)

@@ -11,6 +11,7 @@ decisions (``close_pools`` ends them).
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -35,11 +36,11 @@ def _serve(conn, policy, rule, mass_coef, alpha) -> None:
                 tree, base = MCTS(planner, b, items, cfg, seed), {}
                 conn.send(True)
             elif msg[0] == "run":
-                _, n, merged, lo, hi = msg
+                _, n, merged, lo, hi, until = msg
                 if merged:
                     tree.set_root_stats(merged, lo, hi)
                     base = {j: merged[j] for j in merged if j in tree.root.children}
-                tree.run(n)
+                tree.run(n, until)
                 cur = tree.root_stats()
                 delta = {j: tuple(c - o for c, o in zip(v, base.get(j, (0, 0.0, 0))))
                          for j, v in cur.items()}
@@ -79,23 +80,34 @@ def close_pools() -> None:
 
 def root_parallel(planner, b, items, cfg, seed: int = 0):
     """Root-parallel MCTS: ``cfg.simulations`` in all, over ``cfg.workers`` processes and
-    ``cfg.rounds`` merges. Returns (action, info) like ``search``."""
+    ``cfg.rounds`` merges. With ``cfg.time_budget`` round r ends (no simulation begins) at
+    r/rounds of the budget, and a worker runs as many simulations as fit, up to its share of
+    ``cfg.simulations``. Returns (action, info) like ``search``."""
+    from bpp3d.search.lookahead import deadline
+
+    start = time.monotonic()
+    end = deadline(cfg, start)
     pool = _pool(planner, cfg.workers)
     for i, c in enumerate(pool.conns):
         c.send(("root", b, np.asarray(items), cfg, seed * 1000 + i))
     for c in pool.conns:
         c.recv()
+    share = max(1, math.ceil(cfg.simulations / cfg.workers))  # each worker's simulations
     per = max(1, math.ceil(cfg.simulations / (cfg.workers * cfg.rounds)))
+    done = [0] * cfg.workers
     merged: dict = {}
     lo, hi = math.inf, -math.inf
     best = (-math.inf, None, None)
     sims = legal = 0
-    for _ in range(cfg.rounds):
-        for c in pool.conns:
-            c.send(("run", per, dict(merged), lo, hi))
+    for r in range(cfg.rounds):
+        until = math.inf if math.isinf(end) else start + (end - start) * (r + 1) / cfg.rounds
+        for i, c in enumerate(pool.conns):
+            n = per if math.isinf(end) else share - done[i]
+            c.send(("run", max(n, 0), dict(merged), lo, hi, until))
         sims = legal = 0
-        for c in pool.conns:
+        for i, c in enumerate(pool.conns):
             delta, wbest, wlo, whi, wsims, wlegal = c.recv()
+            done[i] = wsims
             for j, d in delta.items():
                 m = merged.get(j, (0, 0.0, 0))
                 merged[j] = (m[0] + d[0], m[1] + d[1], m[2] + d[2])
