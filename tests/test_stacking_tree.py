@@ -309,7 +309,8 @@ def test_equilibrium_lp_rejects_a_plain_overhang():
 
 
 @settings(max_examples=15, deadline=None)
-@given(st.integers(0, 2**32 - 1), st.sampled_from(["stacking_tree:lp=1", "stacking_tree:lp=2"]))
+@given(st.integers(0, 2**32 - 1), st.sampled_from(["stacking_tree:lp=1", "stacking_tree:lp=2",
+                                                   "stacking_tree:lp=2,mu=0.25"]))
 def test_lp_mask_iff_feasible_and_only_adds_to_the_tree(seed, name):
     rng = np.random.default_rng(seed)
     b = random_bin(rng, n_items=int(rng.integers(5, 25)), rule="stacking_tree")
@@ -373,3 +374,73 @@ def test_hull_depth_sign_and_degenerate_hulls():
 def test_lp_option_is_0_1_or_2():
     with pytest.raises(ValueError, match="lp must be 0, 1 or 2"):
         get_rule("stacking_tree:lp=3")
+
+
+# seed 3 of the audit, candidate 147: a 1×5×3 box (index 8) stands on a support under its far
+# end only; the candidate bridges it and a corner post. No vertical force distribution keeps
+# box 8 up (its loaded centroid is 0.45 cell off its support), yet physics holds everything
+# (0.075° tilt): friction where the candidate rests on box 8 and on the post makes a frame.
+FRAME = {"boxes": [[0, 0, 0, 1, 1, 5], [4, 6, 0, 5, 4, 5], [3, 2, 0, 4, 4, 3], [0, 4, 0, 3, 4, 2],
+                   [1, 2, 0, 1, 2, 4], [4, 6, 5, 3, 4, 2], [3, 3, 3, 1, 5, 5], [4, 0, 3, 5, 5, 3],
+                   [2, 2, 2, 1, 5, 3], [9, 2, 0, 1, 4, 2], [6, 2, 6, 1, 1, 3], [0, 6, 2, 2, 3, 4],
+                   [7, 6, 5, 3, 4, 5]],
+         "item": [3, 3, 3], "o": 0, "x": 0, "y": 0}
+
+
+def test_friction_lp_holds_a_frame_that_vertical_forces_cannot():
+    c = FRAME
+    b = _scene(c)
+    args = (c["item"], c["o"], c["x"], c["y"])
+    assert not get_rule("stacking_tree:lp=2").feasible(b, *args)
+    fr = get_rule("stacking_tree:lp=2,mu=0.25")
+    assert fr.feasible(b, *args) and fr.mask(b, c["item"])[c["o"], c["x"], c["y"]]
+    assert not get_rule("stacking_tree:lp=2,mu=0.01").feasible(b, *args)  # too little friction
+    pytest.importorskip("pybullet")
+    from bpp3d.stability.physics import PhysicsChecker
+
+    with PhysicsChecker() as chk:
+        assert chk.check_state(b, (c["item"], c["o"], c["x"], c["y"])).stable
+
+
+def test_friction_lp_still_rejects_a_plain_overhang():
+    """Friction cannot hold a box whose centroid is off its only support, or tip a tower."""
+    b = Bin()
+    b.place((2, 2, 2), 0, 0, 0)
+    fr = get_rule("stacking_tree:lp=2,mu=0.25")
+    assert not fr.feasible(b, (5, 2, 1), 0, 0, 0)
+    assert fr.feasible(b, (3, 2, 1), 0, 0, 0)
+    b = Bin()
+    b.place((1, 1, 3), 0, 4, 4)
+    b.place((3, 1, 1), 0, 3, 4)
+    assert not fr.feasible(b, (1, 1, 4), 0, 5, 4)
+    assert fr.feasible(b, (1, 1, 1), 0, 5, 4)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_fast_friction_lp_equals_one_highs_lp_per_placement(seed):
+    """With friction, the certificates (the rigid group only where its contacts are coplanar,
+    stored Farkas vectors) answer as one fresh friction LP per placement, and friction only
+    adds to the vertical-force LP."""
+    from bpp3d.stability.equilibrium import equilibrium_exists, rescue
+    from bpp3d.stability.rules import KernelRule
+
+    rng = np.random.default_rng(seed)
+    b = random_bin(rng, n_items=int(rng.integers(5, 30)), rule="stacking_tree")
+    item = rng.integers(1, 6, 3)
+    t = TREE.tree_of(b)
+    screen = KernelRule.mask(TREE, b, item).copy()
+    lps = np.argwhere(screen & (TREE.mask(b, item) == 0))
+    m = float(np.prod(item))
+    got = rescue(b, t, item, lps, m, TREE.margin, mu=0.25)
+    want = [equilibrium_exists(b, t, item, int(o), int(x), int(y), m, TREE.margin, whole=True,
+                               mu=0.25) for o, x, y in lps]
+    assert got.tolist() == want
+    assert (got >= rescue(b, t, item, lps, m, TREE.margin)).all()
+
+
+def test_mu_needs_lp_2():
+    with pytest.raises(ValueError, match="mu .friction. needs lp=2"):
+        get_rule("stacking_tree:mu=0.25")
+    with pytest.raises(ValueError, match="mu must be in"):
+        get_rule("stacking_tree:lp=2,mu=-1")

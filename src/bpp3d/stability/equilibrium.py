@@ -24,6 +24,16 @@ descends; that check costs a few dot products, so HiGHS runs only for the LPs no
 certificate settles. Before any solve, :func:`rescue` tries the simplest certificate of all on
 every LP (``_group_collapse``): a box under the new item, with all that rests on it, tipping
 as one rigid group about the edge of its contact hull.
+
+Friction (``mu`` > 0, ``stacking_tree:lp=2,mu=0.25``): each corner force may also lean inside
+a friction pyramid, |f_x| + |f_y| ≤ μ·f_z (four non-negative edge columns per corner; the
+pyramid lies inside Coulomb's cone), and every body gets all six balance rows (force and
+moment about x, y and z). Friction at a contact plane above a box's base puts a moment on it:
+a box whose load alone would tip it can be held as one frame with the boxes it touches. The
+physics reference combines two bodies' friction as Bullet does, by product: 0.5 · 0.5 = 0.25.
+Farkas certificates stay exact; the rigid-group one only when every contact of the group with
+the rest lies in the plane of its tipping axis (a tipping motion then moves those points
+straight up, so friction does no work).
 """
 
 from __future__ import annotations
@@ -45,11 +55,49 @@ def _corners(rect, margin: float) -> np.ndarray:
     return pts
 
 
+def _pyramid(mu: float) -> np.ndarray:
+    """Unit-normal force directions whose non-negative combinations make a corner's force:
+    straight up without friction, else the four edges of |f_x| + |f_y| ≤ μ·f_z."""
+    if mu <= 0:
+        return np.array([[0.0, 0.0, 1.0]])
+    return np.array([[mu, 0.0, 1.0], [-mu, 0.0, 1.0], [0.0, mu, 1.0], [0.0, -mu, 1.0]])
+
+
+def _rows(mu: float) -> int:
+    """Balance rows per body: (F_z, M_x, M_y) without friction, all six with it."""
+    return 6 if mu > 0 else 3
+
+
+@nb.njit(cache=True)
+def _column(out, dirs, q, px, py, pz, R):
+    """``out[:R]``: the rows a unit force along ``dirs[q]`` at point (px, py, pz) adds to the
+    body it pushes. R = 3: (f_z, px·f_z, py·f_z); R = 6: the force, then r × f."""
+    fx, fy, fz = dirs[q, 0], dirs[q, 1], dirs[q, 2]
+    if R == 3:
+        out[0], out[1], out[2] = fz, px * fz, py * fz
+    else:
+        out[0], out[1], out[2] = fx, fy, fz
+        out[3] = py * fz - pz * fy
+        out[4] = pz * fx - px * fz
+        out[5] = px * fy - py * fx
+
+
+def _load(R: int, m: float, cx: float, cy: float) -> tuple:
+    """A body's right-hand side: what its contact forces must balance (its weight)."""
+    return (m, m * cx, m * cy) if R == 3 else (0.0, 0.0, m, m * cy, -m * cx, 0.0)
+
+
 def equilibrium_exists(bin, tree, item, o: int, x: int, y: int, mass: float,
-                       margin: float, whole: bool = False) -> bool:
+                       margin: float, whole: bool = False, mu: float = 0.0) -> bool:
     """Whether the placement of ``item`` (mass ``mass``) at LP ``(x, y)`` admits a static
-    equilibrium of compressive contact forces (see the module docstring)."""
+    equilibrium of compressive contact forces (see the module docstring). Friction (``mu``)
+    only with ``whole``: one fresh :class:`WholeBinEquilibrium` solve."""
     from scipy.optimize import linprog
+
+    if mu > 0:
+        if not whole:
+            raise ValueError("friction needs the whole-bin LP (whole=True)")
+        return WholeBinEquilibrium(bin, tree, margin, mu).exists(item, o, x, y, mass)
 
     n = bin.n
     boxes = bin.boxes
@@ -130,15 +178,19 @@ def _sup_rows(bin, item, o: int, x: int, y: int):
 
 class WholeBinEquilibrium:
     """``equilibrium_exists(..., whole=True)`` for many LPs of one bin state (see the module
-    docstring): the bin's columns built once, collapse certificates reused."""
+    docstring): the bin's columns built once, collapse certificates reused. ``mu`` > 0 adds
+    friction (module docstring)."""
 
     TOL = 1e-9
 
-    def __init__(self, bin, tree, margin: float):
+    def __init__(self, bin, tree, margin: float, mu: float = 0.0):
         n = bin.n
         boxes = bin.boxes
-        self.bin, self.margin, self.n = bin, float(margin), n
-        cols_up, cols_dn, pts = [], [], []  # per corner column: upper body, lower body, point
+        self.bin, self.margin, self.n, self.mu = bin, float(margin), n, float(mu)
+        self.R, self.dirs = _rows(mu), _pyramid(mu)
+        R, nd = self.R, len(self.dirs)
+        cols = []  # (upper body, lower body, column rows)
+        v = np.empty(6)
         for i in range(n):
             if boxes[i, 2] == 0:
                 bx = boxes[i]
@@ -147,33 +199,40 @@ class WholeBinEquilibrium:
                 edges = [(j, r) for j, r, _ in tree.supports(i)]
             for j, r in edges:
                 for p in _corners(r, margin):
-                    cols_up.append(i)
-                    cols_dn.append(j)
-                    pts.append(p)
-        m = 3 * (n + 1)
-        A = np.zeros((m, len(pts)))
-        for c, (u, d, p) in enumerate(zip(cols_up, cols_dn, pts)):
-            A[3 * u:3 * u + 3, c] += (1.0, p[0], p[1])
+                    for q in range(nd):
+                        _column(v, self.dirs, q, p[0], p[1], float(boxes[i, 2]), R)
+                        cols.append((i, j, v[:R].copy()))
+        m = R * (n + 1)
+        A = np.zeros((m, len(cols)))
+        for c, (u, d, col) in enumerate(cols):
+            A[R * u:R * u + R, c] += col
             if d >= 0:
-                A[3 * d:3 * d + 3, c] -= (1.0, p[0], p[1])
+                A[R * d:R * d + R, c] -= col
         b = np.zeros(m)
         for i in range(n):
-            mi = float(bin.mass[i])
             cx, cy = boxes[i, 0] + 0.5 * boxes[i, 3], boxes[i, 1] + 0.5 * boxes[i, 4]
-            b[3 * i:3 * i + 3] = (mi, mi * cx, mi * cy)
+            b[R * i:R * i + R] = _load(R, float(bin.mass[i]), cx, cy)
         self.A_base, self.b_base = A, b
         self.certs: list[np.ndarray] = []
         self.lp_solves = 0
 
-    def _new_columns(self, sup, rects) -> np.ndarray:
-        n = self.n
-        cols = np.zeros((3 * (n + 1), 4 * len(sup)))
+    def _new_columns(self, sup, rects, z) -> np.ndarray:
+        n, R, nd = self.n, self.R, len(self.dirs)
+        cols = np.zeros((R * (n + 1), nd * 4 * len(sup)))
+        v = np.empty(6)
         for e, (d, r) in enumerate(zip(sup, rects)):
-            for q, p in enumerate(_corners(r, self.margin)):
-                c = 4 * e + q
-                cols[3 * n:3 * n + 3, c] = (1.0, p[0], p[1])
-                cols[3 * int(d):3 * int(d) + 3, c] -= (1.0, p[0], p[1])
+            for k, p in enumerate(_corners(r, self.margin)):
+                for q in range(nd):
+                    c = nd * (4 * e + k) + q
+                    _column(v, self.dirs, q, p[0], p[1], float(z), R)
+                    cols[R * n:R * n + R, c] = v[:R]
+                    cols[R * int(d):R * int(d) + R, c] -= v[:R]
         return cols
+
+    def load(self, item, o: int, x: int, y: int, mass: float) -> np.ndarray:
+        """The new item's right-hand side at LP (o, x, y)."""
+        a, b, _ = oriented(item, o)
+        return np.array(_load(self.R, float(mass), x + 0.5 * a, y + 0.5 * b))
 
     def exists(self, item, o: int, x: int, y: int, mass: float) -> bool:
         sup, rects, z, a, b = _sup_rows(self.bin, item, o, x, y)
@@ -181,17 +240,17 @@ class WholeBinEquilibrium:
             return True
         if len(sup) == 0:
             return False
-        n = self.n
-        cols = self._new_columns(sup, rects)
-        bn = np.array([mass, mass * (x + 0.5 * a), mass * (y + 0.5 * b)])
+        n, R = self.n, self.R
+        cols = self._new_columns(sup, rects, z)
+        bn = self.load(item, o, x, y, mass)
         for yv in self.certs:  # a stored collapse motion that still opens this LP's contacts
-            if (yv @ cols).max() <= self.TOL and self.b_base @ yv + bn @ yv[3 * n:] > 1e-7:
+            if (yv @ cols).max() <= self.TOL and self.b_base @ yv + bn @ yv[R * n:] > 1e-7:
                 return False
         from scipy.optimize import linprog
 
         A = np.hstack([self.A_base, cols])
         rhs = self.b_base.copy()
-        rhs[3 * n:] = bn
+        rhs[R * n:] = bn
         m = len(rhs)
         # phase 1: min Σ(s⁺ + s⁻) s.t. A f + s⁺ − s⁻ = b; its duals are the certificate
         A1 = np.hstack([A, np.eye(m), -np.eye(m)])
@@ -211,32 +270,42 @@ class WholeBinEquilibrium:
 
 @nb.njit(cache=True)
 def _certified(lps, dims, z_at, mass, margin, boxes, n, order, tops, cert, cert_b, tol,
-               out):
+               dirs, R, out):
     """``out[i] = True`` where the collapse certificate ``cert`` (with ``cert_b`` = its dot
-    with the bin's loads) proves LP ``lps[i] = (o, x, y)`` infeasible: every corner column of
-    the new item's contacts satisfies ``yᵀA ≤ tol`` and its load descends (``yᵀb > 1e-7``)."""
+    with the bin's loads) proves LP ``lps[i] = (o, x, y)`` infeasible: every column of the new
+    item's contacts (corner × force direction ``dirs``, R rows per body) satisfies
+    ``yᵀA ≤ tol`` and its load descends (``yᵀb > 1e-7``)."""
     sup = np.empty(n + 1, dtype=np.int64)
     rects = np.empty((n + 1, 4))
-    yn0, yn1, yn2 = cert[3 * n], cert[3 * n + 1], cert[3 * n + 2]
     pts = np.empty((4, 2))
+    v = np.empty(6)
     for i in range(lps.shape[0]):
         if out[i]:
             continue
         o, x, y = lps[i, 0], lps[i, 1], lps[i, 2]
         a, b = dims[o, 0], dims[o, 1]
         cx, cy = x + 0.5 * a, y + 0.5 * b
-        if cert_b + mass * (yn0 + yn1 * cx + yn2 * cy) <= 1e-7:
+        if R == 3:
+            descent = cert[3 * n] + cert[3 * n + 1] * cx + cert[3 * n + 2] * cy
+        else:
+            descent = cert[6 * n + 2] + cert[6 * n + 3] * cy - cert[6 * n + 4] * cx
+        if cert_b + mass * descent <= 1e-7:
             continue
         k = K.contact_rects(x, y, a, b, z_at[i], boxes, n, order, tops, sup, rects)
         ok = k > 0
         for e in range(k):
             _add_corners(pts, 0, rects[e, 0], rects[e, 1], rects[e, 2], rects[e, 3], margin)
             d = sup[e]
-            for q in range(4):
-                px, py = pts[q, 0], pts[q, 1]
-                if (yn0 + yn1 * px + yn2 * py
-                        - (cert[3 * d] + cert[3 * d + 1] * px + cert[3 * d + 2] * py)) > tol:
-                    ok = False
+            for c in range(4):
+                for q in range(dirs.shape[0]):
+                    _column(v, dirs, q, pts[c, 0], pts[c, 1], float(z_at[i]), R)
+                    w = 0.0
+                    for r in range(R):
+                        w += (cert[R * n + r] - cert[R * d + r]) * v[r]
+                    if w > tol:
+                        ok = False
+                        break
+                if not ok:
                     break
             if not ok:
                 break
@@ -263,14 +332,15 @@ def _add_corners(pts, m, x0, y0, x1, y1, margin):
 
 @nb.njit(cache=True)
 def _group_collapse(lps, dims, z_at, mass, margin, boxes, n, bmass, e_start, e_cnt, e_dst,
-                    e_rect, order, tops, delta, out):
+                    e_rect, order, tops, delta, plane_only, out):
     """``out[i] = True`` where a *rigid group* tips at LP ``lps[i]``: some box j under the new
     item, with everything resting on it (directly or not, the new item included), has its
     combined centroid more than ``delta`` outside the hull of the group's contacts with the
     rest of the bin and the floor (shrunk by ``margin``). Tipping that group about the hull
     edge opens every one of those contacts while its weight descends — a collapse
     certificate of the whole-bin LP, so the LP is infeasible. (Groups whose contact hull has no
-    area are left to the LP.)"""
+    area are left to the LP; with ``plane_only`` (friction), so are groups whose contacts lie
+    at more than one height.)"""
     sup = np.empty(n + 1, dtype=np.int64)
     rects = np.empty((n + 1, 4))
     inS = np.zeros(n, dtype=np.bool_)
@@ -322,6 +392,8 @@ def _group_collapse(lps, dims, z_at, mass, margin, boxes, n, bmass, e_start, e_c
             gx += mass * (x + 0.5 * a)
             gy += mass * (y + 0.5 * b)
             m = 0
+            z0 = -1    # the height of the group's contacts with the rest ...
+            flat = True  # ... and whether there is only one
             for u in range(n):
                 if not inS[u]:
                     continue
@@ -332,20 +404,31 @@ def _group_collapse(lps, dims, z_at, mass, margin, boxes, n, bmass, e_start, e_c
                     if e_dst[e] < 0 or not inS[e_dst[e]]:
                         m = _add_corners(pts, m, e_rect[e, 0], e_rect[e, 1], e_rect[e, 2],
                                          e_rect[e, 3], margin)
+                        flat &= z0 < 0 or z0 == boxes[u, 2]
+                        z0 = boxes[u, 2]
+                if boxes[u, 2] == 0:
+                    flat &= z0 < 0 or z0 == 0
+                    z0 = 0
             for e in range(k):
                 if not inS[sup[e]]:
                     m = _add_corners(pts, m, rects[e, 0], rects[e, 1], rects[e, 2],
                                      rects[e, 3], margin)
+                    flat &= z0 < 0 or z0 == z_at[i]
+                    z0 = z_at[i]
+            if plane_only and not flat:
+                continue
             d = K.hull_depth(gx / M, gy / M, pts, m)
             if d < -delta:  # False for NaN (no area)
                 out[i] = True
                 break
 
 
-def rescue(bin, tree, item, lps: np.ndarray, mass: float, margin: float) -> np.ndarray:
+def rescue(bin, tree, item, lps: np.ndarray, mass: float, margin: float,
+           mu: float = 0.0) -> np.ndarray:
     """For LPs (rows ``(o, x, y)``) the tree rejected, whether a whole-bin equilibrium exists
     (``equilibrium_exists(..., whole=True)`` for each, via :class:`WholeBinEquilibrium`: each
-    new collapse certificate is tried on every LP still open before HiGHS runs again)."""
+    new collapse certificate is tried on every LP still open before HiGHS runs again), with
+    friction coefficient ``mu`` (0: vertical forces only)."""
     lps = np.asarray(lps, dtype=np.int64).reshape(-1, 3)
     res = np.zeros(len(lps), dtype=bool)
     if len(lps) == 0:
@@ -357,18 +440,18 @@ def rescue(bin, tree, item, lps: np.ndarray, mass: float, margin: float) -> np.n
     settled = np.zeros(len(lps), dtype=bool)
     _group_collapse(lps, dims, z, float(mass), float(margin), bin.boxes, bin.n,
                     np.asarray(bin.mass, dtype=np.float64), tree.e_start, tree.e_cnt, tree.e_dst,
-                    tree.e_rect, order, tops, 1e-7, settled)
+                    tree.e_rect, order, tops, 1e-7, mu > 0, settled)
     eq = None
     for i in range(len(lps)):
         if settled[i]:
             continue
         if eq is None:
-            eq = WholeBinEquilibrium(bin, tree, margin)
+            eq = WholeBinEquilibrium(bin, tree, margin, mu)
         o, x, y = (int(v) for v in lps[i])
         before = len(eq.certs)
         res[i] = eq.exists(item, o, x, y, mass)
         settled[i] = True
         for yv in eq.certs[before:]:
             _certified(lps, dims, z, float(mass), float(margin), bin.boxes, bin.n, order, tops,
-                       yv, float(eq.b_base @ yv), eq.TOL, settled)
+                       yv, float(eq.b_base @ yv), eq.TOL, eq.dirs, eq.R, settled)
     return res

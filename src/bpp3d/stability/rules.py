@@ -109,17 +109,23 @@ class StackingTreeRule(KernelRule):
     ``margin`` (cells, default :data:`TREE_MARGIN`; ``margin=1e-6`` is the paper's strict
     test) and ``tilt_deg`` (a lean the stack beneath must tolerate) make the hull test
     stricter. ``cop=0`` applies support forces at the contact centres instead of where they
-    keep each group's moment balance (see ``stacking_tree.load_points``).
+    keep each group's moment balance (see ``stacking_tree.load_points``). ``lp`` gives the LPs
+    the tree rejects a second chance (``bpp3d.stability.equilibrium``); ``mu`` (with ``lp=2``)
+    lets its contact forces carry friction.
     """
 
     def __init__(self, mass_coef: float = 1.0, margin: float = TREE_MARGIN,
-                 tilt_deg: float = 0.0, cop: bool = True, lp: int = 0):
+                 tilt_deg: float = 0.0, cop: bool = True, lp: int = 0, mu: float = 0.0):
         if margin < 0:
             raise ValueError(f"margin must be ≥ 0, got {margin}")
         if not 0 <= tilt_deg < 45:
             raise ValueError(f"tilt_deg must be in [0, 45), got {tilt_deg}")
         if lp not in (0, 1, 2):
             raise ValueError(f"lp must be 0, 1 or 2, got {lp}")
+        if not 0 <= mu <= 10:
+            raise ValueError(f"mu must be in [0, 10], got {mu}")
+        if mu and lp != 2:
+            raise ValueError("mu (friction) needs lp=2")
         super().__init__(K.RULE_CENTROID, np.array([margin, 0.0, 0.0]), "stacking_tree")
         self.mass_coef = float(mass_coef)
         self.margin = float(margin)
@@ -129,6 +135,7 @@ class StackingTreeRule(KernelRule):
         # lp: LPs the tree rejects get a second chance, a static-equilibrium LP over the stack
         # beneath (bpp3d.stability.equilibrium); ~1 ms each, so off by default
         self.lp = int(lp)  # 1: the stack under the new item; 2: every box of the bin
+        self.mu = float(mu)
 
     def tree_of(self, bin: Bin):
         """The bin's stacking tree, built (or rebuilt for another margin) when needed."""
@@ -166,7 +173,8 @@ class StackingTreeRule(KernelRule):
             if l == w:
                 lps = lps[lps[:, 0] == 0]
             if self.lp == 2:
-                for (o, x, y), ok in zip(lps, rescue(bin, t, item, lps, m, self.margin)):
+                for (o, x, y), ok in zip(lps, rescue(bin, t, item, lps, m, self.margin,
+                                                     self.mu)):
                     out[o, x, y] = ok
             else:
                 for o, x, y in lps:
@@ -196,7 +204,8 @@ class StackingTreeRule(KernelRule):
         if not one[x, y] and self.lp == 2:
             from bpp3d.stability.equilibrium import rescue
 
-            return bool(rescue(bin, t, item, [(o, x, y)], m * self.mass_coef, self.margin)[0])
+            return bool(rescue(bin, t, item, [(o, x, y)], m * self.mass_coef, self.margin,
+                               self.mu)[0])
         if not one[x, y] and self.lp == 1:
             from bpp3d.stability.equilibrium import equilibrium_exists
 
