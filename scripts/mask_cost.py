@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from bpp3d.agents.registry import get_policy
+from bpp3d.cli import _rule_list  # NAME:k=v,k=v stays one rule
 from bpp3d.core import datasets
 from bpp3d.core.bin import Bin
 from bpp3d.stability import equilibrium as eq
@@ -44,7 +45,7 @@ def counted(self, *a, **k):
 eq.WholeBinEquilibrium.exists = counted
 R = args.resolution
 seqs = datasets.generate(args.dataset, args.episodes, R, args.seed)
-for name in args.rules.split(","):
+for name in _rule_list(args.rules):
     rule, pol = get_rule(name), get_policy(args.policy)
     rule.mask(Bin(R, R, R), np.array([1, 1, 1]))  # compile outside the timings
     ts, util = [], []

@@ -104,6 +104,13 @@ def test_bench_json(tmp_path):
                                          "place_undo_with_tree"}
 
 
+def test_rule_lists_keep_options_with_their_rule():
+    from bpp3d.cli import _rule_list
+
+    assert _rule_list("stacking_tree:lp=2,mu=0.25,centroid, heuristic:r4=0.5") == \
+        ["stacking_tree:lp=2,mu=0.25", "centroid", "heuristic:r4=0.5"]
+
+
 def test_bench_bad_rules():
     r = run("bench", "--rules", "stacking_tree,gravity")
     assert r.exit_code == 2 and "unknown stability rule 'gravity'" in r.output

@@ -33,6 +33,18 @@ def _out(path: Optional[Path]) -> None:
         raise UserError(f"output {path} is a folder")
 
 
+def _rule_list(rules: str) -> list[str]:
+    """``--rules`` as rule names; a ``k=v`` token without a name is one more option of the
+    rule before it (``stacking_tree:lp=2,mu=0.25,centroid`` is two rules)."""
+    names: list[str] = []
+    for tok in (t.strip() for t in rules.split(",")):
+        if tok and "=" in tok and ":" not in tok and names:
+            names[-1] += "," + tok
+        elif tok:
+            names.append(tok)
+    return names
+
+
 def _dataset(name: str, resolution: Optional[int], nonunit: bool = False):
     """A named test set (rs/cut1/cut2, 2000 sequences) or a sequence file.
 
@@ -195,7 +207,7 @@ def bench(
         from bpp3d import bench as B
         from bpp3d.stability.rules import get_rule
 
-        names = [r.strip() for r in rules.split(",") if r.strip()]
+        names = _rule_list(rules)
         if not names:
             raise UserError("--rules: name at least one rule")
         for n in names:
@@ -441,12 +453,7 @@ def audit_stability(
         from bpp3d.evaluate import write_atomic
         from bpp3d.stability.rules import get_rule
 
-        names: list[str] = []
-        for tok in (t.strip() for t in rules.split(",")):
-            if tok and "=" in tok and ":" not in tok and names:
-                names[-1] += "," + tok  # more options of the previous rule (NAME:k=v,k=v)
-            elif tok:
-                names.append(tok)
+        names = _rule_list(rules)
         if not names:
             raise UserError("--rules is empty")
         for r in names:
