@@ -119,6 +119,26 @@ def test_evaluate_on_ray_equals_serial(ray_cluster):
     assert [(r.utilization, r.items) for r in a] == [(r.utilization, r.items) for r in b]
 
 
+def test_root_parallel_search_on_ray_equals_local_processes(ray_cluster):
+    """--ray with --search-workers 2: the search workers are Ray actors, and every decision
+    is the one the local worker processes make."""
+    from bpp3d.core import datasets
+    from bpp3d.evaluate import evaluate
+    from bpp3d.search.parallel import close_pools
+
+    ss = datasets.generate("rs", 2, 10, 7)
+    spec = {"simulations": 24, "workers": 2, "batch": 4}
+    try:
+        a = evaluate("br", ss, rule="stacking_tree", lookahead=4, search=spec, record=True,
+                     ray_address=ray_cluster)
+        b = evaluate("br", ss, rule="stacking_tree", lookahead=4, search=spec, record=True)
+    finally:
+        close_pools()
+    assert a["summary"]["search"]["ray"] is True and "ray" not in b["summary"]["search"]
+    assert [r.placements for r in a["episodes"]] == [r.placements for r in b["episodes"]]
+    assert a["summary"]["simulations_median"] == b["summary"]["simulations_median"] > 0
+
+
 def test_cli_evaluate_on_ray(ray_cluster, tmp_path):
     code, out, err = run_cli("evaluate", "--policy", "dblf", "--episodes", "4", "--ray",
                              ray_cluster, "--json", str(tmp_path / "e.json"))

@@ -112,8 +112,9 @@ def evaluate(
     episodes: Optional[int] = typer.Option(None, "--episodes", min=1),
     seed: int = typer.Option(0, "--seed"),
     workers: int = typer.Option(1, "--workers", min=1),
-    ray: Optional[str] = typer.Option(None, "--ray", help="Ray address (episodes as cluster "
-                                      "tasks); 'local' starts one on 127.0.0.1"),
+    ray: Optional[str] = typer.Option(None, "--ray", help="Ray address: episodes as cluster "
+                                      "tasks, or with --search-workers > 1 the search workers "
+                                      "as actors; 'local' starts one on 127.0.0.1"),
     lookahead: int = typer.Option(1, "--lookahead", min=1, help="BPP-k: items the planner sees"),
     search: Optional[str] = typer.Option(None, "--search", help="mcts | brute: search virtual "
                                          "orders of the k items (default mcts when k > 1)"),

@@ -139,7 +139,8 @@ def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | Non
              ray_address: str | None = None, lookahead: int = 1,
              search: dict | None = None, reorder: bool = False) -> dict:
     """Evaluate ``policy`` on the first ``episodes`` sequences of ``seqset``: in this process,
-    in ``workers`` local processes, or as tasks on the Ray cluster at ``ray_address``.
+    in ``workers`` local processes, or as tasks on the Ray cluster at ``ray_address`` (with a
+    root-parallel search, the episodes run here and the search workers are Ray actors).
     ``lookahead`` k > 1 shows the policy the next k items; ``search`` (SearchConfig fields)
     makes it decide by searching their virtual orders (section 3.4); ``reorder`` lets OnlineBPH
     place any of the k items (``policy="bph"``)."""
@@ -163,7 +164,19 @@ def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | Non
     jobs = [(policy, seqset, list(range(s, min(n, s + chunk))), bin_size, rule, seed, record,
              int(lookahead), search) for s in range(0, n, chunk)]
     results: list[EpisodeResult] = []
-    if ray_address:
+    if ray_address and search and int(search.get("workers", 1)) > 1:
+        # root-parallel search on Ray: the episodes run here, one at a time, and each
+        # decision's search workers are actors on the cluster (section 3.4)
+        from bpp3d.agents.vec import ray_init
+
+        ray_init(ray_address)
+        search = dict(search, ray=True)
+        for job in jobs:
+            job = job[:-1] + (search,)
+            results.extend(_run_chunk(job))
+            if progress:
+                progress(len(job[2]))
+    elif ray_address:
         from bpp3d.agents.vec import ray_init
 
         ray = ray_init(ray_address)

@@ -54,6 +54,7 @@ class SearchConfig:
     method: str = "mcts"          # mcts | brute
     simulations: int = 200        # MCTS simulations per decision (all workers together)
     workers: int = 1              # root-parallel trees (local processes; 1 = serial)
+    ray: bool = False             # the workers are actors on the connected Ray cluster
     node_sampling: str = "normal"
     c_uct: float = 1.0
     mass_coef: float = 1e-6       # virtual items' mass coefficient (section 3.4)

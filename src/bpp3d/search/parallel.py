@@ -1,10 +1,10 @@
 """Root parallelization of the lookahead MCTS (section 3.4; Chaslot et al. 2008).
 
-``workers`` local processes each grow their own tree from the same root with no
-communication; after every round the root children's statistics (visits, value sums) are
-merged — each worker reports what it added since the last merge — and every tree adopts the
-merged figures before the next round. The decision is the current item's placement in the
-best legal order any worker found. Worker processes are spawned once and kept for later
+``workers`` local processes (or Ray actors, ``SearchConfig.ray``) each grow their own tree
+from the same root with no communication; after every round the root children's statistics
+(visits, value sums) are merged — each worker reports what it added since the last merge —
+and every tree adopts the merged figures before the next round. The decision is the current item's placement in the
+best legal order any worker found. Workers are started once and kept for later
 decisions (``close_pools`` ends them).
 """
 
@@ -18,44 +18,63 @@ import numpy as np
 _POOLS: dict = {}
 
 
+class _Worker:
+    """One root-parallel worker: its own planner and tree (a local process or a Ray actor)."""
+
+    def __init__(self, policy, rule, mass_coef, alpha):
+        import sys
+
+        from bpp3d.search.lookahead import Planner
+
+        if "torch" in sys.modules:  # W workers on W cores: intra-op threads would oversubscribe
+            sys.modules["torch"].set_num_threads(1)
+        self.planner = Planner(policy, rule, mass_coef, alpha)
+        self.tree, self.base = None, {}
+
+    def root(self, b, items, cfg, seed) -> bool:
+        from bpp3d.search.lookahead import MCTS
+
+        self.tree, self.base = MCTS(self.planner, b, items, cfg, seed), {}
+        return True
+
+    def run(self, n, merged, lo, hi, seconds):
+        """``n`` more simulations (none begun after ``seconds`` from now), starting from the
+        merged root statistics; returns what this tree added since the last merge."""
+        tree = self.tree
+        until = time.monotonic() + seconds  # relative: a Ray actor's clock is its own
+        if merged:
+            tree.set_root_stats(merged, lo, hi)
+            self.base = {j: merged[j] for j in merged if j in tree.root.children}
+        tree.run(n, until)
+        cur = tree.root_stats()
+        delta = {j: tuple(c - o for c, o in zip(v, self.base.get(j, (0, 0.0, 0))))
+                 for j, v in cur.items()}
+        return delta, tree.best, tree.lo, tree.hi, tree.simulations, tree.legal
+
+
 def _serve(conn, policy, rule, mass_coef, alpha) -> None:
-    import sys
-
-    from bpp3d.search.lookahead import MCTS, Planner
-
-    if "torch" in sys.modules:  # W workers on W cores: intra-op threads would oversubscribe
-        sys.modules["torch"].set_num_threads(1)
-
-    planner = Planner(policy, rule, mass_coef, alpha)
-    tree, base = None, {}
+    w = _Worker(policy, rule, mass_coef, alpha)
     try:
         while True:
             msg = conn.recv()
-            if msg[0] == "root":
-                _, b, items, cfg, seed = msg
-                tree, base = MCTS(planner, b, items, cfg, seed), {}
-                conn.send(True)
-            elif msg[0] == "run":
-                _, n, merged, lo, hi, until = msg
-                if merged:
-                    tree.set_root_stats(merged, lo, hi)
-                    base = {j: merged[j] for j in merged if j in tree.root.children}
-                tree.run(n, until)
-                cur = tree.root_stats()
-                delta = {j: tuple(c - o for c, o in zip(v, base.get(j, (0, 0.0, 0))))
-                         for j, v in cur.items()}
-                conn.send((delta, tree.best, tree.lo, tree.hi, tree.simulations, tree.legal))
-            elif msg[0] == "close":
+            if msg[0] == "close":
                 break
+            conn.send(getattr(w, msg[0])(*msg[1:]))
     except (EOFError, KeyboardInterrupt):
         pass
 
 
 class _Pool:
+    """Worker processes on this machine; ``call`` sends, the returned function receives."""
+
     def __init__(self, workers: int, policy, rule, mass_coef: float, alpha: float):
         from bpp3d import workers as W
 
         self.conns, self.procs = W.spawn(_serve, [(policy, rule, mass_coef, alpha)] * workers)
+
+    def call(self, i: int, method: str, *args):
+        self.conns[i].send((method, *args))
+        return self.conns[i].recv
 
     def close(self) -> None:
         from bpp3d import workers as W
@@ -63,12 +82,34 @@ class _Pool:
         W.stop(self.conns, self.procs, ("close",))
 
 
-def _pool(planner, workers: int) -> _Pool:
-    key = (id(planner.policy), repr(planner.rule_real), planner.mass_coef, planner.alpha, workers)
+class _RayPool:
+    """Worker actors on the Ray cluster this process is connected to (one CPU each)."""
+
+    def __init__(self, workers: int, policy, rule, mass_coef: float, alpha: float):
+        import ray
+
+        actor = ray.remote(num_cpus=1)(_Worker)
+        pol = ray.put(policy)
+        self.ray = ray
+        self.actors = [actor.remote(pol, rule, mass_coef, alpha) for _ in range(workers)]
+
+    def call(self, i: int, method: str, *args):
+        ref = getattr(self.actors[i], method).remote(*args)
+        return lambda: self.ray.get(ref)
+
+    def close(self) -> None:
+        for a in self.actors:
+            self.ray.kill(a)
+
+
+def _pool(planner, workers: int, on_ray: bool = False):
+    key = (id(planner.policy), repr(planner.rule_real), planner.mass_coef, planner.alpha, workers,
+           on_ray)
     pool = _POOLS.get(key)
     if pool is None:
-        pool = _POOLS[key] = _Pool(workers, planner.policy, planner.rule_real,
-                                   planner.mass_coef, planner.alpha)
+        cls = _RayPool if on_ray else _Pool
+        pool = _POOLS[key] = cls(workers, planner.policy, planner.rule_real, planner.mass_coef,
+                                 planner.alpha)
     return pool
 
 
@@ -87,11 +128,10 @@ def root_parallel(planner, b, items, cfg, seed: int = 0):
 
     start = time.monotonic()
     end = deadline(cfg, start)
-    pool = _pool(planner, cfg.workers)
-    for i, c in enumerate(pool.conns):
-        c.send(("root", b, np.asarray(items), cfg, seed * 1000 + i))
-    for c in pool.conns:
-        c.recv()
+    pool = _pool(planner, cfg.workers, cfg.ray)
+    for get in [pool.call(i, "root", b, np.asarray(items), cfg, seed * 1000 + i)
+                for i in range(cfg.workers)]:
+        get()
     share = max(1, math.ceil(cfg.simulations / cfg.workers))  # each worker's simulations
     per = max(1, math.ceil(cfg.simulations / (cfg.workers * cfg.rounds)))
     done = [0] * cfg.workers
@@ -101,12 +141,14 @@ def root_parallel(planner, b, items, cfg, seed: int = 0):
     sims = legal = 0
     for r in range(cfg.rounds):
         until = math.inf if math.isinf(end) else start + (end - start) * (r + 1) / cfg.rounds
-        for i, c in enumerate(pool.conns):
+        gets = []
+        for i in range(cfg.workers):
             n = per if math.isinf(end) else share - done[i]
-            c.send(("run", max(n, 0), dict(merged), lo, hi, until))
+            gets.append(pool.call(i, "run", max(n, 0), dict(merged), lo, hi,
+                                  until - time.monotonic()))
         sims = legal = 0
-        for i, c in enumerate(pool.conns):
-            delta, wbest, wlo, whi, wsims, wlegal = c.recv()
+        for i, get in enumerate(gets):
+            delta, wbest, wlo, whi, wsims, wlegal = get()
             done[i] = wsims
             for j, d in delta.items():
                 m = merged.get(j, (0, 0.0, 0))
