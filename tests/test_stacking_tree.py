@@ -326,10 +326,11 @@ def test_lp_mask_iff_feasible_and_only_adds_to_the_tree(seed, name):
 
 
 @settings(max_examples=25, deadline=None)
-@given(st.integers(0, 2**32 - 1))
-def test_fast_whole_bin_lp_equals_one_highs_lp_per_placement(seed):
+@given(st.integers(0, 2**32 - 1), st.sampled_from([0.0, 0.25]))
+def test_fast_whole_bin_lp_equals_one_highs_lp_per_placement(seed, mu):
     """``rescue`` (rigid-group and stored collapse certificates before HiGHS) answers every
-    tree-rejected LP exactly as a fresh whole-bin LP for that placement alone."""
+    tree-rejected LP exactly as a fresh whole-bin LP for that placement alone; with friction
+    (the rigid group only where its contacts are coplanar) too, and friction only adds."""
     from bpp3d.stability.equilibrium import equilibrium_exists, rescue
     from bpp3d.stability.rules import KernelRule
 
@@ -340,10 +341,12 @@ def test_fast_whole_bin_lp_equals_one_highs_lp_per_placement(seed):
     screen = KernelRule.mask(TREE, b, item).copy()
     lps = np.argwhere(screen & (TREE.mask(b, item) == 0))
     m = float(np.prod(item))
-    got = rescue(b, t, item, lps, m, TREE.margin)
-    want = [equilibrium_exists(b, t, item, int(o), int(x), int(y), m, TREE.margin, whole=True)
-            for o, x, y in lps]
+    got = rescue(b, t, item, lps, m, TREE.margin, mu=mu)
+    want = [equilibrium_exists(b, t, item, int(o), int(x), int(y), m, TREE.margin, whole=True,
+                               mu=mu) for o, x, y in lps]
     assert got.tolist() == want
+    if mu:
+        assert (got >= rescue(b, t, item, lps, m, TREE.margin)).all()
 
 
 def test_rigid_group_certificate_rejects_a_tower_tipped_from_above():
@@ -414,29 +417,6 @@ def test_friction_lp_still_rejects_a_plain_overhang():
     b.place((3, 1, 1), 0, 3, 4)
     assert not fr.feasible(b, (1, 1, 4), 0, 5, 4)
     assert fr.feasible(b, (1, 1, 1), 0, 5, 4)
-
-
-@settings(max_examples=20, deadline=None)
-@given(st.integers(0, 2**32 - 1))
-def test_fast_friction_lp_equals_one_highs_lp_per_placement(seed):
-    """With friction, the certificates (the rigid group only where its contacts are coplanar,
-    stored Farkas vectors) answer as one fresh friction LP per placement, and friction only
-    adds to the vertical-force LP."""
-    from bpp3d.stability.equilibrium import equilibrium_exists, rescue
-    from bpp3d.stability.rules import KernelRule
-
-    rng = np.random.default_rng(seed)
-    b = random_bin(rng, n_items=int(rng.integers(5, 30)), rule="stacking_tree")
-    item = rng.integers(1, 6, 3)
-    t = TREE.tree_of(b)
-    screen = KernelRule.mask(TREE, b, item).copy()
-    lps = np.argwhere(screen & (TREE.mask(b, item) == 0))
-    m = float(np.prod(item))
-    got = rescue(b, t, item, lps, m, TREE.margin, mu=0.25)
-    want = [equilibrium_exists(b, t, item, int(o), int(x), int(y), m, TREE.margin, whole=True,
-                               mu=0.25) for o, x, y in lps]
-    assert got.tolist() == want
-    assert (got >= rescue(b, t, item, lps, m, TREE.margin)).all()
 
 
 def test_mu_needs_lp_2():
