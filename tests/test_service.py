@@ -99,6 +99,14 @@ def test_lookahead_plan_places_the_first_item(server):
         assert p["k"] == 3 and "search" in p
         size = items[0] if p["orientation"] == 0 else [50, 50, 30]
         assert p["size_cm"] == size
+        # a per-request time budget stops the search after its first batch (8 simulations;
+        # the server's default is 100)
+        assert p["search"]["orders"] == 100
+        q = c.call("plan", pallet="la", items_cm=items, time_budget_ms=0.001)
+        assert q["search"]["orders"] == 8
+        for bad in (-1, "fast", True, 1e9):
+            r = c.request({"op": "plan", "pallet": "la", "items_cm": items, "time_budget_ms": bad})
+            assert r["ok"] is False and r["code"] == "bad_request" and "time_budget_ms" in r["error"]
         c.call("close", pallet="la")
 
 

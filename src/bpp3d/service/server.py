@@ -208,8 +208,19 @@ class PlanningService:
                               f"multiples of them; pallet "
                               f"{p.spec.pallet!r} is {'×'.join(map(str, p.bin.size))} cells")
         seed = len(p.boxes)  # the search's seed: the same requests get the same plans
+        rule, search = self.rules_for(p.c)
+        budget = req.get("time_budget_ms")
+        if budget is not None:
+            if (isinstance(budget, bool) or not isinstance(budget, (int, float))
+                    or not math.isfinite(budget) or not 0 <= budget <= 60_000):
+                raise PalletError("bad_request", "time_budget_ms must be a number of "
+                                  f"milliseconds in [0, 60000], got {budget!r}")
+            if search is not None:
+                import dataclasses
+
+                search = (search[0], dataclasses.replace(search[1], time_budget=budget / 1e3))
         return {"pallet": p.spec.pallet,
-                **p.plan(req.get("items_cm"), self.policy, *self.rules_for(p.c), seed)}
+                **p.plan(req.get("items_cm"), self.policy, rule, search, seed)}
 
     def op_place(self, req) -> dict:
         p = self._pallet(req)
