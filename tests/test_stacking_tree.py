@@ -285,20 +285,6 @@ def _scene(case):
     return b
 
 
-def test_equilibrium_lp_accepts_an_indeterminate_stack_physics_keeps():
-    c = INDETERMINATE
-    b = _scene(c)
-    args = (c["item"], c["o"], c["x"], c["y"])
-    assert not TREE.feasible(b, *args)
-    assert get_rule("stacking_tree:lp=2").feasible(b, *args)
-    assert get_rule("stacking_tree:lp=2").mask(b, c["item"])[c["o"], c["x"], c["y"]]
-    pytest.importorskip("pybullet")
-    from bpp3d.stability.physics import PhysicsChecker
-
-    with PhysicsChecker() as chk:
-        assert chk.check_state(b, (c["item"], c["o"], c["x"], c["y"])).stable
-
-
 def test_equilibrium_lp_rejects_a_plain_overhang():
     """No force distribution holds a box whose centroid is off its only support."""
     b = Bin()
@@ -390,19 +376,29 @@ FRAME = {"boxes": [[0, 0, 0, 1, 1, 5], [4, 6, 0, 5, 4, 5], [3, 2, 0, 4, 4, 3], [
          "item": [3, 3, 3], "o": 0, "x": 0, "y": 0}
 
 
-def test_friction_lp_holds_a_frame_that_vertical_forces_cannot():
-    c = FRAME
-    b = _scene(c)
-    args = (c["item"], c["o"], c["x"], c["y"])
-    assert not get_rule("stacking_tree:lp=2").feasible(b, *args)
-    fr = get_rule("stacking_tree:lp=2,mu=0.25")
-    assert fr.feasible(b, *args) and fr.mask(b, c["item"])[c["o"], c["x"], c["y"]]
-    assert not get_rule("stacking_tree:lp=2,mu=0.01").feasible(b, *args)  # too little friction
+def _physics_holds(b, c) -> bool:
     pytest.importorskip("pybullet")
     from bpp3d.stability.physics import PhysicsChecker
 
     with PhysicsChecker() as chk:
-        assert chk.check_state(b, (c["item"], c["o"], c["x"], c["y"])).stable
+        return chk.check_state(b, (c["item"], c["o"], c["x"], c["y"])).stable
+
+
+@pytest.mark.parametrize("case, rejects, accepts", [
+    # an indeterminate stack: the lever split fails it, a force distribution holds it
+    (INDETERMINATE, ["stacking_tree"], "stacking_tree:lp=2"),
+    # a frame: no vertical forces hold it, friction does (and 0.01 of it is too little)
+    (FRAME, ["stacking_tree:lp=2", "stacking_tree:lp=2,mu=0.01"], "stacking_tree:lp=2,mu=0.25"),
+])
+def test_equilibrium_lp_accepts_stacks_physics_keeps(case, rejects, accepts):
+    c = case
+    b = _scene(c)
+    args = (c["item"], c["o"], c["x"], c["y"])
+    for name in rejects:
+        assert not get_rule(name).feasible(b, *args)
+    r = get_rule(accepts)
+    assert r.feasible(b, *args) and r.mask(b, c["item"])[c["o"], c["x"], c["y"]]
+    assert _physics_holds(b, c)
 
 
 def test_friction_lp_still_rejects_a_plain_overhang():

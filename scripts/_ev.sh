@@ -1,0 +1,10 @@
+# Sourced by scripts/budget_curve.sh and scripts/lookahead_k.sh.
+# ev NAME [evaluate options]: the first $n RS test sequences at 10×10 under stacking_tree,
+# JSON to $out/NAME.json; skipped when that file exists (a stopped script resumes).
+bpp3d=${BPP3D:-.venv/bin/bpp3d}
+ev() {
+  local name=$1; shift
+  [ -f "$out/$name.json" ] && return 0
+  "$bpp3d" evaluate --dataset rs --resolution 10 --stability stacking_tree --episodes "$n" \
+    --json "$out/$name.json" "$@" > /dev/null
+}
