@@ -60,7 +60,7 @@ def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False) -> Ep
         p.pop("mass", None)
     return EpisodeResult(env.state.bin.utilization, env.state.bin.n, times, placements,
                          getattr(policy, "fallbacks", 0) - fb0,
-                         list(getattr(policy, "simulations", []))[sims0:])
+                         list(getattr(policy, "simulations", [])[sims0:]))
 
 
 _WARMED: set = set()

@@ -3,9 +3,9 @@
 ``workers`` local processes (or Ray actors, ``SearchConfig.ray``) each grow their own tree
 from the same root with no communication; after every round the root children's statistics
 (visits, value sums) are merged — each worker reports what it added since the last merge —
-and every tree adopts the merged figures before the next round. The decision is the current item's placement in the
-best legal order any worker found. Workers are started once and kept for later
-decisions (``close_pools`` ends them).
+and every tree adopts the merged figures before the next round. The decision is the current
+item's placement in the best legal order any worker found. Workers are started once and kept
+for later decisions (``close_pools`` ends them).
 """
 
 from __future__ import annotations
