@@ -18,3 +18,8 @@ for k in 2 3 4 5 6 8 10; do
   ev "mcts-k$k-w2" "${M[@]}" --lookahead $k --search mcts --simulations 300 --search-workers 2
 done
 for k in 1 2 3 4 5 6 8 10; do ev "bph-reorder-k$k" --policy bph --reorder --lookahead $k; done
+# the node-sampling table at k = 10 (normal is mcts-k10 above)
+for s in fixed random 1/x "(1/5)^x" "5^x"; do
+  ev "mcts-k10-$(echo "$s" | tr -d '()/^')" "${M[@]}" --lookahead 10 --search mcts \
+    --simulations 150 --node-sampling "$s" --workers 2
+done
