@@ -30,8 +30,9 @@ def main(argv):
         u = 100 * np.array([e.utilization for e in r["episodes"]])
         base = u if base is None else base
         d = u - base
+        se = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")  # as paired.py
         print(f"{p}\t{u.mean():.2f}%\t{r['summary']['items_mean']:.2f} items\t"
-              f"{d.mean():+.2f} ± {d.std() / np.sqrt(len(d)):.2f} vs {policies[0]}")
+              f"{d.mean():+.2f} ± {se:.2f} vs {policies[0]}")
 
 
 if __name__ == "__main__":
