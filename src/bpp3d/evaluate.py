@@ -164,19 +164,16 @@ def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | Non
     jobs = [(policy, seqset, list(range(s, min(n, s + chunk))), bin_size, rule, seed, record,
              int(lookahead), search) for s in range(0, n, chunk)]
     results: list[EpisodeResult] = []
-    if ray_address and search and int(search.get("workers", 1)) > 1:
+    ray_search = bool(ray_address and search and int(search.get("workers", 1)) > 1)
+    if ray_search:
         # root-parallel search on Ray: the episodes run here, one at a time, and each
         # decision's search workers are actors on the cluster (section 3.4)
         from bpp3d.agents.vec import ray_init
 
         ray_init(ray_address)
         search = dict(search, ray=True)
-        for job in jobs:
-            job = job[:-1] + (search,)
-            results.extend(_run_chunk(job))
-            if progress:
-                progress(len(job[2]))
-    elif ray_address:
+        jobs = [job[:-1] + (search,) for job in jobs]
+    if ray_address and not ray_search:
         from bpp3d.agents.vec import ray_init
 
         ray = ray_init(ray_address)
@@ -188,7 +185,7 @@ def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | Non
             results.extend(res)
             if progress:
                 progress(len(res))
-    elif workers <= 1:
+    elif workers <= 1 or ray_search:
         for job in jobs:
             results.extend(_run_chunk(job))
             if progress:

@@ -138,7 +138,6 @@ def root_parallel(planner, b, items, cfg, seed: int = 0):
     merged: dict = {}
     lo, hi = math.inf, -math.inf
     best = (-math.inf, None, None)
-    sims = legal = 0
     for r in range(cfg.rounds):
         until = math.inf if math.isinf(end) else start + (end - start) * (r + 1) / cfg.rounds
         gets = []

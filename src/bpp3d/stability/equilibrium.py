@@ -229,11 +229,6 @@ class WholeBinEquilibrium:
                     cols[R * int(d):R * int(d) + R, c] -= v[:R]
         return cols
 
-    def load(self, item, o: int, x: int, y: int, mass: float) -> np.ndarray:
-        """The new item's right-hand side at LP (o, x, y)."""
-        a, b, _ = oriented(item, o)
-        return np.array(_load(self.R, float(mass), x + 0.5 * a, y + 0.5 * b))
-
     def exists(self, item, o: int, x: int, y: int, mass: float) -> bool:
         sup, rects, z, a, b = _sup_rows(self.bin, item, o, x, y)
         if z == 0:
@@ -242,7 +237,7 @@ class WholeBinEquilibrium:
             return False
         n, R = self.n, self.R
         cols = self._new_columns(sup, rects, z)
-        bn = self.load(item, o, x, y, mass)
+        bn = np.array(_load(R, float(mass), x + 0.5 * a, y + 0.5 * b))  # the new item's
         for yv in self.certs:  # a stored collapse motion that still opens this LP's contacts
             if (yv @ cols).max() <= self.TOL and self.b_base @ yv + bn @ yv[R * n:] > 1e-7:
                 return False
