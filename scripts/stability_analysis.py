@@ -7,11 +7,13 @@
   scripts/stability_analysis.py explain CASES.jsonl [--rule stacking_tree]
       each disagreement: the candidate's own hull margin, the smallest loaded-centroid margin
       among the items under it, what physics saw move
-  scripts/stability_analysis.py relabel CASES.jsonl '{"pos_tol": 0.5}' [--n 600]
-      labels again with other PhysicsChecker settings and compares the rules
+  scripts/stability_analysis.py relabel CASES.jsonl '{"pos_tol": 0.5}' [--n 600] [--out NEW.jsonl]
+      labels again with other PhysicsChecker settings and compares the rules; --out keeps
+      the relabelled cases (for `sweep`)
   scripts/stability_analysis.py convergence CASES.jsonl [--n 2000]
-      labels again at 240 Hz, 960 Hz (the default) and 960 Hz with 200 solver iterations, all
-      with the default tolerances: how many labels change, and the tilt of stable candidates
+      labels again at 240 Hz, and at 960 Hz with 50, 200 (the default) and 400 solver
+      iterations, all with the default tolerances: how many labels change, and the tilt of
+      stable candidates
   scripts/stability_analysis.py settle CASES.jsonl [CASES.jsonl ...] [--rule R] [--steps 1920,4800]
       the rule's disagreements labelled again without the early exit, settling the given
       numbers of 960 Hz steps: does a label hold when physics runs longer?
@@ -29,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 
 import numpy as np
 
@@ -129,8 +132,16 @@ def cmd_relabel(a):
             key = json.dumps(c["boxes"])
             if key != last:
                 sc, last = ck.scene(build(c)), key
-            labels.append(sc.label((np.array(c["item"]), c["o"], c["x"], c["y"])).stable)
-    ph = np.array(labels)
+            labels.append(sc.label((np.array(c["item"]), c["o"], c["x"], c["y"])))
+    ph = np.array([lab.stable for lab in labels])
+    if a.out:  # the same cases with the new labels, for `sweep`
+        with open(a.out + ".part", "w") as fo:
+            for c, lab in zip(cases, labels):
+                c = dict(c, physics=bool(lab.stable), moved_item=lab.moved_item,
+                         displacement=round(float(lab.max_displacement), 4),
+                         tilt_deg=round(float(lab.max_tilt_deg), 3))
+                fo.write(json.dumps(c) + "\n")
+        os.replace(a.out + ".part", a.out)
     print(f"{a.settings}: {len(ph)} labels, {ph.mean():.3f} stable, "
           f"{np.mean(ph == np.array([c['physics'] for c in cases])):.4f} same as before")
     for name in ("heuristic", "centroid", "stacking_tree"):
@@ -157,14 +168,16 @@ def _labels(cases, **settings):
 def cmd_convergence(a):
     cases = load_cases(a.cases)[: a.n]
     lab240, _ = _labels(cases, time_step=1 / 240, settle_steps=480, check_every=8, min_steps=32)
-    lab960, tilt = _labels(cases)
-    lab200, _ = _labels(cases, solver_iterations=200)
-    print(f"{len(cases)} candidates: 240 Hz vs 960 Hz: {np.sum(lab240 != lab960)} labels differ; "
-          f"960 Hz vs 960 Hz with 200 iterations: {np.sum(lab960 != lab200)}")
+    lab50, _ = _labels(cases, solver_iterations=50)
+    lab, tilt = _labels(cases)  # the default: 960 Hz, 200 solver iterations
+    lab400, _ = _labels(cases, solver_iterations=400)
+    print(f"{len(cases)} candidates, labels that differ from the default (960 Hz, 200 "
+          f"iterations): 240 Hz {np.sum(lab240 != lab)}; 50 iterations {np.sum(lab50 != lab)}; "
+          f"400 iterations {np.sum(lab400 != lab)}")
     # tilt of the candidates that stay put, without the tilt test (any tilt up to 5°)
     st5, tilt5 = _labels(cases, tilt_tol_deg=5.0)
-    print(f"tilt of candidates stable at 960 Hz: 99th percentile {np.percentile(tilt[lab960], 99):.2f}°, "
-          f"max {tilt[lab960].max():.2f}°; candidates tilting 1-5° (stable but for the tilt "
+    print(f"tilt of stable candidates: 99th percentile {np.percentile(tilt[lab], 99):.2f}°, "
+          f"max {tilt[lab].max():.2f}°; candidates tilting 1-5° (stable but for the tilt "
           f"test): {int(np.sum(st5 & (tilt5 > 1)))}")
 
 
@@ -258,6 +271,7 @@ def main():
     p.add_argument("cases")
     p.add_argument("settings")
     p.add_argument("--n", type=int, default=600)
+    p.add_argument("--out", help="write the cases with the new labels here (JSONL)")
     p = sub.add_parser("convergence")
     p.add_argument("cases")
     p.add_argument("--n", type=int, default=2000)

@@ -280,9 +280,12 @@ class PhysicsChecker:
     Bullet's slow creep of stacks on narrow supports (~0.01 cell/s) from piling up.
 
     Time step 1/960 s, a quarter of pybullet's default: at 240 Hz loaded stacks on narrow
-    supports sag and lean by solver error (15 of 2000 audit labels change going to 960 Hz,
-    none going on to 200 solver iterations, so 960 Hz with the default 50 is converged:
-    ``scripts/stability_analysis.py convergence``). Tolerances: ``pos_tol=0.25`` cell and
+    supports sag and lean by solver error (15 of 2000 audit labels change going to 960 Hz).
+    200 solver iterations (pybullet's default is 50): with 50, boxes whose loaded centroid
+    is within a few hundredths of a cell of a support edge sometimes topple from solver
+    error alone. Going from 50 to 200 iterations changes 6 of the 14,000 audit labels, and
+    going on to 400 changes 1 (``scripts/stability_analysis.py convergence``, and
+    docs/RESULTS.md). Tolerances: ``pos_tol=0.25`` cell and
     ``tilt_tol_deg=1``. Items physics keeps where they were put tilt 0.2° (99th percentile
     of 2000 audit candidates); a box that
     tilts more has tipped and come to rest leaning on a neighbour — not the pose the robot
@@ -291,7 +294,7 @@ class PhysicsChecker:
 
     def __init__(self, cell_size: float = 0.1, density: float = 200.0, friction: float = 0.5,
                  time_step: float = 1 / 960, settle_steps: int = 1920, pos_tol: float = 0.25,
-                 tilt_tol_deg: float = 1.0, walls: bool = False, solver_iterations: int = 50,
+                 tilt_tol_deg: float = 1.0, walls: bool = False, solver_iterations: int = 200,
                  maximal_coordinates: bool = False, margin: float = 1e-3,
                  edge_margin: float = 0.05, check_every: int = 32, min_steps: int = 128,
                  rest_lin: float = 0.05,
