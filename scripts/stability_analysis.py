@@ -11,8 +11,8 @@
       labels again with other PhysicsChecker settings and compares the rules; --out keeps
       the relabelled cases (for `sweep`)
   scripts/stability_analysis.py convergence CASES.jsonl [--n 2000]
-      labels again at 240 Hz, and at 960 Hz with 50, 200 (the default) and 400 solver
-      iterations, all with the default tolerances: how many labels change, and the tilt of
+      labels again at 240 Hz (50 and 200 solver iterations), and at 960 Hz with 50, 200
+      (the default) and 400 iterations, all with the default tolerances: how many labels change, and the tilt of
       stable candidates
   scripts/stability_analysis.py settle CASES.jsonl [CASES.jsonl ...] [--rule R] [--steps 1920,4800]
       the rule's disagreements labelled again without the early exit, settling the given
@@ -167,13 +167,16 @@ def _labels(cases, **settings):
 
 def cmd_convergence(a):
     cases = load_cases(a.cases)[: a.n]
-    lab240, _ = _labels(cases, time_step=1 / 240, settle_steps=480, check_every=8, min_steps=32)
+    hz240 = dict(time_step=1 / 240, settle_steps=480, check_every=8, min_steps=32)
+    lab240_50, _ = _labels(cases, solver_iterations=50, **hz240)  # pybullet's defaults
+    lab240, _ = _labels(cases, **hz240)
     lab50, _ = _labels(cases, solver_iterations=50)
     lab, tilt = _labels(cases)  # the default: 960 Hz, 200 solver iterations
     lab400, _ = _labels(cases, solver_iterations=400)
     print(f"{len(cases)} candidates, labels that differ from the default (960 Hz, 200 "
-          f"iterations): 240 Hz {np.sum(lab240 != lab)}; 50 iterations {np.sum(lab50 != lab)}; "
-          f"400 iterations {np.sum(lab400 != lab)}")
+          f"iterations): 240 Hz with 50 iterations (pybullet's defaults) "
+          f"{np.sum(lab240_50 != lab)}; 240 Hz with 200 {np.sum(lab240 != lab)}; 960 Hz with 50 "
+          f"{np.sum(lab50 != lab)}; 960 Hz with 400 {np.sum(lab400 != lab)}")
     # tilt of the candidates that stay put, without the tilt test (any tilt up to 5°)
     st5, tilt5 = _labels(cases, tilt_tol_deg=5.0)
     print(f"tilt of stable candidates: 99th percentile {np.percentile(tilt[lab], 99):.2f}°, "
