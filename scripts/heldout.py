@@ -1,6 +1,6 @@
 #!/usr/bin/env python
 """Utilization on a training run's held-out sequences (what `bpp3d train` prints as
-eval_utilization): `scripts/heldout.py [--resolution R] DATASET SEED N POLICY [POLICY ...]`.
+eval_utilization): `scripts/heldout.py [--resolution R] [--nonunit] DATASET SEED N POLICY [POLICY ...]`.
 
 The held-out set is the first N of `datasets.generate(DATASET, N, R, 10_000 + SEED)` (N = 100
 is what a run with the default --eval-episodes sees), disjoint from the test sets, so a
@@ -17,13 +17,16 @@ from bpp3d.evaluate import evaluate
 
 
 def main(argv):
-    res = 10
-    if argv[:1] == ["--resolution"]:
-        res, argv = int(argv[1]), argv[2:]
+    res, nonunit = 10, False
+    while argv[:1] in (["--resolution"], ["--nonunit"]):
+        if argv[0] == "--nonunit":
+            nonunit, argv = True, argv[1:]
+        else:
+            res, argv = int(argv[1]), argv[2:]
     if len(argv) < 4:
         sys.exit(__doc__)
     kind, seed, n, policies = argv[0], int(argv[1]), int(argv[2]), argv[3:]
-    val = datasets.generate(kind, n, res, 10_000 + seed)
+    val = datasets.generate(kind, n, res, 10_000 + seed, nonunit=nonunit)
     base = None
     for p in policies:
         r = evaluate(p, val, rule="stacking_tree")
