@@ -12,8 +12,8 @@
       the relabelled cases (for `sweep`)
   scripts/stability_analysis.py convergence CASES.jsonl [--n 2000]
       labels again at 240 Hz (50 and 200 solver iterations), and at 960 Hz with 50, 200
-      (the default) and 400 iterations, all with the default tolerances: how many labels change, and the tilt of
-      stable candidates
+      (the default) and 400 iterations, all with the default tolerances: how many labels
+      change, and the tilt of stable candidates
   scripts/stability_analysis.py settle CASES.jsonl [CASES.jsonl ...] [--rule R] [--steps 1920,4800]
       the rule's disagreements labelled again without the early exit, settling the given
       numbers of 960 Hz steps: does a label hold when physics runs longer?
