@@ -25,8 +25,15 @@ for d in sorted(Path(sys.argv[1]).iterdir()):
     h = c["state"]["history"]
     n_par = sum(p.numel() for p in ActorCritic(cfg.net()).parameters())
     upd = cfg.envs * cfg.n_steps
-    # wall time per update, evaluation time included (the same for every run)
-    s_per_upd = 60 * h[-1]["minutes"] / (h[-1]["step"] / upd) if h else float("nan")
+    # wall time per update, evaluation time included (the same for every run); a resumed
+    # run's clock restarts at the resume, so its segments are summed
+    minutes, last = 0.0, 0.0
+    for r in h:
+        if r["minutes"] < last:
+            minutes += last
+        last = r["minutes"]
+    minutes += last
+    s_per_upd = 60 * minutes / (h[-1]["step"] / upd) if h else float("nan")
     curve = " → ".join(f"{100 * r['eval_utilization']:.1f}" for r in h)
     t = d.parent / f"{d.name}.test.json"
     test = "–"
