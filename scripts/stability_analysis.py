@@ -17,6 +17,10 @@
   scripts/stability_analysis.py settle CASES.jsonl [CASES.jsonl ...] [--rule R] [--steps 1920,4800]
       the rule's disagreements labelled again without the early exit, settling the given
       numbers of 960 Hz steps: does a label hold when physics runs longer?
+  scripts/stability_analysis.py tipping CASES.jsonl [CASES.jsonl ...] [--rule R] [--below 1] [--relabel]
+      the rule's stable verdicts by tipping angle (the smallest lean that carries the
+      candidate or an item under it past its hull edge) against physics; --relabel labels
+      those under BELOW degrees again with more solver iterations and a finer time step
   scripts/stability_analysis.py loads CASES.jsonl [CASES.jsonl ...] [--rule R] [--below 0.16]
       the rule's *stable* verdicts where the candidate or an item under it keeps its loaded
       centroid less than BELOW cell inside its hull: physics' label against that margin and
@@ -206,6 +210,63 @@ def cmd_settle(a):
         print(f"{n} steps: {flips[n]} of {len(dis)} disagreements would turn into agreements")
 
 
+def _tip_angle(b, t, n, margin=0.05):
+    """The smallest lean (degrees) that would carry box n or an item under it past the edge
+    of its contact hull: atan((loaded-centroid margin − margin) / height of the group's
+    centroid above the item's base). Group heights come down the tree's support forces."""
+    acc, accm = np.zeros(b.n), np.zeros(b.n)
+    gz = np.zeros(b.n)
+    for i in range(b.n - 1, -1, -1):  # supporters are placed before what they carry
+        m = float(b.mass[i])
+        gz[i] = (m * (b.boxes[i, 2] + 0.5 * b.boxes[i, 5]) + acc[i]) / (m + accm[i])
+        for s, _, F in t.supports(i):
+            acc[s] += F * gz[i]
+            accm[s] += F
+    best = 90.0
+    for i in items_below(t, n) | {n}:
+        d = hull_margin(b, t, i)
+        if 0 <= d < 9:
+            best = min(best, float(np.degrees(np.arctan2(max(d - margin, 0.0),
+                                                         gz[i] - b.boxes[i, 2]))))
+    return best
+
+
+def cmd_tipping(a):
+    r = get_rule(a.rule)
+    rows = []
+    for f in a.cases:
+        for c in load_cases(f):
+            if not verdict(r, c):
+                continue
+            b = build(c)
+            r.tree_of(b)
+            n = b.n
+            b.place(c["item"], c["o"], c["x"], c["y"])
+            rows.append((_tip_angle(b, b.tree, n), c))
+    ph = np.array([c["physics"] for _, c in rows])
+    ang = np.array([x for x, _ in rows])
+    print(f"{a.rule}: {len(rows)} stable verdicts, {int((~ph).sum())} of them physics-unstable")
+    for thr in (0.25, 0.5, 1.0):
+        sel = ang < thr
+        print(f"  tipping angle < {thr}°: {int(sel.sum())} cases, physics holds "
+              f"{int((sel & ph).sum())}, drops {int((sel & ~ph).sum())}")
+    near = [c for x, c in rows if x < a.below]
+    if not a.relabel or not near:
+        return
+    old = np.array([c["physics"] for c in near])
+    print(f"the {len(near)} with a tipping angle < {a.below}° ({int((~old).sum())} labelled "
+          f"unstable in the cases file), labelled again:")
+    f1920 = dict(time_step=1 / 1920, settle_steps=3840, check_every=64, min_steps=256)
+    for name, st in (("960 Hz, 50 iterations", dict(solver_iterations=50)),
+                     ("960 Hz, 200", dict(solver_iterations=200)),
+                     ("960 Hz, 400", dict(solver_iterations=400)),
+                     ("1920 Hz, 100", dict(solver_iterations=100, **f1920)),
+                     ("1920 Hz, 200", dict(solver_iterations=200, **f1920))):
+        lab, _ = _labels(near, **st)
+        print(f"  {name:22s} unstable {int((~lab).sum()):3d}; unstable → stable "
+              f"{int((~old & lab).sum())}, stable → unstable {int((old & ~lab).sum())}")
+
+
 def cmd_loads(a):
     r = get_rule(a.rule)
     rows = []
@@ -282,6 +343,11 @@ def main():
     p.add_argument("cases", nargs="+")
     p.add_argument("--rule", default="stacking_tree")
     p.add_argument("--steps", default="1920,4800")
+    p = sub.add_parser("tipping")
+    p.add_argument("cases", nargs="+")
+    p.add_argument("--rule", default="stacking_tree")
+    p.add_argument("--below", type=float, default=1.0)
+    p.add_argument("--relabel", action="store_true")
     p = sub.add_parser("loads")
     p.add_argument("cases", nargs="+")
     p.add_argument("--rule", default="stacking_tree")
@@ -291,7 +357,7 @@ def main():
     p.add_argument("--episodes", type=int, default=60)
     a = ap.parse_args()
     {"sweep": cmd_sweep, "explain": cmd_explain, "relabel": cmd_relabel, "convergence": cmd_convergence,
-     "settle": cmd_settle, "loads": cmd_loads, "packing": cmd_packing}[a.cmd](a)
+     "settle": cmd_settle, "tipping": cmd_tipping, "loads": cmd_loads, "packing": cmd_packing}[a.cmd](a)
 
 
 if __name__ == "__main__":
