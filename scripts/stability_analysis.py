@@ -231,18 +231,21 @@ def _tip_angle(b, t, n, margin=0.05):
     return best
 
 
-def cmd_tipping(a):
-    r = get_rule(a.rule)
-    rows = []
-    for f in a.cases:
+def _placed_stable(r, files):
+    """Each case of ``files`` that rule ``r`` calls stable: (case, its bin with the candidate
+    placed, the candidate's index)."""
+    for f in files:
         for c in load_cases(f):
-            if not verdict(r, c):
-                continue
-            b = build(c)
-            r.tree_of(b)
-            n = b.n
-            b.place(c["item"], c["o"], c["x"], c["y"])
-            rows.append((_tip_angle(b, b.tree, n), c))
+            if verdict(r, c):
+                b = build(c)
+                r.tree_of(b)
+                n = b.n
+                b.place(c["item"], c["o"], c["x"], c["y"])
+                yield c, b, n
+
+
+def cmd_tipping(a):
+    rows = [(_tip_angle(b, b.tree, n), c) for c, b, n in _placed_stable(get_rule(a.rule), a.cases)]
     ph = np.array([c["physics"] for _, c in rows])
     ang = np.array([x for x, _ in rows])
     print(f"{a.rule}: {len(rows)} stable verdicts, {int((~ph).sum())} of them physics-unstable")
@@ -268,19 +271,13 @@ def cmd_tipping(a):
 
 
 def cmd_loads(a):
-    r = get_rule(a.rule)
     rows = []
-    for f in a.cases:
-        for c in load_cases(f):
-            if not verdict(r, c):
-                continue
-            b = build(c)
-            own, _, n = margins_after(b, c["item"], c["o"], c["x"], c["y"], r)
-            t = b.tree
-            for i in sorted(items_below(t, n) | {n}):
-                m = own if i == n else hull_margin(b, t, i)
-                if 0 <= m < a.below:
-                    rows.append((m, t.group(b, i)[0] / float(b.mass[i]), bool(c["physics"])))
+    for c, b, n in _placed_stable(get_rule(a.rule), a.cases):
+        t = b.tree
+        for i in sorted(items_below(t, n) | {n}):
+            m = hull_margin(b, t, i)
+            if 0 <= m < a.below:
+                rows.append((m, t.group(b, i)[0] / float(b.mass[i]), bool(c["physics"])))
     rows = np.array(rows, dtype=float).reshape(-1, 3)
     print(f"{a.rule}: {len(rows)} (verdict stable, item with margin < {a.below}) pairs")
     edges = [0, 0.06, 0.1, 0.15, a.below]
