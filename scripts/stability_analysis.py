@@ -210,7 +210,7 @@ def cmd_settle(a):
         print(f"{n} steps: {flips[n]} of {len(dis)} disagreements would turn into agreements")
 
 
-def _tip_angle(b, t, n, margin=0.05):
+def _tip_angle(b, t, n, margin):
     """The smallest lean (degrees) that would carry box n or an item under it past the edge
     of its contact hull: atan((loaded-centroid margin − margin) / height of the group's
     centroid above the item's base). Group heights come down the tree's support forces."""
@@ -245,7 +245,8 @@ def _placed_stable(r, files):
 
 
 def cmd_tipping(a):
-    rows = [(_tip_angle(b, b.tree, n), c) for c, b, n in _placed_stable(get_rule(a.rule), a.cases)]
+    r = get_rule(a.rule)
+    rows = [(_tip_angle(b, b.tree, n, r.margin), c) for c, b, n in _placed_stable(r, a.cases)]
     ph = np.array([c["physics"] for _, c in rows])
     ang = np.array([x for x, _ in rows])
     print(f"{a.rule}: {len(rows)} stable verdicts, {int((~ph).sum())} of them physics-unstable")

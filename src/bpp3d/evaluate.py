@@ -161,22 +161,19 @@ def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | Non
         raise ValueError("nothing to evaluate: 0 episodes")
     bin_size = tuple(int(v) for v in seqset.bin_size)
     chunk = max(1, min(25, n // max(1, 4 * workers)))
+    # root-parallel search on Ray: the episodes run here, one at a time, and each decision's
+    # search workers are actors on the cluster (section 3.4)
+    ray_search = bool(ray_address and search and int(search.get("workers", 1)) > 1)
+    if ray_search:
+        search = dict(search, ray=True)
     jobs = [(policy, seqset, list(range(s, min(n, s + chunk))), bin_size, rule, seed, record,
              int(lookahead), search) for s in range(0, n, chunk)]
     results: list[EpisodeResult] = []
-    ray_search = bool(ray_address and search and int(search.get("workers", 1)) > 1)
-    if ray_search:
-        # root-parallel search on Ray: the episodes run here, one at a time, and each
-        # decision's search workers are actors on the cluster (section 3.4)
-        from bpp3d.agents.vec import ray_init
-
-        ray_init(ray_address)
-        search = dict(search, ray=True)
-        jobs = [job[:-1] + (search,) for job in jobs]
-    if ray_address and not ray_search:
+    if ray_address:
         from bpp3d.agents.vec import ray_init
 
         ray = ray_init(ray_address)
+    if ray_address and not ray_search:
         task = ray.remote(num_cpus=1)(_run_chunk_ray)
         pol_ref, ss_ref = ray.put(policy), ray.put(seqset)
         refs = [task.remote(pol_ref, ss_ref, *job[2:]) for job in jobs]
