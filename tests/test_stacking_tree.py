@@ -10,7 +10,7 @@ from bpp3d.stability.stacking_tree import StackingTree, distribute
 
 from helpers import random_bin
 
-TREE = get_rule("stacking_tree")
+TREE = get_rule("stacking_tree:lp=0")  # the plain tree of section 3.2 (the default adds lp=2)
 CENTROID = get_rule("centroid")
 
 
@@ -176,8 +176,8 @@ def test_incremental_with_undo_equals_rebuild(seed, ops):
 
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.sampled_from([10, 20]),
-       st.sampled_from(["stacking_tree", "stacking_tree:tilt_deg=5",
-                        "stacking_tree:margin=0.3"]))
+       st.sampled_from(["stacking_tree:lp=0", "stacking_tree:lp=0,tilt_deg=5",
+                        "stacking_tree:lp=0,margin=0.3"]))
 def test_mask_iff_placement_keeps_stack_stable(seed, R, spec):
     rng = np.random.default_rng(seed)
     rule = get_rule(spec)
@@ -194,21 +194,49 @@ def test_mask_iff_placement_keeps_stack_stable(seed, R, spec):
         assert bool(m[o, x, y]) == c.tree.stable, (o, x, y)
 
 
-def test_tilt_margin_grows_with_height():
-    rule = get_rule("stacking_tree", tilt_deg=5)  # margin = tan 5° · (z + h/2) ≈ 0.087 per cell
+@pytest.mark.parametrize("lp", [0, 1, 2])
+def test_tilt_margin_grows_with_height(lp):
+    # margin = tan 5° · (z + h/2) ≈ 0.087 per cell, in the tree and in the LP that rescues
+    rule = get_rule("stacking_tree", tilt_deg=5, lp=lp)
     low, high = Bin(), Bin()
     low.place((3, 2, 1), 0, 0, 0)
     high.place((3, 2, 8), 0, 0, 0)
     # a 5-long item reaching 2 cells past its support: centroid 0.5 cell inside the edge
-    assert rule.feasible(low, (5, 2, 1), 0, 0, 0)       # centroid at height 1.5: margin 0.13
-    assert not rule.feasible(high, (5, 2, 1), 0, 0, 0)  # height 8.5: margin 0.74 > 0.5
+    for b, ok in ((low, True), (high, False)):  # centroid at height 1.5: margin 0.13; 8.5: 0.74
+        assert rule.feasible(b, (5, 2, 1), 0, 0, 0) == ok
+        assert rule.mask(b, (5, 2, 1))[0, 0, 0] == ok
     assert TREE.feasible(high, (5, 2, 1), 0, 0, 0)      # the paper's test accepts it
+
+
+def test_tilt_reaches_the_lp_rescue():
+    """A box the tree rejects under tilt (an item below tips by the lean) is not rescued by an
+    LP that ignores the lean: the LP shrinks each body's contacts by the same tilt margin."""
+    from bpp3d.stability.equilibrium import rescue
+
+    b = _scene(INDETERMINATE)
+    c = INDETERMINATE
+    t = get_rule("stacking_tree:lp=0").tree_of(b)
+    lps = [(c["o"], c["x"], c["y"])]
+    m = float(np.prod(c["item"]))
+    assert rescue(b, t, c["item"], lps, m, TREE.margin)[0]           # no lean: held
+    tilt = float(np.tan(np.radians(20)))
+    assert not rescue(b, t, c["item"], lps, m, TREE.margin, tilt=tilt)[0]  # 20°: the margins
+    # outgrow the contacts
+
+
+def test_stacking_tree_with_lp_is_the_default():
+    from bpp3d.env.env import OnlineBPPEnv
+    from bpp3d.stability.rules import StackingTreeRule
+
+    for r in (get_rule(), get_rule("stacking_tree"), OnlineBPPEnv().rule):
+        assert isinstance(r, StackingTreeRule) and r.name == "stacking_tree" and r.lp == 2
+        assert r.mu == 0 and r.margin == TREE.margin
 
 
 def test_rule_registered_and_env_runs():
     from bpp3d.env.env import OnlineBPPEnv
 
-    env = OnlineBPPEnv(stability="stacking_tree")
+    env = OnlineBPPEnv(stability="stacking_tree:lp=0")  # the plain tree keeps its own verdict
     obs, _ = env.reset(seed=0)
     term, rng = False, np.random.default_rng(0)
     while not term:
@@ -386,7 +414,7 @@ def _physics_holds(b, c) -> bool:
 
 @pytest.mark.parametrize("case, rejects, accepts", [
     # an indeterminate stack: the lever split fails it, a force distribution holds it
-    (INDETERMINATE, ["stacking_tree"], "stacking_tree:lp=2"),
+    (INDETERMINATE, ["stacking_tree:lp=0"], "stacking_tree"),
     # a frame: no vertical forces hold it, friction does (and 0.01 of it is too little)
     (FRAME, ["stacking_tree:lp=2", "stacking_tree:lp=2,mu=0.01"], "stacking_tree:lp=2,mu=0.25"),
 ])
@@ -417,6 +445,9 @@ def test_friction_lp_still_rejects_a_plain_overhang():
 
 def test_mu_needs_lp_2():
     with pytest.raises(ValueError, match="mu .friction. needs lp=2"):
-        get_rule("stacking_tree:mu=0.25")
+        get_rule("stacking_tree:lp=0,mu=0.25")
+    with pytest.raises(ValueError, match="mu .friction. needs lp=2"):
+        get_rule("stacking_tree:lp=1,mu=0.25")
+    assert get_rule("stacking_tree:mu=0.25").lp == 2  # the default
     with pytest.raises(ValueError, match="mu must be in"):
         get_rule("stacking_tree:lp=2,mu=-1")

@@ -108,7 +108,7 @@ def evaluate(
     dataset: str = typer.Option("rs", "--dataset", help="rs | cut1 | cut2 | FILE"),
     resolution: Optional[int] = typer.Option(
         None, "--resolution", help="bin R×R×R (default 10; a file's own bin size)"),
-    stability: str = typer.Option("centroid", "--stability", help="feasibility rule"),
+    stability: str = typer.Option("stacking_tree", "--stability", help="feasibility rule"),
     episodes: Optional[int] = typer.Option(None, "--episodes", min=1),
     seed: int = typer.Option(0, "--seed"),
     workers: int = typer.Option(1, "--workers", min=1),

@@ -36,8 +36,8 @@ def run_demo(episodes: int, out: Path) -> dict:
     best = best_policy()
     rows = {}
     for name in dict.fromkeys((best, "br", "dblf")):  # the model against the best heuristic
-        rows[name] = evaluate(name, ss, rule="centroid", episodes=episodes, record=True)
-    t = Table(title=f"RS 10×10×10, first {episodes} test sequences, centroid rule")
+        rows[name] = evaluate(name, ss, rule="stacking_tree", episodes=episodes, record=True)
+    t = Table(title=f"RS 10×10×10, first {episodes} test sequences, stacking_tree rule")
     for c in ("policy", "utilization", "items", "decision ms (median)"):
         t.add_column(c, justify="right")
     for name, r in rows.items():

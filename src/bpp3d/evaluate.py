@@ -134,7 +134,7 @@ def _run_chunk_ray(policy, seqset, *rest) -> list[EpisodeResult]:
     return _run_chunk((policy, seqset, *rest))
 
 
-def evaluate(policy: str, seqset, *, rule: str = "centroid", episodes: int | None = None,
+def evaluate(policy: str, seqset, *, rule: str = "stacking_tree", episodes: int | None = None,
              seed: int = 0, workers: int = 1, record: bool = False, progress=None,
              ray_address: str | None = None, lookahead: int = 1,
              search: dict | None = None, reorder: bool = False) -> dict:

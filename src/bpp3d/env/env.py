@@ -36,7 +36,7 @@ class OnlineBPPEnv(gym.Env):
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
 
     def __init__(self, bin_size=(10, 10, 10), sequences="rs", lookahead: int = 1,
-                 stability="centroid", reward_alpha: float = 10.0, reward_beta: float = 0.0,
+                 stability="stacking_tree", reward_alpha: float = 10.0, reward_beta: float = 0.0,
                  entrance: str = "+x", safe_lps: str = "feasible", nonunit: bool = False,
                  render_mode: str | None = None, resolution: int | None = None,
                  item_set: str = "125"):

@@ -132,7 +132,8 @@ class Planner:
             from bpp3d.stability.rules import StackingTreeRule
 
             self.rule_virtual = StackingTreeRule(mass_coef=mass_coef, margin=base.margin,
-                                                 tilt_deg=base.tilt_deg, cop=base.cop)
+                                                 tilt_deg=base.tilt_deg, cop=base.cop,
+                                                 lp=base.lp, mu=base.mu)
         else:
             self.rule_virtual = base
         self.mass_coef = float(mass_coef)

@@ -82,22 +82,32 @@ def _column(out, dirs, q, px, py, pz, R):
         out[5] = px * fy - py * fx
 
 
+@nb.njit(cache=True)
+def _body_margin(margin, tilt, z, h):
+    """How far a body's support contacts shrink: the rule's margin, or with ``tilt`` (tan of
+    the lean the stack must tolerate) ``tilt·(z + h/2)`` for a box off the floor — the
+    stacking tree's hull test for that box (``stacking_tree`` module docstring)."""
+    return max(margin, tilt * (z + 0.5 * h))
+
+
 def _load(R: int, m: float, cx: float, cy: float) -> tuple:
     """A body's right-hand side: what its contact forces must balance (its weight)."""
     return (m, m * cx, m * cy) if R == 3 else (0.0, 0.0, m, m * cy, -m * cx, 0.0)
 
 
 def equilibrium_exists(bin, tree, item, o: int, x: int, y: int, mass: float,
-                       margin: float, whole: bool = False, mu: float = 0.0) -> bool:
+                       margin: float, whole: bool = False, mu: float = 0.0,
+                       tilt: float = 0.0) -> bool:
     """Whether the placement of ``item`` (mass ``mass``) at LP ``(x, y)`` admits a static
     equilibrium of compressive contact forces (see the module docstring). Friction (``mu``)
-    only with ``whole``: one fresh :class:`WholeBinEquilibrium` solve."""
+    only with ``whole``: one fresh :class:`WholeBinEquilibrium` solve. ``tilt`` shrinks each
+    body's support contacts as :func:`_body_margin` says."""
     from scipy.optimize import linprog
 
     if mu > 0:
         if not whole:
             raise ValueError("friction needs the whole-bin LP (whole=True)")
-        return WholeBinEquilibrium(bin, tree, margin, mu).exists(item, o, x, y, mass)
+        return WholeBinEquilibrium(bin, tree, margin, mu, tilt).exists(item, o, x, y, mass)
 
     n = bin.n
     boxes = bin.boxes
@@ -148,8 +158,15 @@ def equilibrium_exists(bin, tree, item, o: int, x: int, y: int, mass: float,
                 rhs[r] += tree.e_F[e]
                 rhs[r + 1] += tree.e_Q[e, 0]
                 rhs[r + 2] += tree.e_Q[e, 1]
+    h_new = oriented(item, o)[2]
     for c, (u, d, rect) in enumerate(edges):
-        pts = _corners(rect, margin)
+        if u == n:
+            mu_ = _body_margin(margin, tilt, float(z), float(h_new))
+        elif d >= 0:
+            mu_ = _body_margin(margin, tilt, float(boxes[u, 2]), float(boxes[u, 5]))
+        else:  # the floor: the tree tests no hull there
+            mu_ = margin
+        pts = _corners(rect, mu_)
         cols = slice(4 * c, 4 * c + 4)
         r = row[u]  # the support pushes the upper body up ...
         A[r, cols] += 1.0
@@ -176,58 +193,155 @@ def _sup_rows(bin, item, o: int, x: int, y: int):
     return sup[:k].copy(), rects[:k].copy(), z, a, b
 
 
+@nb.njit(cache=True)
+def _base_system(boxes, n, bmass, e_start, e_cnt, e_dst, e_rect, margin, tilt, dirs, R):
+    """The bin's part of the whole-bin LP: ``A`` (R·(n + 1) rows, the new item's last and
+    left zero; one column per support corner × force direction, corners shrunk by
+    :func:`_body_margin`) and the loads ``b``."""
+    nd = dirs.shape[0]
+    n_cols = 0
+    for i in range(n):
+        n_cols += 4 * nd * (1 if boxes[i, 2] == 0 else e_cnt[i])
+    A = np.zeros((R * (n + 1), n_cols))
+    b = np.zeros(R * (n + 1))
+    pts = np.empty((4, 2))
+    v = np.empty(6)
+    c = 0
+    for i in range(n):
+        floor = boxes[i, 2] == 0
+        mi = _body_margin(margin, tilt, float(boxes[i, 2]), float(boxes[i, 5]))
+        for e in range(1 if floor else e_cnt[i]):
+            if floor:
+                d = -1
+                _add_corners(pts, 0, boxes[i, 0], boxes[i, 1], boxes[i, 0] + boxes[i, 3],
+                             boxes[i, 1] + boxes[i, 4], margin)
+            else:
+                g = e_start[i] + e
+                d = e_dst[g]
+                _add_corners(pts, 0, e_rect[g, 0], e_rect[g, 1], e_rect[g, 2], e_rect[g, 3], mi)
+            for k in range(4):
+                for q in range(nd):
+                    _column(v, dirs, q, pts[k, 0], pts[k, 1], float(boxes[i, 2]), R)
+                    for r in range(R):
+                        A[R * i + r, c] += v[r]
+                        if d >= 0:
+                            A[R * d + r, c] -= v[r]
+                    c += 1
+        m = bmass[i]
+        cx, cy = boxes[i, 0] + 0.5 * boxes[i, 3], boxes[i, 1] + 0.5 * boxes[i, 4]
+        if R == 3:
+            b[3 * i], b[3 * i + 1], b[3 * i + 2] = m, m * cx, m * cy
+        else:
+            b[6 * i + 2], b[6 * i + 3], b[6 * i + 4] = m, m * cy, -m * cx
+    return A, b
+
+
+@nb.njit(cache=True)
+def _item_columns(n, sup, rects, k, z, margin, dirs, R):
+    """The new item's columns (body n, pushing down on ``sup[e]``) for its k contacts."""
+    nd = dirs.shape[0]
+    cols = np.zeros((R * (n + 1), nd * 4 * k))
+    pts = np.empty((4, 2))
+    v = np.empty(6)
+    for e in range(k):
+        _add_corners(pts, 0, rects[e, 0], rects[e, 1], rects[e, 2], rects[e, 3], margin)
+        d = sup[e]
+        for c in range(4):
+            for q in range(nd):
+                j = nd * (4 * e + c) + q
+                _column(v, dirs, q, pts[c, 0], pts[c, 1], float(z), R)
+                for r in range(R):
+                    cols[R * n + r, j] = v[r]
+                    cols[R * d + r, j] -= v[r]
+    return cols
+
+
+@nb.njit(cache=True)
+def _csc(A):
+    """``A``'s nonzeros column by column: (start, row index, value), HiGHS's colwise format."""
+    nr, nc = A.shape
+    start = np.zeros(nc + 1, dtype=np.int32)
+    for j in range(nc):
+        c = 0
+        for i in range(nr):
+            if A[i, j] != 0.0:
+                c += 1
+        start[j + 1] = start[j] + c
+    index = np.empty(start[nc], dtype=np.int32)
+    value = np.empty(start[nc])
+    k = 0
+    for j in range(nc):
+        for i in range(nr):
+            if A[i, j] != 0.0:
+                index[k] = i
+                value[k] = A[i, j]
+                k += 1
+    return start, index, value
+
+
+try:  # the HiGHS binding scipy ships (scipy ≥ 1.15): no linprog overhead, Farkas rays
+    from scipy.optimize._highspy import _core as _highs
+except ImportError:  # pragma: no cover - older scipy: linprog's phase 1 below
+    _highs = None
+
+
+def _highs_feasible(A: np.ndarray, rhs: np.ndarray, tol: float):
+    """``(feasible, y)`` for {A f = rhs, f ≥ 0} by a direct HiGHS call: ``y`` a verified
+    Farkas certificate (Aᵀy ≤ tol, rhsᵀy > 0) when infeasible, else None. ``feasible`` is
+    None when HiGHS settles neither (the caller falls back to linprog)."""
+    scale = max(1.0, float(np.abs(rhs).max()))
+    b = rhs / scale
+    nr, nc = A.shape
+    h = _highs._Highs()
+    h.setOptionValue("output_flag", False)
+    h.setOptionValue("presolve", "off")  # 2× faster on these small dense systems
+    lp = _highs.HighsLp()
+    lp.num_col_, lp.num_row_ = nc, nr
+    lp.col_cost_ = np.zeros(nc)
+    lp.col_lower_ = np.zeros(nc)
+    lp.col_upper_ = np.full(nc, _highs.kHighsInf)
+    lp.row_lower_ = lp.row_upper_ = b
+    mat = lp.a_matrix_
+    mat.format_ = _highs.MatrixFormat.kColwise
+    mat.num_col_, mat.num_row_ = nc, nr
+    mat.start_, mat.index_, mat.value_ = _csc(A)
+    h.passModel(lp)
+    h.run()
+    status = h.getModelStatus()
+    if status == _highs.HighsModelStatus.kOptimal:
+        return True, None
+    if status == _highs.HighsModelStatus.kInfeasible:
+        ray = h.getDualRay()
+        if ray[1]:
+            y = np.asarray(ray[-1], dtype=float)
+            for yv in (y, -y):
+                if (yv @ A).max() <= tol and rhs @ yv > 1e-7:
+                    return False, yv
+    return None, None
+
+
 class WholeBinEquilibrium:
     """``equilibrium_exists(..., whole=True)`` for many LPs of one bin state (see the module
     docstring): the bin's columns built once, collapse certificates reused. ``mu`` > 0 adds
-    friction (module docstring)."""
+    friction (module docstring); ``tilt`` as in :func:`_body_margin`."""
 
     TOL = 1e-9
 
-    def __init__(self, bin, tree, margin: float, mu: float = 0.0):
-        n = bin.n
-        boxes = bin.boxes
-        self.bin, self.margin, self.n, self.mu = bin, float(margin), n, float(mu)
+    def __init__(self, bin, tree, margin: float, mu: float = 0.0, tilt: float = 0.0):
+        self.bin, self.margin, self.n, self.mu = bin, float(margin), bin.n, float(mu)
+        self.tilt = float(tilt)
         self.R, self.dirs = _rows(mu), _pyramid(mu)
-        R, nd = self.R, len(self.dirs)
-        cols = []  # (upper body, lower body, column rows)
-        v = np.empty(6)
-        for i in range(n):
-            if boxes[i, 2] == 0:
-                bx = boxes[i]
-                edges = [(-1, (bx[0], bx[1], bx[0] + bx[3], bx[1] + bx[4]))]
-            else:
-                edges = [(j, r) for j, r, _ in tree.supports(i)]
-            for j, r in edges:
-                for p in _corners(r, margin):
-                    for q in range(nd):
-                        _column(v, self.dirs, q, p[0], p[1], float(boxes[i, 2]), R)
-                        cols.append((i, j, v[:R].copy()))
-        m = R * (n + 1)
-        A = np.zeros((m, len(cols)))
-        for c, (u, d, col) in enumerate(cols):
-            A[R * u:R * u + R, c] += col
-            if d >= 0:
-                A[R * d:R * d + R, c] -= col
-        b = np.zeros(m)
-        for i in range(n):
-            cx, cy = boxes[i, 0] + 0.5 * boxes[i, 3], boxes[i, 1] + 0.5 * boxes[i, 4]
-            b[R * i:R * i + R] = _load(R, float(bin.mass[i]), cx, cy)
-        self.A_base, self.b_base = A, b
+        self.A_base, self.b_base = _base_system(
+            bin.boxes, bin.n, np.asarray(bin.mass, dtype=np.float64), tree.e_start, tree.e_cnt,
+            tree.e_dst, tree.e_rect, self.margin, self.tilt, self.dirs, self.R)
         self.certs: list[np.ndarray] = []
         self.lp_solves = 0
 
-    def _new_columns(self, sup, rects, z) -> np.ndarray:
-        n, R, nd = self.n, self.R, len(self.dirs)
-        cols = np.zeros((R * (n + 1), nd * 4 * len(sup)))
-        v = np.empty(6)
-        for e, (d, r) in enumerate(zip(sup, rects)):
-            for k, p in enumerate(_corners(r, self.margin)):
-                for q in range(nd):
-                    c = nd * (4 * e + k) + q
-                    _column(v, self.dirs, q, p[0], p[1], float(z), R)
-                    cols[R * n:R * n + R, c] = v[:R]
-                    cols[R * int(d):R * int(d) + R, c] -= v[:R]
-        return cols
+    def _new_columns(self, sup, rects, z, h) -> np.ndarray:
+        return _item_columns(self.n, np.asarray(sup, dtype=np.int64),
+                             np.asarray(rects, dtype=np.float64).reshape(-1, 4), len(sup),
+                             int(z), _body_margin(self.margin, self.tilt, float(z), float(h)),
+                             self.dirs, self.R)
 
     def exists(self, item, o: int, x: int, y: int, mass: float) -> bool:
         sup, rects, z, a, b = _sup_rows(self.bin, item, o, x, y)
@@ -236,21 +350,27 @@ class WholeBinEquilibrium:
         if len(sup) == 0:
             return False
         n, R = self.n, self.R
-        cols = self._new_columns(sup, rects, z)
+        cols = self._new_columns(sup, rects, z, oriented(item, o)[2])
         bn = np.array(_load(R, float(mass), x + 0.5 * a, y + 0.5 * b))  # the new item's
         for yv in self.certs:  # a stored collapse motion that still opens this LP's contacts
             if (yv @ cols).max() <= self.TOL and self.b_base @ yv + bn @ yv[R * n:] > 1e-7:
                 return False
-        from scipy.optimize import linprog
-
         A = np.hstack([self.A_base, cols])
         rhs = self.b_base.copy()
         rhs[R * n:] = bn
+        self.lp_solves += 1
+        if _highs is not None:
+            ok, yv = _highs_feasible(A, rhs, self.TOL)
+            if ok is not None:
+                if yv is not None:
+                    self.certs.append(yv)
+                return ok
+        from scipy.optimize import linprog
+
         m = len(rhs)
         # phase 1: min Σ(s⁺ + s⁻) s.t. A f + s⁺ − s⁻ = b; its duals are the certificate
         A1 = np.hstack([A, np.eye(m), -np.eye(m)])
         c1 = np.concatenate([np.zeros(A.shape[1]), np.ones(2 * m)])
-        self.lp_solves += 1
         res = linprog(c1, A_eq=A1, b_eq=rhs, bounds=(0, None), method="highs")
         if res.status != 0:  # pragma: no cover - phase 1 is always feasible and bounded
             return False
@@ -264,8 +384,8 @@ class WholeBinEquilibrium:
 
 
 @nb.njit(cache=True)
-def _certified(lps, dims, z_at, mass, margin, boxes, n, order, tops, cert, cert_b, tol,
-               dirs, R, out):
+def _certified(lps, dims, z_at, mass, margin, tilt, h, boxes, n, order, tops, cert, cert_b,
+               tol, dirs, R, out):
     """``out[i] = True`` where the collapse certificate ``cert`` (with ``cert_b`` = its dot
     with the bin's loads) proves LP ``lps[i] = (o, x, y)`` infeasible: every column of the new
     item's contacts (corner × force direction ``dirs``, R rows per body) satisfies
@@ -288,8 +408,9 @@ def _certified(lps, dims, z_at, mass, margin, boxes, n, order, tops, cert, cert_
             continue
         k = K.contact_rects(x, y, a, b, z_at[i], boxes, n, order, tops, sup, rects)
         ok = k > 0
+        mi = _body_margin(margin, tilt, float(z_at[i]), float(h))
         for e in range(k):
-            _add_corners(pts, 0, rects[e, 0], rects[e, 1], rects[e, 2], rects[e, 3], margin)
+            _add_corners(pts, 0, rects[e, 0], rects[e, 1], rects[e, 2], rects[e, 3], mi)
             d = sup[e]
             for c in range(4):
                 for q in range(dirs.shape[0]):
@@ -419,18 +540,23 @@ def _group_collapse(lps, dims, z_at, mass, margin, boxes, n, bmass, e_start, e_c
 
 
 def rescue(bin, tree, item, lps: np.ndarray, mass: float, margin: float,
-           mu: float = 0.0) -> np.ndarray:
+           mu: float = 0.0, z: np.ndarray | None = None, tilt: float = 0.0) -> np.ndarray:
     """For LPs (rows ``(o, x, y)``) the tree rejected, whether a whole-bin equilibrium exists
     (``equilibrium_exists(..., whole=True)`` for each, via :class:`WholeBinEquilibrium`: each
     new collapse certificate is tried on every LP still open before HiGHS runs again), with
-    friction coefficient ``mu`` (0: vertical forces only)."""
+    friction coefficient ``mu`` (0: vertical forces only). ``z``: the LPs' resting heights
+    where the caller has them (a mask's ``z_out``), else computed here; ``tilt`` as in
+    :func:`_body_margin` (the rigid-group test keeps the plain margin: a group that tips past
+    the larger hull tips past the smaller too)."""
     lps = np.asarray(lps, dtype=np.int64).reshape(-1, 3)
     res = np.zeros(len(lps), dtype=bool)
     if len(lps) == 0:
         return res
     l, w = int(item[0]), int(item[1])
     dims = np.array([[l, w], [w, l]], dtype=np.int64)
-    z = np.array([bin.z_at(x, y, dims[o, 0], dims[o, 1]) for o, x, y in lps], dtype=np.int64)
+    if z is None:
+        z = [bin.z_at(x, y, dims[o, 0], dims[o, 1]) for o, x, y in lps]
+    z = np.asarray(z, dtype=np.int64)
     order, tops = K.sorted_tops(bin.boxes, bin.n)
     settled = np.zeros(len(lps), dtype=bool)
     _group_collapse(lps, dims, z, float(mass), float(margin), bin.boxes, bin.n,
@@ -441,12 +567,13 @@ def rescue(bin, tree, item, lps: np.ndarray, mass: float, margin: float,
         if settled[i]:
             continue
         if eq is None:
-            eq = WholeBinEquilibrium(bin, tree, margin, mu)
+            eq = WholeBinEquilibrium(bin, tree, margin, mu, tilt)
         o, x, y = (int(v) for v in lps[i])
         before = len(eq.certs)
         res[i] = eq.exists(item, o, x, y, mass)
         settled[i] = True
         for yv in eq.certs[before:]:
-            _certified(lps, dims, z, float(mass), float(margin), bin.boxes, bin.n, order, tops,
-                       yv, float(eq.b_base @ yv), eq.TOL, eq.dirs, eq.R, settled)
+            _certified(lps, dims, z, float(mass), float(margin), float(tilt), float(item[2]),
+                       bin.boxes, bin.n, order, tops, yv, float(eq.b_base @ yv), eq.TOL,
+                       eq.dirs, eq.R, settled)
     return res

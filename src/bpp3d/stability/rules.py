@@ -110,12 +110,13 @@ class StackingTreeRule(KernelRule):
     test) and ``tilt_deg`` (a lean the stack beneath must tolerate) make the hull test
     stricter. ``cop=0`` applies support forces at the contact centres instead of where they
     keep each group's moment balance (see ``stacking_tree.load_points``). ``lp`` gives the LPs
-    the tree rejects a second chance (``bpp3d.stability.equilibrium``); ``mu`` (with ``lp=2``)
-    lets its contact forces carry friction.
+    the tree rejects a second chance (``bpp3d.stability.equilibrium``): by default (``lp=2``)
+    they are feasible when the whole bin admits a static equilibrium; ``lp=0`` is the plain
+    tree. ``mu`` (with ``lp=2``) lets the LP's contact forces carry friction.
     """
 
     def __init__(self, mass_coef: float = 1.0, margin: float = TREE_MARGIN,
-                 tilt_deg: float = 0.0, cop: bool = True, lp: int = 0, mu: float = 0.0):
+                 tilt_deg: float = 0.0, cop: bool = True, lp: int = 2, mu: float = 0.0):
         if margin < 0:
             raise ValueError(f"margin must be ≥ 0, got {margin}")
         if not 0 <= tilt_deg < 45:
@@ -132,9 +133,10 @@ class StackingTreeRule(KernelRule):
         self.tilt_deg = float(tilt_deg)
         self.tilt = float(np.tan(np.radians(tilt_deg)))
         self.cop = bool(cop)
-        # lp: LPs the tree rejects get a second chance, a static-equilibrium LP over the stack
-        # beneath (bpp3d.stability.equilibrium); ~1 ms each, so off by default
-        self.lp = int(lp)  # 1: the stack under the new item; 2: every box of the bin
+        # lp: LPs the tree rejects get a second chance, a static-equilibrium LP (bpp3d.stability.
+        # equilibrium). 2 (default): every box of the bin a body — the rule that meets the
+        # physics-accuracy target; 1: the stack under the new item; 0: the plain tree
+        self.lp = int(lp)
         self.mu = float(mu)
 
     def tree_of(self, bin: Bin):
@@ -173,13 +175,13 @@ class StackingTreeRule(KernelRule):
             if l == w:
                 lps = lps[lps[:, 0] == 0]
             if self.lp == 2:
-                for (o, x, y), ok in zip(lps, rescue(bin, t, item, lps, m, self.margin,
-                                                     self.mu)):
-                    out[o, x, y] = ok
+                z = z_out[lps[:, 0], lps[:, 1], lps[:, 2]]
+                out[lps[:, 0], lps[:, 1], lps[:, 2]] = rescue(bin, t, item, lps, m, self.margin,
+                                                              self.mu, z, self.tilt)
             else:
                 for o, x, y in lps:
                     out[o, x, y] = equilibrium_exists(bin, t, item, int(o), int(x), int(y), m,
-                                                      self.margin)
+                                                      self.margin, tilt=self.tilt)
             if l == w:
                 out[1] = out[0]
         return out
@@ -205,11 +207,12 @@ class StackingTreeRule(KernelRule):
             from bpp3d.stability.equilibrium import rescue
 
             return bool(rescue(bin, t, item, [(o, x, y)], m * self.mass_coef, self.margin,
-                               self.mu)[0])
+                               self.mu, tilt=self.tilt)[0])
         if not one[x, y] and self.lp == 1:
             from bpp3d.stability.equilibrium import equilibrium_exists
 
-            return equilibrium_exists(bin, t, item, o, x, y, m * self.mass_coef, self.margin)
+            return equilibrium_exists(bin, t, item, o, x, y, m * self.mass_coef, self.margin,
+                                      tilt=self.tilt)
         return bool(one[x, y])
 
 
@@ -279,7 +282,7 @@ def _physics_rule(**options) -> Rule:
 
 RULES["physics"] = _physics_rule
 
-DEFAULT_RULE = "centroid"
+DEFAULT_RULE = "stacking_tree"
 
 
 def register_rule(name: str, factory: Callable[..., Rule]) -> None:
