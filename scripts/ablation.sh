@@ -8,7 +8,10 @@
 # the trunk's map is pooled 2×2 (--pool 2): without it its Linear layer has 10,000 inputs and
 # a K-FAC step costs 2.6 s, and 35 s every 10th (the 10,001² factor's inverse; idle machine,
 # scripts/kfac_cost.py 50 1).
+# STABILITY: the rule (default stacking_tree:lp=0, the plain tree its RESULTS rows ran under;
+# plain stacking_tree has meant the tree with the LP rescue, lp=2, since session 10)
 set -euo pipefail
+rule=${STABILITY:-stacking_tree:lp=0}
 steps=${1:-150000}
 out=${2:-runs/ablation}
 shift 2 || true
@@ -36,7 +39,7 @@ for v in $variants; do
     resume=""
     [ -f "$out/$v/checkpoint.pt" ] && resume="--resume"
     # shellcheck disable=SC2086
-    "$bpp3d" train --algo acktr --steps "$steps" --eval-every $((steps / 3)) $flags $resume \
+    "$bpp3d" train --algo acktr --stability "$rule" --steps "$steps" --eval-every $((steps / 3)) $flags $resume \
       --out "$out/$v" >> "$out/$v.log" 2>&1
     touch "$out/$v.done"
     rmdir "$out/$v.lock"
@@ -44,6 +47,6 @@ for v in $variants; do
   # the best checkpoint (by held-out utilization) on the 2000 RS test sequences
   if [ -f "$out/$v.done" ] && [ ! -f "$out/$v.test.json" ]; then
     "$bpp3d" evaluate --policy "$out/$v/best.pt" --dataset rs --resolution "$res" \
-      --stability stacking_tree --json "$out/$v.test.json" > /dev/null
+      --stability "$rule" --json "$out/$v.test.json" > /dev/null
   fi
 done

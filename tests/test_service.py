@@ -439,8 +439,8 @@ def test_rounded_support_model_carries_at_the_rounded_level():
 
 def test_tree_margin_is_a_length_on_every_grid():
     svc = PlanningService()
-    assert svc.rules_for(10.0)[0].margin == pytest.approx(0.05)  # 5 mm on 10 cm cells
-    assert svc.rules_for(1.0)[0].margin == pytest.approx(0.5)    # 5 mm on 1 cm cells
+    assert svc.rules_for(10.0)[0].margin == pytest.approx(0.06)  # 6 mm on 10 cm cells
+    assert svc.rules_for(1.0)[0].margin == pytest.approx(0.6)    # 6 mm on 1 cm cells
     assert PlanningService(stability="stacking_tree:margin=0.2").rules_for(1.0)[0].margin == 0.2
 
 

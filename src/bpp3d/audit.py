@@ -59,12 +59,17 @@ def packing_audit(rule: str, policy: str, seqset, episodes: int, checker, seed: 
     }
 
 
+# The rule the random reachable states are packed under: the plain tree, as for every stored
+# draw (so a seed reproduces its draw), independent of the rules under audit.
+_STATES_RULE = "stacking_tree:lp=0"
+
+
 def estimator_time_us(rule: str, seqset, states: int = 20, seed: int = 0) -> dict:
     """Median µs for the rule's full mask of one item (all 2·L·W LPs) on packed states."""
     bin_size = tuple(int(v) for v in seqset.bin_size)
     r = get_rule(rule)
     rng = np.random.default_rng(seed)
-    env = OnlineBPPEnv(bin_size=bin_size, stability="stacking_tree")
+    env = OnlineBPPEnv(bin_size=bin_size, stability=_STATES_RULE)
     pol = get_policy("dblf")
     ts = []
     for i in range(states):
@@ -94,7 +99,7 @@ def sample_candidates(seqset, n_samples: int, checker, rules, seed: int = 0,
     """Physics-labelled candidate LPs on random reachable states; every rule's verdicts."""
     bin_size = tuple(int(v) for v in seqset.bin_size)
     rng = np.random.default_rng(seed)
-    env = OnlineBPPEnv(bin_size=bin_size, stability="stacking_tree")
+    env = OnlineBPPEnv(bin_size=bin_size, stability=_STATES_RULE)
     rule_objs = {name: get_rule(name) for name in rules}
     none = get_rule("none")
     labels, verdicts, label_ms, skipped = [], {name: [] for name in rules}, [], 0

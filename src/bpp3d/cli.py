@@ -246,6 +246,7 @@ def bench_service(
     clients: int = typer.Option(20, "--clients", min=1),
     seconds: float = typer.Option(10.0, "--seconds", min=1.0),
     no_journal: bool = typer.Option(False, "--no-journal"),
+    stability: str = typer.Option("stacking_tree", "--stability", help="the server's rule"),
     json_out: Optional[Path] = typer.Option(None, "--json"),
 ):
     """Load test of the planning service: decisions/s and latency over loopback TCP, against
@@ -256,7 +257,11 @@ def bench_service(
         _out(json_out)
         if resolution <= 0 or 100 % resolution:
             raise UserError(f"--resolution must divide 100, got {resolution}")
-        r = loadtest.run(policy, resolution, clients, seconds, not no_journal)
+        from bpp3d.stability.rules import get_rule
+
+        get_rule(stability)  # a bad name fails here, not in the server
+        r = loadtest.run(policy, resolution, clients, seconds, not no_journal,
+                         stability=stability)
         lat, b = r["latency_ms"], r["baseline_in_process_ms"]
         if lat is None:
             raise UserError(f"no decision came back: {r['errors'][:1]}")

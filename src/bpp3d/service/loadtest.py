@@ -65,11 +65,12 @@ def _client_loop(port, resolution, seed, stop, lat, counts, errors, token=None):
             c.call("close", pallet=pid)
 
 
-def _baseline(policy: str, resolution: int, decisions: int, seed: int = 123) -> list[float]:
+def _baseline(policy: str, resolution: int, decisions: int, seed: int = 123,
+              stability: str = "stacking_tree") -> list[float]:
     """In-process decision times (ms): PlanningService.handle on dicts, same item stream."""
     from bpp3d.service.server import PlanningService
 
-    svc = PlanningService(policy)
+    svc = PlanningService(policy, stability)
     svc.warm_up()
     cell = 100.0 / resolution
     out, n, pid = [], 0, None
@@ -94,9 +95,11 @@ def _baseline(policy: str, resolution: int, decisions: int, seed: int = 123) -> 
 
 
 def run(policy: str = "bph", resolution: int = 10, clients: int = 20, seconds: float = 10.0,
-        journal: bool = True, baseline_decisions: int = 300) -> dict:
+        journal: bool = True, baseline_decisions: int = 300,
+        stability: str = "stacking_tree") -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        args = [sys.executable, "-m", "bpp3d.cli", "serve", "--port", "0", "--policy", policy]
+        args = [sys.executable, "-m", "bpp3d.cli", "serve", "--port", "0", "--policy", policy,
+                "--stability", stability]
         if journal:
             args += ["--journal", str(Path(tmp) / "journal.db")]
         proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -125,7 +128,7 @@ def run(policy: str = "bph", resolution: int = 10, clients: int = 20, seconds: f
             proc.terminate()
             proc.wait(30)
     lat = np.concatenate([np.asarray(v) for v in lats if v]) if any(lats) else np.zeros(0)
-    base = np.asarray(_baseline(policy, resolution, baseline_decisions))
+    base = np.asarray(_baseline(policy, resolution, baseline_decisions, stability=stability))
     n = int(sum(c[0] for c in counts))
     return {
         "policy": policy, "resolution": resolution, "clients": clients, "seconds": wall,

@@ -16,10 +16,11 @@ import sys
 
 from bpp3d.service.journal import Journal, JournalError
 from bpp3d.service.pallet import Pallet, PalletError, PalletSpec, _vec3
+from bpp3d.stability.rules import TREE_MARGIN
 
 MAX_LINE = 64 * 1024          # bytes per request line, newline excluded
 MAX_ID = 128                  # characters of a pallet id
-EDGE_CM = 0.5                 # a carton's rounded edge: the stacking tree's hull margin
+EDGE_CM = 10.0 * TREE_MARGIN  # the stacking tree's hull margin as a length (on 10 cm cells)
 OPS = ("hello", "open", "plan", "place", "status", "close", "list")
 
 
@@ -94,8 +95,8 @@ class PlanningService:
 
     def rules_for(self, cell_cm: float) -> tuple:
         """(rule, search) for a grid of ``cell_cm`` cells. The stacking tree's hull margin is
-        a length — the 5 mm rounded edge of a carton (0.05 cell at 10 cm) — so unless the
-        rule name sets it, it is scaled to the grid: 0.5 cell at 1 cm."""
+        a length — 6 mm, a carton's 5 mm rounded edge and 1 mm for the drop (0.06 cell at
+        10 cm) — so unless the rule name sets it, it is scaled to the grid: 0.6 cell at 1 cm."""
         from bpp3d.stability.rules import StackingTreeRule, get_rule
 
         key = float(cell_cm)
