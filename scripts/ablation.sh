@@ -8,10 +8,11 @@
 # the trunk's map is pooled 2×2 (--pool 2): without it its Linear layer has 10,000 inputs and
 # a K-FAC step costs 2.6 s, and 35 s every 10th (the 10,001² factor's inverse; idle machine,
 # scripts/kfac_cost.py 50 1).
-# STABILITY: the rule (default stacking_tree:lp=0, the plain tree its RESULTS rows ran under;
+# STABILITY: the rule (default stacking_tree:lp=0,margin=0.05, the plain tree with the
+# 0.05-cell margin its RESULTS rows ran under;
 # plain stacking_tree has meant the tree with the LP rescue, lp=2, since session 10)
 set -euo pipefail
-rule=${STABILITY:-stacking_tree:lp=0}
+rule=${STABILITY:-stacking_tree:lp=0,margin=0.05}
 steps=${1:-150000}
 out=${2:-runs/ablation}
 shift 2 || true

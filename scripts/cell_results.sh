@@ -6,12 +6,13 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 POLICY=${1:-br}; TAG=${2:-br}; GRIDS=${3:-"10 100"}; EP=${4:-50}
-# STABILITY: the server's rule, default stacking_tree:lp=0 (the plain tree the RESULTS rows ran
-# under; plain stacking_tree has meant lp=2 since session 10)
+# STABILITY / EDGE_CM: the server's rule and hull margin as a length, default stacking_tree:lp=0
+# and 0.5 cm (the plain tree and 5 mm edge the RESULTS rows ran under; plain stacking_tree has
+# meant lp=2, with a 6 mm edge, since session 10)
 SERVE_ARGS=${SERVE_ARGS:-}; NONUNIT=${NONUNIT:-"unit nonunit"}
 OUT=${OUT:-runs/cell}; mkdir -p "$OUT"
 BIN=.venv/bin/bpp3d
-$BIN serve --policy "$POLICY" --search none --port 0 --stability "${STABILITY:-stacking_tree:lp=0}" $SERVE_ARGS > "$OUT/server-$TAG.port" 2> "$OUT/server-$TAG.log" &
+$BIN serve --policy "$POLICY" --search none --port 0 --stability "${STABILITY:-stacking_tree:lp=0}" --edge-cm "${EDGE_CM:-0.5}" $SERVE_ARGS > "$OUT/server-$TAG.port" 2> "$OUT/server-$TAG.log" &
 SRV=$!
 trap 'kill $SRV 2>/dev/null || true' EXIT
 for _ in $(seq 100); do grep -q listening "$OUT/server-$TAG.port" && break; sleep 0.5; done

@@ -6,7 +6,7 @@ The held-out set is the first N of `datasets.generate(DATASET, N, R, 10_000 + SE
 is what a run with the default --eval-episodes sees), disjoint from the test sets, so a
 checkpoint can be picked on it before the one test-set evaluation. Each policy's figure is
 followed by its mean paired difference to the first policy, with its standard error.
-The rule is $STABILITY, default `stacking_tree:lp=0`: the plain tree the training runs in
+The rule is $STABILITY, default `stacking_tree:lp=0,margin=0.05`: the plain tree the training runs in
 docs/RESULTS.md used (plain `stacking_tree` has meant lp=2 since session 10).
 """
 
@@ -32,7 +32,7 @@ def main(argv):
     val = datasets.generate(kind, n, res, 10_000 + seed, nonunit=nonunit)
     base = None
     for p in policies:
-        r = evaluate(p, val, rule=os.environ.get("STABILITY", "stacking_tree:lp=0"))
+        r = evaluate(p, val, rule=os.environ.get("STABILITY", "stacking_tree:lp=0,margin=0.05"))
         u = 100 * np.array([e.utilization for e in r["episodes"]])
         base = u if base is None else base
         d = u - base

@@ -2,7 +2,7 @@
 """MLP vs spatial heads at imitating a teacher on the same demonstrations (docs/RESULTS.md,
 "Agent"): scripts/imitation_heads.py [EPISODES] [EPOCHS] [TEACHER]
 
-Collects EPISODES teacher episodes (RS, 10×10, `stacking_tree:lp=0`, 16 envs, seed 123), fits a
+Collects EPISODES teacher episodes (RS, 10×10, `stacking_tree:lp=0,margin=0.05`, 16 envs, seed 123), fits a
 fresh network with each kind of head for EPOCHS epochs (same seed) and prints the last epoch's
 negative log-likelihood and teacher agreement, and the greedy policy's utilization on the 100
 held-out sequences the training runs evaluate on.
@@ -24,7 +24,7 @@ epochs = int(sys.argv[2]) if len(sys.argv) > 2 else 5
 teacher = sys.argv[3] if len(sys.argv) > 3 else "br"
 torch.set_num_threads(1)
 R = 10
-envs = BatchEnv(16, seed=123, bin_size=(R, R, R), sequences="rs", stability="stacking_tree:lp=0",
+envs = BatchEnv(16, seed=123, bin_size=(R, R, R), sequences="rs", stability="stacking_tree:lp=0,margin=0.05",
                 reward_beta=0.1, entrance="+x", safe_lps="feasible")
 demos = imitation.collect(envs, get_policy(teacher), episodes)
 val = datasets.generate("rs", 100, R, 10_000)

@@ -3,7 +3,8 @@
 # (the node-sampling rows on the first N/2).
 # Usage: scripts/lookahead.sh MODEL [EPISODES] [OUTDIR]   then   scripts/lookahead_table.py OUTDIR
 # BATCH (default 1: serial UCT, as the rows in RESULTS were run) sets --search-batch.
-# STABILITY: the rule (default stacking_tree:lp=0, the plain tree its RESULTS rows ran under;
+# STABILITY: the rule (default stacking_tree:lp=0,margin=0.05, the plain tree with the
+# 0.05-cell margin its RESULTS rows ran under;
 # plain stacking_tree has meant the tree with the LP rescue, lp=2, since session 10)
 set -euo pipefail
 model=$1
@@ -14,7 +15,7 @@ mkdir -p "$out"
 ev() {  # name, episodes, then evaluate options
   local name=$1 eps=$2; shift 2
   [ -f "$out/$name.json" ] && return 0
-  "$bpp3d" evaluate --policy "$model" --dataset rs --resolution 10 --stability "${STABILITY:-stacking_tree:lp=0}" \
+  "$bpp3d" evaluate --policy "$model" --dataset rs --resolution 10 --stability "${STABILITY:-stacking_tree:lp=0,margin=0.05}" \
     --episodes "$eps" --json "$out/$name.json" --search-batch "${BATCH:-1}" "$@" > /dev/null
 }
 ev k1 "$n"

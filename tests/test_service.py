@@ -442,6 +442,9 @@ def test_tree_margin_is_a_length_on_every_grid():
     assert svc.rules_for(10.0)[0].margin == pytest.approx(0.06)  # 6 mm on 10 cm cells
     assert svc.rules_for(1.0)[0].margin == pytest.approx(0.6)    # 6 mm on 1 cm cells
     assert PlanningService(stability="stacking_tree:margin=0.2").rules_for(1.0)[0].margin == 0.2
+    assert PlanningService(edge_cm=0.5).rules_for(1.0)[0].margin == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="edge_cm"):
+        PlanningService(edge_cm=-1)
 
 
 def test_a_failed_journal_write_changes_nothing(tmp_path, monkeypatch):

@@ -61,7 +61,7 @@ def packing_audit(rule: str, policy: str, seqset, episodes: int, checker, seed: 
 
 # The rule the random reachable states are packed under: the plain tree, as for every stored
 # draw (so a seed reproduces its draw), independent of the rules under audit.
-_STATES_RULE = "stacking_tree:lp=0"
+_STATES_RULE = "stacking_tree:lp=0,margin=0.05"
 
 
 def estimator_time_us(rule: str, seqset, states: int = 20, seed: int = 0) -> dict:

@@ -519,6 +519,10 @@ def serve(
     support: str = typer.Option("levels", "--support", help="twin: a box top between grid "
                                 "levels carries nothing (levels) or carries at the rounded-up "
                                 "level (rounded, the paper's grid)"),
+    edge_cm: Optional[float] = typer.Option(None, "--edge-cm", min=0.0, help="the stacking "
+                                            "tree's hull margin as a length, scaled to each "
+                                            "pallet's grid unless the rule sets margin= "
+                                            "(default 0.6 cm)"),
 ):
     """The planning terminal of a robot cell (section 4.1): NDJSON over TCP (docs/protocol.md)."""
     def go():
@@ -541,8 +545,10 @@ def serve(
             raise UserError(f"journal {journal} is a directory")
         if support not in ("levels", "rounded"):
             raise UserError(f"unknown --support {support!r}; choose levels or rounded")
+        from bpp3d.service.server import EDGE_CM
+
         svc = PlanningService(policy, stability, str(journal) if journal else None, token,
-                              cfg, tol_cm, support)
+                              cfg, tol_cm, support, EDGE_CM if edge_cm is None else edge_cm)
         svc.warm_up()
 
         def ready(p):

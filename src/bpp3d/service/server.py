@@ -44,12 +44,13 @@ class PlanningService:
     """Pallets, their journal, one policy and one stability rule shared by all of them.
 
     ``search``: a :class:`~bpp3d.search.lookahead.SearchConfig` for requests with k > 1
-    visible items (None: the policy sees only the first item).
+    visible items (None: the policy sees only the first item). ``edge_cm``: the stacking
+    tree's hull margin as a length (see :meth:`rules_for`).
     """
 
     def __init__(self, policy: str = "bph", stability: str = "stacking_tree",
                  journal: str | None = None, token: str | None = None, search=None,
-                 tol_cm: float = 1.0, support: str = "levels"):
+                 tol_cm: float = 1.0, support: str = "levels", edge_cm: float = EDGE_CM):
         from bpp3d.agents.registry import get_policy
         from bpp3d.stability.rules import get_rule
 
@@ -61,6 +62,9 @@ class PlanningService:
         if not (tol_cm >= 0 and math.isfinite(tol_cm)):
             raise ValueError(f"tol_cm must be ≥ 0, got {tol_cm}")
         self.tol_cm = float(tol_cm)
+        if not (edge_cm >= 0 and math.isfinite(edge_cm)):
+            raise ValueError(f"edge_cm must be ≥ 0, got {edge_cm}")
+        self.edge_cm = float(edge_cm)
         if support not in ("levels", "rounded"):
             raise ValueError(f"unknown support model {support!r}; choose levels or rounded")
         self.support = support
@@ -95,8 +99,9 @@ class PlanningService:
 
     def rules_for(self, cell_cm: float) -> tuple:
         """(rule, search) for a grid of ``cell_cm`` cells. The stacking tree's hull margin is
-        a length — 6 mm, a carton's 5 mm rounded edge and 1 mm for the drop (0.06 cell at
-        10 cm) — so unless the rule name sets it, it is scaled to the grid: 0.6 cell at 1 cm."""
+        a length, ``edge_cm`` (default 6 mm: a carton's 5 mm rounded edge and 1 mm for the
+        drop, 0.06 cell at 10 cm), so unless the rule name sets it, it is scaled to the grid:
+        0.6 cell at 1 cm."""
         from bpp3d.stability.rules import StackingTreeRule, get_rule
 
         key = float(cell_cm)
@@ -104,7 +109,7 @@ class PlanningService:
             rule = self.rule
             if isinstance(rule, StackingTreeRule) and "margin=" not in self.rule_name:
                 sep = "," if ":" in self.rule_name else ":"
-                rule = get_rule(f"{self.rule_name}{sep}margin={EDGE_CM / key:.6g}")
+                rule = get_rule(f"{self.rule_name}{sep}margin={self.edge_cm / key:.6g}")
             search = None
             if self.search_cfg is not None:
                 from bpp3d.search.lookahead import Planner
