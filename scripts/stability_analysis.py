@@ -4,6 +4,8 @@
 
   scripts/stability_analysis.py sweep CASES.jsonl RULE [RULE ...]
       every rule's verdict on the same physics labels (agreement, false stable/unstable)
+  scripts/stability_analysis.py pool --cases CASES.jsonl [...] --rules RULE [...]
+      the same for several draws: false stable / false unstable per draw, and pooled
   scripts/stability_analysis.py explain CASES.jsonl [--rule stacking_tree]
       each disagreement: the candidate's own hull margin, the smallest loaded-centroid margin
       among the items under it, what physics saw move
@@ -109,6 +111,27 @@ def cmd_sweep(a):
         v = np.array([verdict(r, c) for c in cases])
         print(f"{spec:40s} agree {np.mean(v == ph):.4f}  false stable {np.sum(v & ~ph):4d}  "
               f"false unstable {np.sum(~v & ph):4d}  (of {len(cases)})")
+
+
+def cmd_pool(a):
+    """False stable / false unstable per draw and pooled, for several rules at once."""
+    tot = {spec: [0, 0, 0] for spec in a.rules}
+    rules = {spec: get_rule(spec) for spec in a.rules}
+    print("draw\t" + "\t".join(a.rules))
+    for f in a.cases:
+        cases = load_cases(f)
+        ph = np.array([c["physics"] for c in cases])
+        row = []
+        for spec, r in rules.items():
+            v = np.array([verdict(r, c) for c in cases])
+            fs, fu = int(np.sum(v & ~ph)), int(np.sum(~v & ph))
+            t = tot[spec]
+            t[0], t[1], t[2] = t[0] + fs, t[1] + fu, t[2] + len(cases)
+            row.append(f"{fs}/{fu} ({100 * (1 - (fs + fu) / len(cases)):.2f}%)")
+        print(f"{f}\t" + "\t".join(row), flush=True)
+    for spec, (fs, fu, n) in tot.items():
+        print(f"{spec:40s} pooled over {n}: false stable {fs} ({100 * fs / n:.3f}%), false "
+              f"unstable {fu}, agreement {100 * (1 - (fs + fu) / n):.3f}%")
 
 
 def cmd_explain(a):
@@ -326,6 +349,9 @@ def main():
     p = sub.add_parser("sweep")
     p.add_argument("cases")
     p.add_argument("rules", nargs="+")
+    p = sub.add_parser("pool")
+    p.add_argument("--cases", nargs="+", required=True)
+    p.add_argument("--rules", nargs="+", required=True)
     p = sub.add_parser("explain")
     p.add_argument("cases")
     p.add_argument("--rule", default="stacking_tree")
@@ -354,7 +380,7 @@ def main():
     p.add_argument("--rule", default="stacking_tree")
     p.add_argument("--episodes", type=int, default=60)
     a = ap.parse_args()
-    {"sweep": cmd_sweep, "explain": cmd_explain, "relabel": cmd_relabel, "convergence": cmd_convergence,
+    {"sweep": cmd_sweep, "pool": cmd_pool, "explain": cmd_explain, "relabel": cmd_relabel, "convergence": cmd_convergence,
      "settle": cmd_settle, "tipping": cmd_tipping, "loads": cmd_loads, "packing": cmd_packing}[a.cmd](a)
 
 

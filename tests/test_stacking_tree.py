@@ -451,3 +451,34 @@ def test_mu_needs_lp_2():
     assert get_rule("stacking_tree:mu=0.25").lp == 2  # the default
     with pytest.raises(ValueError, match="mu must be in"):
         get_rule("stacking_tree:lp=2,mu=-1")
+
+
+def test_direct_highs_answers_with_a_farkas_certificate():
+    """The direct HiGHS call: feasible systems say so; an infeasible one comes back with a y
+    that proves it (Aᵀy ≤ 0 and bᵀy > 0: no f ≥ 0 has A f = b)."""
+    from bpp3d.stability.equilibrium import _highs, _highs_feasible
+
+    if _highs is None:  # pragma: no cover - scipy without its HiGHS binding
+        pytest.skip("scipy has no bundled HiGHS binding")
+    A = np.array([[1.0, 1.0, 0.0], [0.0, 1.0, 1.0]])
+    assert _highs_feasible(A, np.array([1.0, 2.0]), 1e-9) == (True, None)
+    ok, y = _highs_feasible(A, np.array([1.0, -1.0]), 1e-9)  # f₂ + f₃ = −1 with f ≥ 0
+    assert ok is False
+    assert (y @ A).max() <= 1e-9 and y @ np.array([1.0, -1.0]) > 0
+
+
+@pytest.mark.parametrize("mu", [0.0, 0.25])
+def test_linprog_fallback_gives_the_same_masks(monkeypatch, mu):
+    """Without scipy's HiGHS binding the LP runs through linprog's phase 1: same verdicts."""
+    from bpp3d.stability import equilibrium
+
+    rng = np.random.default_rng(7)
+    rule = get_rule("stacking_tree", mu=mu)
+    cases = []
+    for _ in range(6):
+        b = random_bin(rng, n_items=int(rng.integers(8, 25)), rule="centroid")
+        cases.append((b, rng.integers(1, 6, 3)))
+    want = [rule.mask(b.copy(), item) for b, item in cases]
+    monkeypatch.setattr(equilibrium, "_highs", None)
+    for (b, item), w in zip(cases, want):
+        assert (rule.mask(b.copy(), item) == w).all()

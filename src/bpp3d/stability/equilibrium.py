@@ -1,5 +1,6 @@
-"""Static equilibrium of the stack under a placement, as a linear program (an option of the
-``stacking_tree`` rule: ``stacking_tree:lp=1``).
+"""Static equilibrium of the stack under a placement, as a linear program: the second chance
+the ``stacking_tree`` rule gives the LPs its tree rejects (``lp=2``, the default: every box of
+the bin a body; ``lp=1``: the stack under the new item).
 
 The stacking tree (section 3.2) fixes how each box's load splits among its supports (lever
 rule, least squares). A rigid box on several supports is statically indeterminate, though:
@@ -12,7 +13,8 @@ the placement). The rule runs this only on LPs the tree rejects.
 
 Variables: four non-negative corner forces per contact edge (any distribution over a
 rectangle is a convex combination of its corners). Rows: per body, vertical force and the
-two moments. Feasibility by HiGHS (:func:`scipy.optimize.linprog`).
+two moments. Feasibility by HiGHS: through the binding scipy bundles for the whole-bin LP (its
+Farkas ray is the certificate below), :func:`scipy.optimize.linprog` otherwise.
 
 With every box a body (``lp=2``) only the new item's rows and columns change from one LP to
 the next, and the LPs a mask asks about are mostly infeasible. :class:`WholeBinEquilibrium`
