@@ -109,7 +109,7 @@ def env_steps_per_s(resolution: int, seconds: float = 2.0, stability="centroid")
     return steps / (time.perf_counter() - t0)
 
 
-DEFAULT_RULES = ("none", "heuristic", "centroid", "stacking_tree")
+DEFAULT_RULES = ("none", "heuristic", "centroid", "stacking_tree:lp=0", "stacking_tree")
 
 
 def run(quick: bool = False, rules=DEFAULT_RULES) -> dict:

@@ -197,8 +197,9 @@ def evaluate(
 def bench(
     json_out: Optional[Path] = typer.Option(None, "--json"),
     quick: bool = typer.Option(False, "--quick", help="shorter env timing"),
-    rules: str = typer.Option("none,heuristic,centroid,stacking_tree", "--rules",
-                              help="comma-separated rules (options allowed: stacking_tree:lp=2)"),
+    rules: str = typer.Option("none,heuristic,centroid,stacking_tree:lp=0,stacking_tree",
+                              "--rules", help="comma-separated rules (options allowed: "
+                              "stacking_tree:lp=0)"),
 ):
     """Mask time per rule (10×10, 100×100, ~30 items) and env steps/s; medians, one core."""
     def go():
