@@ -482,3 +482,24 @@ def test_linprog_fallback_gives_the_same_masks(monkeypatch, mu):
     monkeypatch.setattr(equilibrium, "_highs", None)
     for (b, item), w in zip(cases, want):
         assert (rule.mask(b.copy(), item) == w).all()
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from([10, 30]), st.sampled_from([0.0, 0.25]))
+def test_warm_started_highs_gives_the_fresh_models_masks(seed, R, mu):
+    """One HiGHS model reused across a mask's LPs (item columns swapped, last basis kept)
+    answers every LP as a fresh model per LP does."""
+    from bpp3d.stability.equilibrium import WholeBinEquilibrium
+
+    rng = np.random.default_rng(seed)
+    b = random_bin(rng, size=(R, R, R), n_items=int(rng.integers(8, 30)),
+                   rule=str(rng.choice(["centroid", "stacking_tree"])))
+    item = rng.integers(1, 6, 3) * (R // 10)
+    rule = get_rule("stacking_tree", mu=mu)
+    warm = rule.mask(b.copy(), item)
+    try:
+        WholeBinEquilibrium.warm = False
+        cold = rule.mask(b.copy(), item)
+    finally:
+        WholeBinEquilibrium.warm = True
+    assert (warm == cold).all()
