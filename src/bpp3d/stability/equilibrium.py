@@ -287,16 +287,13 @@ except ImportError:  # pragma: no cover - older scipy: linprog's phase 1 below
     _highs = None
 
 
-def _highs_feasible(A: np.ndarray, rhs: np.ndarray, tol: float):
-    """``(feasible, y)`` for {A f = rhs, f ≥ 0} by a direct HiGHS call: ``y`` a verified
-    Farkas certificate (Aᵀy ≤ tol, rhsᵀy > 0) when infeasible, else None. ``feasible`` is
-    None when HiGHS settles neither (the caller falls back to linprog)."""
-    scale = max(1.0, float(np.abs(rhs).max()))
-    b = rhs / scale
+def _highs_model(A: np.ndarray, b: np.ndarray):
+    """A HiGHS instance holding {A f = b, f ≥ 0} (zero cost, no presolve: 2× faster on these
+    small dense systems, and no output)."""
     nr, nc = A.shape
     h = _highs._Highs()
     h.setOptionValue("output_flag", False)
-    h.setOptionValue("presolve", "off")  # 2× faster on these small dense systems
+    h.setOptionValue("presolve", "off")
     lp = _highs.HighsLp()
     lp.num_col_, lp.num_row_ = nc, nr
     lp.col_cost_ = np.zeros(nc)
@@ -308,6 +305,13 @@ def _highs_feasible(A: np.ndarray, rhs: np.ndarray, tol: float):
     mat.num_col_, mat.num_row_ = nc, nr
     mat.start_, mat.index_, mat.value_ = _csc(A)
     h.passModel(lp)
+    return h
+
+
+def _highs_verdict(h, A: np.ndarray, rhs: np.ndarray, tol: float):
+    """Run ``h`` (holding A f = rhs, scaled) and read ``(feasible, y)``: ``y`` a verified
+    Farkas certificate (Aᵀy ≤ tol, rhsᵀy > 0) when infeasible, else None. ``feasible`` is
+    None when HiGHS settles neither (the caller falls back to linprog)."""
     h.run()
     status = h.getModelStatus()
     if status == _highs.HighsModelStatus.kOptimal:
@@ -322,15 +326,22 @@ def _highs_feasible(A: np.ndarray, rhs: np.ndarray, tol: float):
     return None, None
 
 
+def _highs_feasible(A: np.ndarray, rhs: np.ndarray, tol: float):
+    """``(feasible, y)`` for {A f = rhs, f ≥ 0} by one direct HiGHS call (see
+    :func:`_highs_verdict`)."""
+    scale = max(1.0, float(np.abs(rhs).max()))
+    return _highs_verdict(_highs_model(A, rhs / scale), A, rhs, tol)
+
+
 class WholeBinEquilibrium:
     """``equilibrium_exists(..., whole=True)`` for many LPs of one bin state (see the module
     docstring): the bin's columns built once, collapse certificates reused. ``mu`` > 0 adds
     friction (module docstring); ``tilt`` as in :func:`_body_margin`."""
 
     TOL = 1e-9
-    # one HiGHS model across the mask's LPs, each solve starting from the last basis (2.4×
-    # faster on masks with many rescues, same verdicts on 56,000 stored masks); False: a fresh
-    # model per LP, the reference the tests compare with
+    # one HiGHS model across the mask's LPs, each solve starting from the last basis (~2.4×
+    # faster on masks with many rescues, scripts/lp_warm_cost.py; same verdicts on 56,000
+    # stored masks); False: a fresh model per LP, the reference the tests compare with
     warm = True
 
     def __init__(self, bin, tree, margin: float, mu: float = 0.0, tilt: float = 0.0):
@@ -350,26 +361,10 @@ class WholeBinEquilibrium:
         HiGHS model across the mask's LPs: only the item's columns and rows change, and the
         simplex starts from the previous LP's basis."""
         A_base, R, n = self.A_base, self.R, self.n
+        A = np.hstack([A_base, cols])
         if self._h is None:
             self._scale = max(1.0, float(np.abs(rhs).max()))
-            A = np.hstack([A_base, cols])
-            b = rhs / self._scale
-            nr, nc = A.shape
-            h = _highs._Highs()
-            h.setOptionValue("output_flag", False)
-            h.setOptionValue("presolve", "off")
-            lp = _highs.HighsLp()
-            lp.num_col_, lp.num_row_ = nc, nr
-            lp.col_cost_ = np.zeros(nc)
-            lp.col_lower_ = np.zeros(nc)
-            lp.col_upper_ = np.full(nc, _highs.kHighsInf)
-            lp.row_lower_ = lp.row_upper_ = b
-            mat = lp.a_matrix_
-            mat.format_ = _highs.MatrixFormat.kColwise
-            mat.num_col_, mat.num_row_ = nc, nr
-            mat.start_, mat.index_, mat.value_ = _csc(A)
-            h.passModel(lp)
-            self._h = h
+            self._h = _highs_model(A, rhs / self._scale)
         else:
             h = self._h
             nb = A_base.shape[1]
@@ -382,19 +377,7 @@ class WholeBinEquilibrium:
                 v = rhs[r] / self._scale
                 h.changeRowBounds(r, v, v)
         self._k = cols.shape[1]
-        h.run()
-        status = h.getModelStatus()
-        if status == _highs.HighsModelStatus.kOptimal:
-            return True, None
-        if status == _highs.HighsModelStatus.kInfeasible:
-            ray = h.getDualRay()
-            if ray[1]:
-                A = np.hstack([A_base, cols])
-                y = np.asarray(ray[-1], dtype=float)
-                for yv in (y, -y):
-                    if (yv @ A).max() <= self.TOL and rhs @ yv > 1e-7:
-                        return False, yv
-        return None, None
+        return _highs_verdict(self._h, A, rhs, self.TOL)
 
     def _new_columns(self, sup, rects, z, h) -> np.ndarray:
         return _item_columns(self.n, np.asarray(sup, dtype=np.int64),
