@@ -340,7 +340,7 @@ class WholeBinEquilibrium:
 
     TOL = 1e-9
     # one HiGHS model across the mask's LPs, each solve starting from the last basis (~2.4×
-    # faster on masks with many rescues, scripts/lp_warm_cost.py; same verdicts on 56,000
+    # faster on masks with many rescues, scripts/lp_warm_cost.py; same verdicts on 64,000
     # stored masks); False: a fresh model per LP, the reference the tests compare with
     warm = True
 
