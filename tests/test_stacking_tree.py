@@ -219,9 +219,8 @@ def test_tilt_reaches_the_lp_rescue():
     lps = [(c["o"], c["x"], c["y"])]
     m = float(np.prod(c["item"]))
     assert rescue(b, t, c["item"], lps, m, TREE.margin)[0]           # no lean: held
-    tilt = float(np.tan(np.radians(20)))
-    assert not rescue(b, t, c["item"], lps, m, TREE.margin, tilt=tilt)[0]  # 20°: the margins
-    # outgrow the contacts
+    tilt = float(np.tan(np.radians(20)))  # a 20° lean: the contacts' margins outgrow them
+    assert not rescue(b, t, c["item"], lps, m, TREE.margin, tilt=tilt)[0]
 
 
 def test_stacking_tree_with_lp_is_the_default():
