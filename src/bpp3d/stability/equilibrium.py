@@ -353,15 +353,15 @@ class WholeBinEquilibrium:
             tree.e_dst, tree.e_rect, self.margin, self.tilt, self.dirs, self.R)
         self.certs: list[np.ndarray] = []
         self.lp_solves = 0
-        self._h = None  # HiGHS holding the bin's columns and the last LP's item columns
-        self._k = 0     # how many item columns it holds
+        self._h = None    # HiGHS holding the bin's columns and the last LP's item columns
+        self._k = 0       # how many item columns it holds
+        self._scale = 1.0  # its rows are the loads divided by this (set by the first LP)
 
-    def _warm_feasible(self, cols: np.ndarray, rhs: np.ndarray):
-        """:func:`_highs_feasible` for this bin with the new item's ``cols``, reusing one
-        HiGHS model across the mask's LPs: only the item's columns and rows change, and the
-        simplex starts from the previous LP's basis."""
+    def _warm_feasible(self, A: np.ndarray, cols: np.ndarray, rhs: np.ndarray):
+        """:func:`_highs_feasible` for ``A`` = [the bin's columns, the new item's ``cols``],
+        reusing one HiGHS model across the mask's LPs: only the item's columns and rows
+        change, and the simplex starts from the previous LP's basis."""
         A_base, R, n = self.A_base, self.R, self.n
-        A = np.hstack([A_base, cols])
         if self._h is None:
             self._scale = max(1.0, float(np.abs(rhs).max()))
             self._h = _highs_model(A, rhs / self._scale)
@@ -402,7 +402,7 @@ class WholeBinEquilibrium:
         rhs[R * n:] = bn
         self.lp_solves += 1
         if _highs is not None:
-            ok, yv = (self._warm_feasible(cols, rhs) if self.warm else
+            ok, yv = (self._warm_feasible(A, cols, rhs) if self.warm else
                       _highs_feasible(A, rhs, self.TOL))
             if ok is not None:
                 if yv is not None:
