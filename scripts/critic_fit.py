@@ -1,0 +1,139 @@
+#!/usr/bin/env python
+"""Fit a network's critic alone to the returns of a teacher's episodes, for the critic
+lookahead (`MODEL+critic:value=OUT.pt`; an experiment, docs/RESULTS.md "Agent"):
+`scripts/critic_fit.py DATASET EPISODES TEACHER INIT OUT.pt [--epochs E] [--lr LR]
+[--lam L] [--iters I] [--seed S]`.
+
+1. *Collect*: 16 environments of DATASET at 10×10 (training sequences: the environments'
+   own seeds 300_000 + 1000·S + i, disjoint from the test and held-out sets) step TEACHER
+   (any policy name; a search policy is bound to each env) for EPISODES episodes, under the
+   default rule and the training reward (α = 10, β = 0.1), as `bpp3d train --bc` collects.
+2. *Fit*: a copy of INIT (a .pt file, e.g. src/bpp3d/models/rs-10.pt) is trained by Adam on ½·(V(s) − G)² only
+   (trunk and critic; the actor's output is not used by `value=`), G the return to the end of
+   the episode (γ = 1). With --lam L < 1 and --iters I > 1, each further iteration refits to
+   λ-returns G_t = r_t + (1 − λ)·V(s_{t+1}) + λ·G_{t+1} under the previous fit's V.
+   One episode in ten is held out; each epoch prints the held-out mean squared error of the
+   fit and of INIT's own critic, and OUT.pt keeps the epoch with the lowest.
+"""
+
+from __future__ import annotations
+
+import copy
+import sys
+
+import numpy as np
+import torch
+
+from bpp3d.agents.actor_critic import imitation
+from bpp3d.agents.networks import state_tensor
+from bpp3d.agents.registry import get_policy
+from bpp3d.agents.vec import BatchEnv
+from bpp3d.io import atomic_write
+
+
+def collect(dataset, episodes, teacher, seed):
+    envs = BatchEnv(16, seed=300_000 + 1000 * seed, bin_size=(10, 10, 10), sequences=dataset,
+                    stability="stacking_tree", reward_beta=0.1)
+    n, open_, eps = envs.n, [[] for _ in range(16)], []
+    bind = getattr(teacher, "bind", None)
+    while len(eps) < episodes:
+        obs = list(envs._obs)
+        acts = []
+        for env, o in zip(envs.envs, obs):
+            if bind is not None:
+                bind(env)
+            acts.append(teacher.act(o))
+        r, d = envs.step(np.array(acts, dtype=np.int64))
+        for i in range(n):
+            open_[i].append((obs[i]["heightmap"], obs[i]["items"][:1], obs[i]["mask"], r[i]))
+            if d[i]:
+                eps.append(open_[i])
+                open_[i] = []
+    eps = eps[:episodes]
+    ep_id = np.concatenate([np.full(len(e), k) for k, e in enumerate(eps)])
+    hm = np.asarray([s[0] for e in eps for s in e], np.int16)
+    it = np.asarray([s[1] for e in eps for s in e], np.int16)
+    mk = np.asarray([s[2] for e in eps for s in e], bool)
+    rw = np.asarray([s[3] for e in eps for s in e], np.float32)
+    last = np.r_[ep_id[1:] != ep_id[:-1], True]  # the episode's final state
+    return hm, it, mk, rw, last, ep_id
+
+
+def values(model, hm, it, mk, H, batch=2048):
+    out = []
+    with torch.no_grad():
+        for k in range(0, len(hm), batch):
+            out.append(model.value(state_tensor(hm[k:k + batch], it[k:k + batch],
+                                                mk[k:k + batch], H)).numpy())
+    return np.concatenate(out)
+
+
+def lam_returns(rw, last, v, lam):
+    """G_t = r_t + (1 − λ)·V(s_{t+1}) + λ·G_{t+1}, 0 after an episode's last state."""
+    g = np.zeros_like(rw)
+    nxt_g = nxt_v = 0.0
+    for t in range(len(rw) - 1, -1, -1):
+        if last[t]:
+            nxt_g = nxt_v = 0.0
+        g[t] = rw[t] + (1 - lam) * nxt_v + lam * nxt_g
+        nxt_g, nxt_v = g[t], v[t]
+    return g
+
+
+def main(argv):
+    opts = {"--epochs": 6, "--lr": 3e-4, "--lam": 1.0, "--iters": 1, "--seed": 0}
+    while argv and argv[-2:-1] and argv[-2] in opts:
+        opts[argv[-2]] = type(opts[argv[-2]])(argv[-1])
+        argv = argv[:-2]
+    if len(argv) != 5:
+        sys.exit(__doc__)
+    dataset, episodes, teacher, init, out = argv[0], int(argv[1]), argv[2], argv[3], argv[4]
+    torch.manual_seed(opts["--seed"])
+    torch.set_num_threads(1)
+    base = get_policy(init)
+    H = base.H
+    hm, it, mk, rw, last, ep_id = collect(dataset, episodes, get_policy(teacher), opts["--seed"])
+    val = ep_id % 10 == 9
+    print(f"{len(rw)} states from {episodes} episodes of {teacher} on {dataset}; "
+          f"{val.sum()} held out", flush=True)
+    model = copy.deepcopy(base.model).train()
+    opt = torch.optim.Adam(model.parameters(), lr=opts["--lr"])
+    g = lam_returns(rw, last, np.zeros_like(rw), 1.0)
+    v0 = values(base.model, hm[val], it[val], mk[val], H)
+    tr = np.flatnonzero(~val)
+    gen = np.random.default_rng(opts["--seed"])
+    best, best_state = np.inf, None
+    for itn in range(opts["--iters"]):
+        if itn > 0:
+            model.eval()
+            g = lam_returns(rw, last, values(model, hm, it, mk, H), opts["--lam"])
+            model.train()
+        init_mse = float(((v0 - g[val]) ** 2).mean())
+        for ep in range(opts["--epochs"]):
+            perm = gen.permutation(tr)
+            tot = 0.0
+            for k in range(0, len(perm), 256):
+                idx = np.sort(perm[k:k + 256])
+                s = state_tensor(hm[idx], it[idx], mk[idx], H)
+                loss = 0.5 * (model.value(s) - torch.as_tensor(g[idx])).pow(2).mean()
+                opt.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+                opt.step()
+                tot += loss.item() * len(idx)
+            model.eval()
+            mse = float(((values(model, hm[val], it[val], mk[val], H) - g[val]) ** 2).mean())
+            model.train()
+            print(f"iter {itn} epoch {ep + 1}: train ½mse {tot / len(tr):.4f}, held-out mse "
+                  f"{mse:.4f} (INIT's critic {init_mse:.4f})", flush=True)
+            if itn == opts["--iters"] - 1 and mse < best:
+                best, best_state = mse, copy.deepcopy(model.state_dict())
+    ck = torch.load(init, map_location="cpu", weights_only=True)
+    slim = {"config": dict(ck["config"], critic_fit=" ".join(sys.argv[1:])), "net": ck["net"],
+            "model": best_state, "state": ck.get("state", {})}
+    atomic_write(out, lambda f: torch.save(slim, f))
+    print(f"{out}: held-out mse {best:.4f}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
