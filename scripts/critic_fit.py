@@ -2,16 +2,15 @@
 """Fit a network's critic alone to the returns of a teacher's episodes, for the critic
 lookahead (`MODEL+critic:value=OUT.pt`; an experiment, docs/RESULTS.md "Agent"):
 `scripts/critic_fit.py DATASET EPISODES TEACHER INIT OUT.pt [--epochs E] [--lr LR]
-[--lam L] [--iters I] [--seed S]`.
+[--seed S]`.
 
 1. *Collect*: 16 environments of DATASET at 10×10 (training sequences: the environments'
    own seeds 300_000 + 1000·S + i, disjoint from the test and held-out sets) step TEACHER
    (any policy name; a search policy is bound to each env) for EPISODES episodes, under the
    default rule and the training reward (α = 10, β = 0.1), as `bpp3d train --bc` collects.
-2. *Fit*: a copy of INIT (a .pt file, e.g. src/bpp3d/models/rs-10.pt) is trained by Adam on ½·(V(s) − G)² only
-   (trunk and critic; the actor's output is not used by `value=`), G the return to the end of
-   the episode (γ = 1). With --lam L < 1 and --iters I > 1, each further iteration refits to
-   λ-returns G_t = r_t + (1 − λ)·V(s_{t+1}) + λ·G_{t+1} under the previous fit's V.
+2. *Fit*: a copy of INIT (a .pt file, e.g. src/bpp3d/models/rs-10.pt) is trained by Adam
+   on ½·(V(s) − G)² only (trunk and critic; the actor's output is not used by `value=`), G
+   the return to the end of the episode (γ = 1).
    One episode in ten is held out; each epoch prints the held-out mean squared error of the
    fit and of INIT's own critic, and OUT.pt keeps the epoch with the lowest.
 """
@@ -68,20 +67,27 @@ def values(model, hm, it, mk, H, batch=2048):
     return np.concatenate(out)
 
 
-def lam_returns(rw, last, v, lam):
-    """G_t = r_t + (1 − λ)·V(s_{t+1}) + λ·G_{t+1}, 0 after an episode's last state."""
+def returns(rw, last):
+    """G_t = r_t + G_{t+1}, restarting after each episode's last state (γ = 1)."""
     g = np.zeros_like(rw)
-    nxt_g = nxt_v = 0.0
+    nxt = 0.0
     for t in range(len(rw) - 1, -1, -1):
-        if last[t]:
-            nxt_g = nxt_v = 0.0
-        g[t] = rw[t] + (1 - lam) * nxt_v + lam * nxt_g
-        nxt_g, nxt_v = g[t], v[t]
+        g[t] = rw[t] + (0.0 if last[t] else nxt)
+        nxt = g[t]
     return g
 
 
+def save_critic(init, state, how: str, out) -> None:
+    """INIT's file with the fitted weights ``state`` (``how`` they were fitted kept in its
+    config): loads as a policy, for ``value=OUT.pt``."""
+    ck = torch.load(init, map_location="cpu", weights_only=True)
+    slim = {"config": dict(ck["config"], critic_fit=how), "net": ck["net"], "model": state,
+            "state": ck.get("state", {})}
+    atomic_write(out, lambda f: torch.save(slim, f))
+
+
 def main(argv):
-    opts = {"--epochs": 6, "--lr": 3e-4, "--lam": 1.0, "--iters": 1, "--seed": 0}
+    opts = {"--epochs": 6, "--lr": 3e-4, "--seed": 0}
     while argv and argv[-2:-1] and argv[-2] in opts:
         opts[argv[-2]] = type(opts[argv[-2]])(argv[-1])
         argv = argv[:-2]
@@ -98,40 +104,31 @@ def main(argv):
           f"{val.sum()} held out", flush=True)
     model = copy.deepcopy(base.model).train()
     opt = torch.optim.Adam(model.parameters(), lr=opts["--lr"])
-    g = lam_returns(rw, last, np.zeros_like(rw), 1.0)
-    v0 = values(base.model, hm[val], it[val], mk[val], H)
+    g = returns(rw, last)
+    init_mse = float(((values(base.model, hm[val], it[val], mk[val], H) - g[val]) ** 2).mean())
     tr = np.flatnonzero(~val)
     gen = np.random.default_rng(opts["--seed"])
     best, best_state = np.inf, None
-    for itn in range(opts["--iters"]):
-        if itn > 0:
-            model.eval()
-            g = lam_returns(rw, last, values(model, hm, it, mk, H), opts["--lam"])
-            model.train()
-        init_mse = float(((v0 - g[val]) ** 2).mean())
-        for ep in range(opts["--epochs"]):
-            perm = gen.permutation(tr)
-            tot = 0.0
-            for k in range(0, len(perm), 256):
-                idx = np.sort(perm[k:k + 256])
-                s = state_tensor(hm[idx], it[idx], mk[idx], H)
-                loss = 0.5 * (model.value(s) - torch.as_tensor(g[idx])).pow(2).mean()
-                opt.zero_grad()
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-                opt.step()
-                tot += loss.item() * len(idx)
-            model.eval()
-            mse = float(((values(model, hm[val], it[val], mk[val], H) - g[val]) ** 2).mean())
-            model.train()
-            print(f"iter {itn} epoch {ep + 1}: train ½mse {tot / len(tr):.4f}, held-out mse "
-                  f"{mse:.4f} (INIT's critic {init_mse:.4f})", flush=True)
-            if itn == opts["--iters"] - 1 and mse < best:
-                best, best_state = mse, copy.deepcopy(model.state_dict())
-    ck = torch.load(init, map_location="cpu", weights_only=True)
-    slim = {"config": dict(ck["config"], critic_fit=" ".join(sys.argv[1:])), "net": ck["net"],
-            "model": best_state, "state": ck.get("state", {})}
-    atomic_write(out, lambda f: torch.save(slim, f))
+    for ep in range(opts["--epochs"]):
+        perm = gen.permutation(tr)
+        tot = 0.0
+        for k in range(0, len(perm), 256):
+            idx = np.sort(perm[k:k + 256])
+            s = state_tensor(hm[idx], it[idx], mk[idx], H)
+            loss = 0.5 * (model.value(s) - torch.as_tensor(g[idx])).pow(2).mean()
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            tot += loss.item() * len(idx)
+        model.eval()
+        mse = float(((values(model, hm[val], it[val], mk[val], H) - g[val]) ** 2).mean())
+        model.train()
+        print(f"epoch {ep + 1}: train ½mse {tot / len(tr):.4f}, held-out mse {mse:.4f} "
+              f"(INIT's critic {init_mse:.4f})", flush=True)
+        if mse < best:
+            best, best_state = mse, copy.deepcopy(model.state_dict())
+    save_critic(init, best_state, "critic_fit.py " + " ".join(sys.argv[1:]), out)
     print(f"{out}: held-out mse {best:.4f}")
 
 

@@ -37,9 +37,9 @@ from bpp3d.agents.networks import state_tensor
 from bpp3d.agents.registry import get_policy
 from bpp3d.core import datasets
 from bpp3d.core.bin import Bin
-from bpp3d.io import atomic_write
 from bpp3d.search.critic import CriticConfig, CriticLookahead
 from bpp3d.stability.rules import get_rule
+from critic_fit import save_critic, values  # scripts/critic_fit.py
 
 
 def pack_rest(policy, rule, games):
@@ -107,13 +107,6 @@ def collect(seqset, policy, rule, top, chunk=32):
             np.asarray(mk, bool), np.asarray(g, np.float32), np.asarray(grp), np.asarray(sq))
 
 
-def values(model, hm, it, mk, H, batch=4096):
-    with torch.no_grad():
-        return np.concatenate([model.value(state_tensor(hm[k:k + batch], it[k:k + batch],
-                                                        mk[k:k + batch], H)).numpy()
-                               for k in range(0, len(hm), batch)])
-
-
 def ranking(v, g, grp):
     """Share of groups (≥ 2 candidates, not all tied) whose best G the values rank first."""
     hits = n = 0
@@ -144,7 +137,7 @@ def main(argv):
     val = sq % 10 == 9
     print(f"{len(g)} candidates in {len(np.unique(grp))} states of {n} sequences; "
           f"{val.sum()} held out", flush=True)
-    r0, nv = ranking(values(base.model, hm[val], it[val], mk[val], H), g[val], grp[val])
+    r0, nv = ranking(values(base.model, hm[val], it[val], mk[val], H, batch=4096), g[val], grp[val])
     model = copy.deepcopy(base.model).train()
     opt = torch.optim.Adam(model.parameters(), lr=opts["--lr"])
     groups = np.unique(grp[~val])
@@ -170,7 +163,7 @@ def main(argv):
             opt.step()
             tot += loss.item() * len(idx)
         model.eval()
-        vv = values(model, hm[val], it[val], mk[val], H)
+        vv = values(model, hm[val], it[val], mk[val], H, batch=4096)
         r, _ = ranking(vv, g[val], grp[val])
         model.train()
         print(f"epoch {ep + 1}: train loss {tot / (~val).sum():.4f}, held-out mse "
@@ -178,10 +171,7 @@ def main(argv):
               f"(INIT's critic {r0:.3f}, {nv} states)", flush=True)
         if r > best:
             best, best_state = r, copy.deepcopy(model.state_dict())
-    ck = torch.load(init, map_location="cpu", weights_only=True)
-    slim = {"config": dict(ck["config"], critic_pairs=" ".join(sys.argv[1:])), "net": ck["net"],
-            "model": best_state, "state": ck.get("state", {})}
-    atomic_write(out, lambda f: torch.save(slim, f))
+    save_critic(init, best_state, "critic_pairs.py " + " ".join(sys.argv[1:]), out)
     print(f"{out}: best ranked first {best:.3f}")
 
 
