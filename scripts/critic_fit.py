@@ -77,6 +77,15 @@ def returns(rw, last):
     return g
 
 
+def adam_step(opt, model, loss) -> float:
+    """One clipped (norm 1) optimizer step on ``loss``; returns its value."""
+    opt.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    opt.step()
+    return loss.item()
+
+
 def save_critic(init, state, how: str, out) -> None:
     """INIT's file with the fitted weights ``state`` (``how`` they were fitted kept in its
     config): loads as a policy, for ``value=OUT.pt``."""
@@ -116,11 +125,7 @@ def main(argv):
             idx = np.sort(perm[k:k + 256])
             s = state_tensor(hm[idx], it[idx], mk[idx], H)
             loss = 0.5 * (model.value(s) - torch.as_tensor(g[idx])).pow(2).mean()
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            opt.step()
-            tot += loss.item() * len(idx)
+            tot += adam_step(opt, model, loss) * len(idx)
         model.eval()
         mse = float(((values(model, hm[val], it[val], mk[val], H) - g[val]) ** 2).mean())
         model.train()

@@ -39,7 +39,7 @@ from bpp3d.core import datasets
 from bpp3d.core.bin import Bin
 from bpp3d.search.critic import CriticConfig, CriticLookahead
 from bpp3d.stability.rules import get_rule
-from critic_fit import save_critic, values  # scripts/critic_fit.py
+from critic_fit import adam_step, save_critic, values  # scripts/critic_fit.py
 
 
 def pack_rest(policy, rule, games):
@@ -157,11 +157,7 @@ def main(argv):
             gbar = torch.zeros_like(cnt).index_add_(0, gi, tg)[gi] / cnt[gi]
             loss = 0.5 * (v - tg).pow(2).mean() + \
                 opts["--pair"] * 0.5 * ((v - vbar) - (tg - gbar)).pow(2).mean()
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            opt.step()
-            tot += loss.item() * len(idx)
+            tot += adam_step(opt, model, loss) * len(idx)
         model.eval()
         vv = values(model, hm[val], it[val], mk[val], H, batch=4096)
         r, _ = ranking(vv, g[val], grp[val])
