@@ -31,31 +31,14 @@ from bpp3d.io import atomic_write
 
 
 def collect(dataset, episodes, teacher, seed):
+    """Every state of the teacher's episodes, with its return to the episode's end (γ = 1)
+    and the episode's index."""
     envs = BatchEnv(16, seed=300_000 + 1000 * seed, bin_size=(10, 10, 10), sequences=dataset,
                     stability="stacking_tree", reward_beta=0.1)
-    n, open_, eps = envs.n, [[] for _ in range(16)], []
-    bind = getattr(teacher, "bind", None)
-    while len(eps) < episodes:
-        obs = list(envs._obs)
-        acts = []
-        for env, o in zip(envs.envs, obs):
-            if bind is not None:
-                bind(env)
-            acts.append(teacher.act(o))
-        r, d = envs.step(np.array(acts, dtype=np.int64))
-        for i in range(n):
-            open_[i].append((obs[i]["heightmap"], obs[i]["items"][:1], obs[i]["mask"], r[i]))
-            if d[i]:
-                eps.append(open_[i])
-                open_[i] = []
-    eps = eps[:episodes]
+    eps = [imitation._with_returns(e) for e in imitation.play(envs, teacher, episodes)]
     ep_id = np.concatenate([np.full(len(e), k) for k, e in enumerate(eps)])
-    hm = np.asarray([s[0] for e in eps for s in e], np.int16)
-    it = np.asarray([s[1] for e in eps for s in e], np.int16)
-    mk = np.asarray([s[2] for e in eps for s in e], bool)
-    rw = np.asarray([s[3] for e in eps for s in e], np.float32)
-    last = np.r_[ep_id[1:] != ep_id[:-1], True]  # the episode's final state
-    return hm, it, mk, rw, last, ep_id
+    hm, it, mk, _, g = (np.asarray([st[f] for e in eps for st in e]) for f in range(5))
+    return hm.astype(np.int16), it.astype(np.int16), mk.astype(bool), g.astype(np.float32), ep_id
 
 
 def values(model, hm, it, mk, H, batch=2048):
@@ -65,16 +48,6 @@ def values(model, hm, it, mk, H, batch=2048):
             out.append(model.value(state_tensor(hm[k:k + batch], it[k:k + batch],
                                                 mk[k:k + batch], H)).numpy())
     return np.concatenate(out)
-
-
-def returns(rw, last):
-    """G_t = r_t + G_{t+1}, restarting after each episode's last state (γ = 1)."""
-    g = np.zeros_like(rw)
-    nxt = 0.0
-    for t in range(len(rw) - 1, -1, -1):
-        g[t] = rw[t] + (0.0 if last[t] else nxt)
-        nxt = g[t]
-    return g
 
 
 def adam_step(opt, model, loss) -> float:
@@ -107,13 +80,12 @@ def main(argv):
     torch.set_num_threads(1)
     base = get_policy(init)
     H = base.H
-    hm, it, mk, rw, last, ep_id = collect(dataset, episodes, get_policy(teacher), opts["--seed"])
+    hm, it, mk, g, ep_id = collect(dataset, episodes, get_policy(teacher), opts["--seed"])
     val = ep_id % 10 == 9
-    print(f"{len(rw)} states from {episodes} episodes of {teacher} on {dataset}; "
+    print(f"{len(g)} states from {episodes} episodes of {teacher} on {dataset}; "
           f"{val.sum()} held out", flush=True)
     model = copy.deepcopy(base.model).train()
     opt = torch.optim.Adam(model.parameters(), lr=opts["--lr"])
-    g = returns(rw, last)
     init_mse = float(((values(base.model, hm[val], it[val], mk[val], H) - g[val]) ** 2).mean())
     tr = np.flatnonzero(~val)
     gen = np.random.default_rng(opts["--seed"])

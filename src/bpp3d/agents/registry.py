@@ -17,22 +17,24 @@ def _models_dir():
     return resources.files("bpp3d") / "models"
 
 
-def _aliases() -> dict[str, str]:
-    """Shipped names that are the same network as another (models/aliases.json): one file."""
+def _models_table(name: str) -> dict[str, str]:
+    """A name → name table shipped beside the models (``models/NAME``; {} when absent)."""
     import json
 
-    f = _models_dir() / "aliases.json"
+    f = _models_dir() / name
     return json.loads(f.read_text()) if f.is_file() else {}
+
+
+def _aliases() -> dict[str, str]:
+    """Shipped names that are the same network as another (models/aliases.json): one file."""
+    return _models_table("aliases.json")
 
 
 def _critics() -> dict[str, str]:
     """Shipped models whose ``+critic`` lookahead scores with another model's critic
     (models/critics.json): a network distilled by imitation has a worse judge than its
     teacher's (docs/RESULTS.md, critic lookahead)."""
-    import json
-
-    f = _models_dir() / "critics.json"
-    return json.loads(f.read_text()) if f.is_file() else {}
+    return _models_table("critics.json")
 
 
 def pretrained_names() -> list[str]:

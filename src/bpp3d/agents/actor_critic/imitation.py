@@ -42,11 +42,11 @@ class Demos:
                        for f in ("heightmap", "items", "mask", "action", "ret")))
 
 
-def collect(envs: BatchEnv, teacher, episodes: int) -> Demos:
+def play(envs: BatchEnv, teacher, episodes: int) -> list[list]:
     """Step ``envs`` (in this process) with ``teacher.act(obs)`` until ``episodes`` episodes
-    have ended; a teacher with ``bind(env)`` (a search policy, e.g. ``NAME+critic``) is bound
-    to each env before it acts there. Episodes cut off by the end of collection are dropped
-    (their returns are unknown)."""
+    have ended; each comes back as its states' (height map, item, mask, action, reward). A
+    teacher with ``bind(env)`` (a search policy, e.g. ``NAME+critic``) is bound to each env
+    before it acts there. Episodes cut off by the end of collection are dropped."""
     n = envs.n
     open_ = [[] for _ in range(n)]  # per env: (hm, item, mask, action, reward) of its episode
     done_eps: list[list] = []
@@ -66,7 +66,13 @@ def collect(envs: BatchEnv, teacher, episodes: int) -> Demos:
                 done_eps.append(open_[i])
                 open_[i] = []
     envs.pop_episodes()
-    rows = [st for ep in done_eps[:episodes] for st in _with_returns(ep)]
+    return done_eps[:episodes]
+
+
+def collect(envs: BatchEnv, teacher, episodes: int) -> Demos:
+    """The teacher's ``episodes`` episodes (``play``) as demonstrations, each state with its
+    return to the episode's end (cut-off episodes are dropped: their returns are unknown)."""
+    rows = [st for ep in play(envs, teacher, episodes) for st in _with_returns(ep)]
     hm, it, mk, a, g = zip(*rows)
     return Demos(np.asarray(hm, dtype=np.int16), np.asarray(it, dtype=np.int16),
                  np.asarray(mk, dtype=bool), np.asarray(a, dtype=np.int64),
