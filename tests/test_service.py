@@ -380,7 +380,7 @@ def test_cell_end_to_end(server):
     assert 0 <= res["collision_rate"] <= 1 and res["physics_stable_bins"] is not None
     assert res["size_error_cm"]["max"] < 0.5 and res["rejected_reports"] == 0, res["rejected"]
     for pal in res["placements"]:
-        b = np.array(pal["boxes"])
+        b = np.array([q["pos"] + q["size"] for q in pal["placements"]])
         assert (b[:, :3] >= 0).all() and (b[:, :3] + b[:, 3:] <= 100 + 1e-9).all()
         for i in range(len(b)):  # no two real boxes interpenetrate beyond the tolerance
             for j in range(i):

@@ -403,7 +403,7 @@ def physics_check(
         from rich.table import Table
 
         from bpp3d.evaluate import write_atomic
-        from bpp3d.stability.physics import PhysicsChecker, load_placements_jsonl
+        from bpp3d.stability.physics import check_record, load_placements_jsonl
 
         _out(json_out)
         if not placements.is_file():
@@ -417,13 +417,12 @@ def physics_check(
             recs = [recs[index]]
         rows = []
         for i, rec in enumerate(recs):
-            with PhysicsChecker.for_bin(rec["bin"][0], walls=walls) as ck:
-                r = ck.check(rec["placements"], bin_size=rec["bin"])
-                rows.append({"bin": index if index is not None else i,
-                             "placements": len(rec["placements"]),
-                             "first_unstable": r.first_unstable, "moved_item": r.moved_item,
-                             "max_displacement": r.max_displacement,
-                             "max_tilt_deg": r.max_tilt_deg, "seconds": r.seconds})
+            r = check_record(rec, walls)  # a PlacementError is one line (_run)
+            rows.append({"bin": index if index is not None else i,
+                         "placements": len(rec["placements"]),
+                         "first_unstable": r.first_unstable, "moved_item": r.moved_item,
+                         "max_displacement": r.max_displacement,
+                         "max_tilt_deg": r.max_tilt_deg, "seconds": r.seconds})
         t = Table(title=f"physics check · {placements}")
         for c in ("bin", "boxes", "first unstable placement", "moved item", "seconds"):
             t.add_column(c, justify="right")
@@ -528,6 +527,8 @@ def serve(
                                             "tree's hull margin as a length, scaled to each "
                                             "pallet's grid unless the rule sets margin= "
                                             "(default 0.6 cm)"),
+    corrections: int = typer.Option(3, "--corrections", min=0, help="corrections issued "
+                                    "for a box reported at an unstable pose (0: none)"),
 ):
     """The planning terminal of a robot cell (section 4.1): NDJSON over TCP (docs/protocol.md)."""
     def go():
@@ -553,7 +554,8 @@ def serve(
         from bpp3d.service.server import EDGE_CM
 
         svc = PlanningService(policy, stability, str(journal) if journal else None, token,
-                              cfg, tol_cm, support, EDGE_CM if edge_cm is None else edge_cm)
+                              cfg, tol_cm, support, EDGE_CM if edge_cm is None else edge_cm,
+                              corrections)
         svc.warm_up()
 
         def ready(p):
@@ -585,6 +587,13 @@ def cell(
     entrance: str = typer.Option("+x", "--entrance", help="side the arm enters: ±x, ±y"),
     physics: bool = typer.Option(True, "--physics/--no-physics",
                                  help="Bullet check of every finished pallet"),
+    corrections: int = typer.Option(3, "--corrections", min=0,
+                                    help="re-placements a box may get when the service "
+                                    "answers its pose with a correction (0: none)"),
+    slide: bool = typer.Option(False, "--slide/--no-slide",
+                               help="the arm slides each box to contact towards -x, -y"),
+    save_placements: Optional[Path] = typer.Option(
+        None, "--save-placements", help="finished pallets, real poses in cm (JSONL)"),
     token: Optional[str] = typer.Option(None, "--token"),
     json_out: Optional[Path] = typer.Option(None, "--json"),
 ):
@@ -603,14 +612,17 @@ def cell(
         if bin_cm <= 0 or (cell_cm is not None and cell_cm <= 0):
             raise UserError("--bin-cm and --cell-cm must be > 0")
         _out(json_out)
+        _out(save_placements)
         host, port = parse_address(server)
         cfg = CellConfig(dataset, episodes, bin_cm, cell_cm, lookahead, drift_cm, drift_prob,
-                         nonunit, seed, entrance, physics)
+                         nonunit, seed, entrance, physics, corrections, slide)
         with ServiceClient(host, port, token) as c:
             try:
-                res = run_cell(c, cfg, progress=lambda ep: typer.echo(
+                res = run_cell(c, cfg, record=save_placements is not None,
+                               progress=lambda ep: typer.echo(
                     f"  {100 * ep['utilization']:.1f}% · {ep['items']} items · "
-                    f"{ep['collisions']} collisions · stable {ep['stable']}", err=True))
+                    f"{ep['collisions']} collisions · {ep['corrections']} corrections · "
+                    f"stable {ep['stable']}", err=True))
             except ServiceError as e:
                 raise UserError(f"planning service: {e}") from None
         lat, err = res["latency_ms"], res["size_error_cm"]
@@ -622,8 +634,12 @@ def cell(
                  (f"latency median {lat['median']:.1f} ms, p99 {lat['p99']:.1f} ms"
                   if lat["median"] is not None else "no decisions"),
                  f"size error {err['mean']:.2f} cm mean, {err['max']:.2f} max",
+                 f"{res['corrections_per_pallet']:.2f} corrections per pallet",
                  f"{res['rejected_reports']} pose report(s) refused"]
         typer.echo(" · ".join(parts))
+        recs = res.pop("placements", None)
+        if save_placements is not None:
+            write_text_atomic(save_placements, "".join(json.dumps(r) + "\n" for r in recs))
         if json_out is not None:
             write_text_atomic(json_out, json.dumps(res, indent=1))
     _run(go)

@@ -154,6 +154,26 @@ class World:
                     return True
         return False
 
+    def slide(self, x, y, z, a, b, c):
+        """Push a box resting at (x, y, z) towards −x until it touches a box beside it (one
+        whose height range overlaps its own by more than the give) or the pallet's edge, then
+        towards −y; it then rests on what is beneath its new footprint."""
+        g = self.give_cm
+        side = [bx for bx in self.boxes
+                if bx[2] + bx[5] > z + g and bx[2] < z + c - g]  # boxes at its height
+        stop = 0.0
+        for bx in side:
+            if _ov(y, b, bx[1], bx[4]) > g and bx[0] + bx[3] <= x + g:
+                stop = max(stop, bx[0] + bx[3])
+        x = min(x, max(stop, 0.0))
+        stop = 0.0
+        for bx in side:
+            if _ov(x, a, bx[0], bx[3]) > g and bx[1] + bx[4] <= y + g:
+                stop = max(stop, bx[1] + bx[4])
+        y = min(y, max(stop, 0.0))
+        x, y = round(x, 2), round(y, 2)
+        return x, y, self.drop(x, y, a, b)
+
     def add(self, x, y, z, a, b, c) -> None:
         self.boxes.append([x, y, z, a, b, c])
 
@@ -169,12 +189,19 @@ def _ov(a0, la, b0, lb) -> float:
 
 @dataclass
 class Robot:
+    """Places boxes with drift: with probability ``drift_prob`` a box lands up to
+    ``±drift_cm`` off target in x and y (uniform; the pallet's edge stops it). ``slide``: a
+    compliant arm that, once the box is down, pushes it towards −x until it touches a
+    neighbour or the pallet's edge, then towards −y."""
+
     drift_cm: float = 0.0
     drift_prob: float = 0.0
     entrance: str = "+x"
+    slide: bool = False
 
     def execute(self, world: World, plan: dict, true_item, rng: np.random.Generator):
-        """Place the true box as planned, with drift. Returns (pose, size, collided)."""
+        """Place the true box at ``plan`` (``pos_cm``, ``orientation``), with drift.
+        Returns (pose, size, collided)."""
         o = int(plan["orientation"])
         l, w, h = (float(v) for v in true_item)
         a, b = (l, w) if o == 0 else (w, l)
@@ -188,6 +215,8 @@ class Robot:
         x, y, z = world.settle(x, y, a, b, h)
         if z + h > H + world.give_cm:  # drifted onto a stack too tall: the arm tries again,
             x, y, z = world.settle(x0, y0, a, b, h)  # on target (the twin keeps room there)
+        if self.slide:
+            x, y, z = world.slide(x, y, z, a, b, h)
         hit = world.collides(x, y, z, a, b, h, self.entrance)
         world.add(x, y, z, a, b, h)
         return (x, y, z), (a, b, h), hit
@@ -207,6 +236,8 @@ class CellConfig:
     seed: int = 0
     entrance: str = "+x"
     physics: bool = True
+    corrections: int = 3              # re-placements a box may get on the service's word
+    slide: bool = False               # the compliant arm's slide to contact (Robot.slide)
 
 
 def sequences_cm(cfg: CellConfig) -> list[np.ndarray]:
@@ -220,27 +251,62 @@ def sequences_cm(cfg: CellConfig) -> list[np.ndarray]:
     return [np.asarray(s, dtype=np.float64) for s in src]
 
 
-def physics_stable(world: World) -> bool:
-    """Bullet on the real poses (mm grid): every box stays put, placed one by one."""
-    from bpp3d.stability.physics import PhysicsChecker
+def physics_result(world: World):
+    """Bullet on the real poses (:func:`bpp3d.stability.physics.check_real_poses`)."""
+    from bpp3d.stability.physics import check_real_poses
 
-    boxes = np.array([[round(v * 10) for v in bx] for bx in world.boxes], dtype=np.int64)
-    if len(boxes) == 0:
-        return True
-    # the defaults' physical sizes at 10 cm cells, on a 1 mm grid: 2.5 cm position tolerance,
-    # 5 mm rounded edges, 0.1 mm vertical gap, 5 mm/s rest speed
-    with PhysicsChecker(cell_size=0.001, pos_tol=25.0, edge_margin=5.0, margin=0.1,
-                        rest_lin=5.0) as chk:
-        return chk.check(boxes).first_unstable is None
+    return check_real_poses(world.boxes)
+
+
+def physics_stable(world: World) -> bool:
+    """Every box stays put in Bullet, placed one by one on the real poses."""
+    return physics_result(world).first_unstable is None
+
+
+def place_box(client, world: World, robot: Robot, pid: str, i: int, item_cm, true_item,
+              plan: dict, rng, max_tries: int) -> dict:
+    """Box ``i`` onto the pallet: the robot places it at ``plan``, reports the pose it
+    reached, and re-places it at each ``correction`` the service answers, up to
+    ``max_tries`` times. Returns what happened: the final pose's drift from its target,
+    the service's verdict, the corrections carried out, collisions, and ``refused`` (the
+    service's message) when the last report was refused."""
+    from bpp3d.service.client import ServiceError
+
+    target, replace, tries, hits = plan, False, 0, 0
+    while True:
+        pos, size, hit = robot.execute(world, target, true_item, rng)
+        hits += int(hit)
+        req = {"pallet": pid, "item_cm": item_cm, "pos_cm": list(pos),
+               "orientation": target["orientation"], "seq": i}
+        try:
+            r = client.call("place", **req, **({"replace": True} if replace else {}))
+            corr, refused = r.get("correction"), None
+        except ServiceError as err:
+            corr, refused, r = err.reply.get("correction"), f"{err}", {}
+        if corr is None or tries >= max_tries:
+            break
+        world.boxes.pop()  # the arm lifts it off and places it again
+        tries += 1
+        target = corr
+        replace = replace or refused is None  # a refused box never entered the twin
+    drift = [round(pos[0] - float(target["pos_cm"][0]), 2),
+             round(pos[1] - float(target["pos_cm"][1]), 2)]
+    return {"drift_cm": drift, "stable": r.get("stable"), "corrections": tries,
+            "collisions": hits, "refused": refused, "orientation": int(target["orientation"])}
 
 
 def run_cell(client, cfg: CellConfig, progress=None, camera: DepthCamera | None = None,
              record: bool = False) -> dict:
-    """Pack ``cfg.episodes`` sequences through the planning service behind ``client``."""
+    """Pack ``cfg.episodes`` sequences through the planning service behind ``client``.
+
+    Each episode reports its utilization, items, collisions, corrections, Bullet's verdict
+    on the real poses and, for a pallet that does not stand, ``first_moved``: the first box
+    that moved, the placement after which it did, its drift from its target and the service's
+    verdict on it when it was reported."""
     from bpp3d.service.client import ServiceError
 
     camera = camera or DepthCamera()
-    robot = Robot(cfg.drift_cm, cfg.drift_prob, cfg.entrance)
+    robot = Robot(cfg.drift_cm, cfg.drift_prob, cfg.entrance, cfg.slide)
     hello = client.call("hello")
     cell = cfg.cell_cm
     if cell is None:
@@ -254,7 +320,7 @@ def run_cell(client, cfg: CellConfig, progress=None, camera: DepthCamera | None 
         client.call("open", pallet=pid, bin_cm=[cfg.bin_cm] * 3, cell_cm=cell)
         world = World((cfg.bin_cm,) * 3)
         measured: list = []
-        collisions = 0
+        log: list[dict] = []  # one entry per box on the pallet
         for i in range(len(seq)):
             while len(measured) < min(len(seq), i + cfg.lookahead):  # boxes entering view
                 true = seq[len(measured)]
@@ -270,21 +336,34 @@ def run_cell(client, cfg: CellConfig, progress=None, camera: DepthCamera | None 
                 raise
             rtts.append((time.perf_counter() - t0) * 1e3)
             server_ms.append(plan["decision_ms"])
-            pos, size, hit = robot.execute(world, plan, seq[i], rng)
-            collisions += int(hit)
-            try:
-                client.call("place", pallet=pid, item_cm=measured[i], pos_cm=list(pos),
-                            orientation=plan["orientation"], seq=i)
-            except ServiceError as err:  # the twin refuses the real pose: the cell stops
-                rejected.append(f"pallet {e} box {i}: {err}")  # this pallet (an operator
-                break                                           # would have to step in)
+            got = place_box(client, world, robot, pid, i, measured[i], seq[i], plan, rng,
+                            cfg.corrections)
+            log.append(got)
+            if got["refused"] is not None:  # the twin refuses the real pose: the cell stops
+                rejected.append(f"pallet {e} box {i}: {got['refused']}")  # this pallet (an
+                break                                                     # operator steps in)
         client.call("close", pallet=pid)
         n = len(world.boxes)
-        ep = {"utilization": world.utilization, "items": n, "collisions": collisions,
-              "stable": physics_stable(world) if cfg.physics else None}
+        ep = {"utilization": world.utilization, "items": n,
+              "collisions": sum(g["collisions"] for g in log),
+              "corrections": sum(g["corrections"] for g in log), "stable": None}
+        if cfg.physics:
+            res = physics_result(world)
+            ep["stable"] = res.first_unstable is None
+            if res.moved_item is not None:
+                j = res.moved_item
+                ep["first_moved"] = {"box": j, "after_placement": res.first_unstable,
+                                     "drift_cm": log[j]["drift_cm"],
+                                     "service_stable": log[j]["stable"],
+                                     "corrections": log[j]["corrections"]}
         episodes.append(ep)
         if record:
-            placements_out.append({"bin_cm": list(world.bin_cm), "boxes": world.boxes})
+            placements_out.append({
+                "bin": list(world.bin_cm), "cell_m": 0.01,
+                "utilization": world.utilization,
+                "placements": [{"item": [float(v) for v in seq[k]], "orientation": g["orientation"],
+                                "pos": bx[:3], "size": bx[3:]}
+                               for k, (g, bx) in enumerate(zip(log, world.boxes))]})
         if progress:
             progress(ep)
     n_place = sum(ep["items"] for ep in episodes)
@@ -296,6 +375,7 @@ def run_cell(client, cfg: CellConfig, progress=None, camera: DepthCamera | None 
         "utilization_std": float(np.std([ep["utilization"] for ep in episodes])),
         "items_mean": float(np.mean([ep["items"] for ep in episodes])),
         "collision_rate": sum(ep["collisions"] for ep in episodes) / max(1, n_place),
+        "corrections_per_pallet": float(np.mean([ep["corrections"] for ep in episodes])),
         "physics_stable_bins": (float(np.mean([ep["stable"] for ep in episodes]))
                                 if cfg.physics else None),
         "latency_ms": {"median": float(np.median(rtts)) if rtts else None,

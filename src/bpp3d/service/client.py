@@ -7,11 +7,13 @@ import socket
 
 
 class ServiceError(RuntimeError):
-    """An ``{"ok": false}`` reply: ``code`` and the server's message."""
+    """An ``{"ok": false}`` reply: ``code``, the server's message and the whole ``reply``
+    (a refused ``place`` may carry a ``correction``)."""
 
-    def __init__(self, code: str, message: str):
+    def __init__(self, code: str, message: str, reply: dict | None = None):
         super().__init__(f"{code}: {message}")
         self.code = code
+        self.reply = reply or {}
 
 
 def parse_address(address: str, default_port: int = 7755) -> tuple[str, int]:
@@ -53,7 +55,7 @@ class ServiceClient:
         """``request`` raising :class:`ServiceError` on an error reply."""
         r = self.request({"op": op, **fields})
         if not r.get("ok"):
-            raise ServiceError(r.get("code", "error"), r.get("error", "?"))
+            raise ServiceError(r.get("code", "error"), r.get("error", "?"), r)
         return r
 
     def close(self) -> None:

@@ -30,6 +30,14 @@ CREATE TABLE IF NOT EXISTS placements (
     at REAL NOT NULL,
     PRIMARY KEY (pallet, seq)
 );
+CREATE TABLE IF NOT EXISTS corrections (
+    pallet TEXT NOT NULL REFERENCES pallets(pallet),
+    seq INTEGER NOT NULL,
+    try INTEGER NOT NULL,
+    correction TEXT NOT NULL,
+    at REAL NOT NULL,
+    PRIMARY KEY (pallet, seq, try)
+);
 """
 
 
@@ -62,32 +70,54 @@ class Journal:
             with self.db:
                 self.db.execute("BEGIN IMMEDIATE")
                 self.db.execute("DELETE FROM placements WHERE pallet = ?", (spec.pallet,))
+                self.db.execute("DELETE FROM corrections WHERE pallet = ?", (spec.pallet,))
                 self.db.execute("DELETE FROM pallets WHERE pallet = ?", (spec.pallet,))
                 self.db.execute("INSERT INTO pallets VALUES (?, ?, ?, NULL)",
                                 (spec.pallet, json.dumps(spec.to_dict()), time.time()))
         except sqlite3.Error as e:
             raise JournalError(f"journal write failed: {e}") from None
 
-    def place(self, pallet: str, seq: int, box: Box) -> None:
-        self._tx("INSERT INTO placements VALUES (?, ?, ?, ?)",
-                 (pallet, int(seq), json.dumps(box.to_dict()), time.time()))
+    def place(self, pallet: str, seq: int, box: Box, tries: int = 0,
+              pending: dict | None = None, replace: bool = False) -> None:
+        """Box ``seq`` as reported (``replace``: re-placed after a correction, in place of the
+        pose it had), with the corrections issued for it so far and the one ``pending``."""
+        row = {**box.to_dict(), "tries": int(tries), "pending": pending}
+        try:
+            with self.db:
+                self.db.execute("BEGIN IMMEDIATE")
+                self.db.execute(f"INSERT {'OR REPLACE ' if replace else ''}INTO placements "
+                                "VALUES (?, ?, ?, ?)",
+                                (pallet, int(seq), json.dumps(row), time.time()))
+                if pending is not None:
+                    self.db.execute("INSERT INTO corrections VALUES (?, ?, ?, ?, ?)",
+                                    (pallet, int(seq), int(pending["try"]),
+                                     json.dumps(pending), time.time()))
+        except sqlite3.Error as e:
+            raise JournalError(f"journal write failed: {e}") from None
+
+    def corrections(self, pallet: str) -> list[dict]:
+        """Every correction issued on ``pallet``, in order."""
+        return [json.loads(c) for (c,) in self.db.execute(
+            "SELECT correction FROM corrections WHERE pallet = ? ORDER BY seq, try", (pallet,))]
 
     def close(self, pallet: str) -> None:
         self._tx("UPDATE pallets SET closed = ? WHERE pallet = ?", (time.time(), pallet))
 
-    def open_pallets(self) -> list[tuple[PalletSpec, list[Box]]]:
-        """Every pallet not closed, with its placements in order."""
+    def open_pallets(self) -> list[tuple[PalletSpec, list[Box], int, dict | None]]:
+        """Every pallet not closed: its placements in order, the corrections issued for the
+        last box and the one pending (None if none)."""
         out = []
         rows = self.db.execute("SELECT pallet, spec FROM pallets WHERE closed IS NULL "
                                "ORDER BY opened").fetchall()
         for pid, spec in rows:
-            boxes = []
+            boxes, tries, pending = [], 0, None
             for (b,) in self.db.execute("SELECT box FROM placements WHERE pallet = ? "
                                         "ORDER BY seq", (pid,)):
                 d = json.loads(b)
                 boxes.append(Box(tuple(d["item_cm"]), int(d["orientation"]),
                                  tuple(d["size_cm"]), tuple(d["pos_cm"])))
-            out.append((PalletSpec.from_dict(json.loads(spec)), boxes))
+                tries, pending = int(d.get("tries", 0)), d.get("pending")
+            out.append((PalletSpec.from_dict(json.loads(spec)), boxes, tries, pending))
         return out
 
     def close_db(self) -> None:

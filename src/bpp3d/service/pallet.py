@@ -16,18 +16,27 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from bpp3d.core.bin import Bin, check_bin_size, oriented
+from bpp3d.core.bin import MAX_SIDE, Bin, check_bin_size, oriented
 
 
 MAX_VISIBLE = 20  # boxes a plan request may show (the search is exponential in them)
+MAX_VETOES = 8    # picks the fine twin may veto in one plan (then the last pick stands)
+CLEAR_CM = 0.5    # overlap a plan may have with a reported box: the cartons' give and the
+#                   detection's size error (each ~0.3 cm)
+FINE_CM = 1.0     # the fine twin's cell: the real poses, to the centimetre
+FINE_SHRINK_CM = 0.5  # each side of a box in the fine twin: reports overlap by up to the
+#                       cartons' give (0.3 cm) plus the detection's size error (~0.3 cm)
 
 
 class PalletError(ValueError):
-    """A request the pallet cannot honour; ``code`` is the machine-readable kind."""
+    """A request the pallet cannot honour; ``code`` is the machine-readable kind. ``extra``:
+    fields the error reply carries besides the message (a ``correction`` for a refused
+    report)."""
 
-    def __init__(self, code: str, message: str):
+    def __init__(self, code: str, message: str, extra: dict | None = None):
         super().__init__(message)
         self.code = code
+        self.extra = extra or {}
 
 
 @dataclass(frozen=True)
@@ -91,12 +100,30 @@ class Box:
 
 @dataclass
 class Pallet:
+    """One pallet's twin. Besides the boxes, it keeps what corrective placement needs: the
+    last plan (``planned``: the target a correction sends the box back to), the grid as it
+    was before the last box (``before``: a re-placed box replaces the last one), and the
+    corrections issued for the last box (``tries``; ``pending``: the one the robot has not
+    answered yet)."""
+
     spec: PalletSpec
     bin: Bin = field(init=False)
     boxes: list[Box] = field(default_factory=list)
+    planned: dict | None = field(default=None, init=False)
+    before: tuple | None = field(default=None, init=False, repr=False)
+    tries: int = field(default=0, init=False)
+    pending: dict | None = field(default=None, init=False)
+    fine: Bin = field(init=False, repr=False)
 
     def __post_init__(self):
-        self.bin = Bin(*self.spec.grid())
+        L, W, H = self.spec.grid()
+        self.bin = Bin(L, W, H)
+        # the fine twin: the reported poses on a ~1 cm grid (k fine cells a planning cell),
+        # where the stability verdict on a report is taken — the planning grid's
+        # conservative raster cannot say where a drifted box's centroid is
+        k = max(1, min(round(self.spec.cell_cm / FINE_CM), MAX_SIDE // max(L, W, H)))
+        self.fine_cm = self.spec.cell_cm / k
+        self.fine = Bin(L * k, W * k, H * k)
 
     # -- geometry helpers -------------------------------------------------------------------
     @property
@@ -143,9 +170,14 @@ class Pallet:
                 "yaw_deg": round((self.spec.yaw_deg + 90.0 * orientation) % 360.0, 6)}
 
     # -- planning ---------------------------------------------------------------------------
-    def plan(self, items_cm, policy, rule, search=None, seed: int = 0) -> dict:
+    def plan(self, items_cm, policy, rule, search=None, seed: int = 0, fine_rule=None,
+             veto=()) -> dict:
         """Where to put the first of the visible items (arrival order). ``search``: a
-        ``(Planner, SearchConfig)`` pair for BPP-k with k > 1 (section 3.4)."""
+        ``(Planner, SearchConfig)`` pair for BPP-k with k > 1 (section 3.4). ``fine_rule``:
+        the rule on the fine twin's cells; a pick it finds unstable where the box would
+        really rest (the grid's raster of drifted or non-unit boxes is only conservative in
+        space, not in balance) is vetoed and the policy picks again, up to
+        :data:`MAX_VETOES` times. ``veto``: placements ``(o, x, y)`` not to choose."""
         t0 = time.perf_counter()
         if not isinstance(items_cm, list) or not items_cm:
             raise PalletError("bad_request", "items_cm must be a non-empty list of [l, w, h]")
@@ -154,17 +186,83 @@ class Pallet:
                               f"{len(items_cm)}")
         items = [self.check_item(it, f"item {i}") for i, it in enumerate(items_cm)]
         grid = np.array([self.item_cells(it) for it in items], dtype=np.int32)
+        first = grid[0]
+        veto = set(tuple(int(v) for v in a) for a in veto)
+        vetoed = 0
+        while True:
+            action, info = self._decide(items[0], grid, policy, rule, search, seed, veto)
+            o, x, y = action
+            if fine_rule is None or vetoed >= MAX_VETOES or \
+                    self.fine_ok(items[0], o, x, y, fine_rule):
+                break
+            veto.add(action)
+            vetoed += 1
+        a, b, _ = oriented(first, o)
+        z = self.bin.z_at(x, y, a, b)
+        size = oriented_f(items[0], o)
+        pos = [x * self.c, y * self.c, z * self.c]
+        out = {"pos_cm": pos, "orientation": o, "size_cm": list(size), "cell": [x, y],
+               "z_cell": z, "k": len(grid), "robot": self.robot_pose(pos, size, o)}
+        if "tree_checks" in info:
+            out["tree_checks"] = info["tree_checks"]
+        elif info:
+            out["search"] = {k: v for k, v in info.items() if isinstance(v, (int, float, str))}
+        if fine_rule is not None:
+            out["vetoed"] = vetoed  # picks the fine twin found unstable
+        out["decision_ms"] = round((time.perf_counter() - t0) * 1e3, 3)
+        self.planned = {"item_cm": list(items[0]), "pos_cm": pos, "orientation": o,
+                        "size_cm": list(size), "seq": len(self.boxes)}
+        return out
+
+    def fine_ok(self, item_cm, o: int, x: int, y: int, fine_rule) -> bool:
+        """Whether the box placed at grid LP ``(x, y)`` really rests where the grid puts it
+        (no higher: a drifted neighbour the grid's tolerance lets through is in the way) and
+        is stable there, on the fine twin."""
+        box = self._box_at(item_cm, o, x, y)
+        a, b, _ = oriented(self.item_cells(item_cm), o)
+        if box.pos_cm[2] > self.bin.z_at(x, y, a, b) * self.c + self.spec.tol_cm:
+            return False
+        return self.clear(box) and self.stable(box, fine_rule)
+
+    def clear(self, box: Box) -> bool:
+        """No reported box is in the way of ``box``: none overlaps it by more than
+        :data:`CLEAR_CM` in x, in y and in height. The grid's tolerance lets a 20 cm box
+        into a 19.3 cm gap beside a drifted neighbour; the real pallet does not."""
+        (x, y, z), (a, b, h) = box.pos_cm, box.size_cm
+        t = CLEAR_CM
+        return not any(_overlap(x, a, q.pos_cm[0], q.size_cm[0]) > t
+                       and _overlap(y, b, q.pos_cm[1], q.size_cm[1]) > t
+                       and _overlap(z, h, q.pos_cm[2], q.size_cm[2]) > t for q in self.boxes)
+
+    def _box_at(self, item_cm, o: int, x: int, y: int) -> Box:
+        """The box as it would really rest at grid LP ``(x, y)``: its real size, on the fine
+        twin's height map there."""
+        size = oriented_f(item_cm, o)
+        x0, x1, y0, y1 = self._fine_span(x * self.c, y * self.c, size[0], size[1])
+        z = self.fine.z_at(x0, y0, max(1, x1 - x0), max(1, y1 - y0)) * self.fine_cm
+        return Box(tuple(item_cm), o, size, (x * self.c, y * self.c, z))
+
+    def _fine_span(self, x, y, a, b) -> tuple[int, int, int, int]:
+        """Fine cells ``[x0, x1) × [y0, y1)`` of a footprint, each side shrunk by
+        :data:`FINE_SHRINK_CM` (empty spans possible)."""
+        fc, s = self.fine_cm, FINE_SHRINK_CM
+        L, W, _ = self.fine.size
+        return (max(0, round((x + s) / fc)), min(L, round((x + a - s) / fc)),
+                max(0, round((y + s) / fc)), min(W, round((y + b - s) / fc)))
+
+    def _decide(self, item_cm, grid, policy, rule, search, seed, veto) -> tuple:
+        """The policy's pick ``(o, x, y)`` for ``grid[0]`` on the grid, and what it reports."""
         from bpp3d.stability.rules import StackingTreeRule, lazy_act
 
         first = grid[0]
-        mass = self._mass(items[0])
-        no_fit = PalletError("no_fit", f"item {list(items[0])} cm has no stable placement "
+        mass = self._mass(item_cm)
+        no_fit = PalletError("no_fit", f"item {list(item_cm)} cm has no stable placement "
                              f"left on pallet {self.spec.pallet!r}")
         obs = {"heightmap": self.bin.heightmap.copy(), "items": grid}
         action = None
         info: dict = {}
-        multi = search is not None and len(grid) > 1
-        if not multi and getattr(policy, "argmin_over_mask", False) \
+        multi = search is not None and len(grid) > 1 and not veto
+        if not multi and not veto and getattr(policy, "argmin_over_mask", False) \
                 and isinstance(rule, StackingTreeRule):
             # exact, and the tree runs on the picks only (see lazy_act)
             action, checks = lazy_act(policy, rule, self.bin, first, obs, mass)
@@ -174,6 +272,10 @@ class Pallet:
             info = {"tree_checks": checks}  # picks the tree checked (1: the first was stable)
         else:
             mask = rule.mask(self.bin, first, mass=mass)
+            for o, x, y in veto:
+                mask[o, x, y] = 0
+                if first[0] == first[1]:
+                    mask[1 - o, x, y] = 0
             if not mask.any():
                 raise no_fit
             obs["mask"] = mask
@@ -192,18 +294,7 @@ class Pallet:
         if not (0 <= o < 2 and 0 <= x < self.bin.L and 0 <= y < self.bin.W) or \
                 (mask is not None and not mask[o, x, y]):
             raise PalletError("internal", f"the policy chose an infeasible placement {action}")
-        a, b, _ = oriented(first, o)
-        z = self.bin.z_at(x, y, a, b)
-        size = oriented_f(items[0], o)
-        pos = [x * self.c, y * self.c, z * self.c]
-        out = {"pos_cm": pos, "orientation": o, "size_cm": list(size), "cell": [x, y],
-               "z_cell": z, "k": len(grid), "robot": self.robot_pose(pos, size, o)}
-        if "tree_checks" in info:
-            out["tree_checks"] = info["tree_checks"]
-        elif info:
-            out["search"] = {k: v for k, v in info.items() if isinstance(v, (int, float, str))}
-        out["decision_ms"] = round((time.perf_counter() - t0) * 1e3, 3)
-        return out
+        return (o, x, y), info
 
     # -- the robot's report ------------------------------------------------------------------
     def validate_place(self, item_cm, pos_cm, orientation) -> Box:
@@ -250,10 +341,40 @@ class Pallet:
         return box
 
     def stable(self, box: Box, rule) -> bool:
-        """The rule's verdict on the reported box, as the grid sees it (before it is added)."""
-        r = self._raster(box)
-        return r.h > 0 and bool(rule.feasible(self.bin, (r.a, r.b, r.h), 0, r.x, r.y,
-                                               mass=self._mass(box.item_cm)))
+        """The rule's verdict on the reported box (before it is added), taken on the fine
+        twin: the box where it really is, resting where it really rests, its weight at its
+        real centroid, every packed box with it. ``rule``: the rule for the fine twin's
+        cells. A box the fine twin finds nothing under (it hangs over an edge it barely
+        touches) is unstable."""
+        f = self._fine_raster(box)
+        if f is None:
+            return False
+        x, y, a, b, h, zr = f
+        z = self.fine.z_at(x, y, a, b)
+        if zr > 0 and z < zr - 1:  # reported resting on something the fine twin lacks there
+            return False
+        return bool(rule.feasible(self.fine, (a, b, h), 0, x, y,
+                                  mass=self._fine_mass(box.item_cm)))
+
+    def _fine_mass(self, item_cm) -> float:
+        return float(np.prod(item_cm)) / self.fine_cm ** 3
+
+    def _fine_raster(self, box: Box):
+        """``(x, y, a, b, h, z)`` of a reported box on the fine twin — each side shrunk by
+        :data:`FINE_SHRINK_CM` and rounded to fine cells, ``h`` from where it rests on the
+        fine height map to its real top, ``z`` its real bottom — or None if nothing is
+        left of it there."""
+        fc = self.fine_cm
+        (x, y, z), (a, b, h) = box.pos_cm, box.size_cm
+        H = self.fine.H
+        x0, x1, y0, y1 = self._fine_span(x, y, a, b)
+        if x1 <= x0 or y1 <= y0:
+            return None
+        top = min(H, round((z + h) / fc))
+        zg = self.fine.z_at(x0, y0, x1 - x0, y1 - y0)
+        if top <= zg:
+            return None
+        return x0, y0, x1 - x0, y1 - y0, top - zg, round(z / fc)
 
     def apply(self, box: Box) -> None:
         """Add a validated box to both views.
@@ -264,6 +385,11 @@ class Pallet:
         *occupancy*, every cell it touches, raised to its top rounded up. Boxes planned later
         thus never collide with it, and never count on support it does not give."""
         r = self._raster(box)
+        self.before = (self.bin.copy(), self.fine.copy())
+        f = self._fine_raster(box)
+        if f is not None:
+            m = self._fine_mass(box.item_cm)
+            self.fine.place((f[2], f[3], f[4]), 0, f[0], f[1], mass=m, volume=m)
         hm = self.bin.heightmap
         if r.h > 0:
             mass = self._mass(box.item_cm)
@@ -273,6 +399,33 @@ class Pallet:
         ring = hm[r.ox0:r.ox1, r.oy0:r.oy1]
         np.maximum(ring, r.occupied, out=ring)
         self.boxes.append(box)
+
+    def withdraw_last(self) -> Box:
+        """Take the last box off the twin (the robot lifts it to place it again): the grid
+        returns to its state before that box."""
+        if not self.boxes or self.before is None:
+            raise PalletError("no_correction", "no box to re-place on pallet "
+                              f"{self.spec.pallet!r}")
+        (self.bin, self.fine), self.before = self.before, None
+        return self.boxes.pop()
+
+    def correction_target(self, box: Box, policy, rule, seq: int, fine_rule=None) -> dict | None:
+        """Where a box reported at an unstable (or refused) pose should go instead, on the
+        grid without it: the planned pose if the plan was for this box and the robot missed
+        it; else — the box was put where planned, and it is still not right there — a fresh
+        plan with that placement vetoed. None when nothing else is left."""
+        p = self.planned
+        planned = p is not None and p.get("seq") == seq and p["item_cm"] == list(box.item_cm)
+        if planned and not (p["orientation"] == box.orientation and all(
+                abs(u - v) <= self.spec.tol_cm for u, v in zip(p["pos_cm"][:2], box.pos_cm[:2]))):
+            return {"pos_cm": list(p["pos_cm"]), "orientation": int(p["orientation"]),
+                    "size_cm": list(p["size_cm"])}
+        veto = {(box.orientation, round(box.pos_cm[0] / self.c), round(box.pos_cm[1] / self.c))}
+        try:
+            q = self.plan([list(box.item_cm)], policy, rule, fine_rule=fine_rule, veto=veto)
+        except PalletError:
+            return None
+        return {"pos_cm": q["pos_cm"], "orientation": q["orientation"], "size_cm": q["size_cm"]}
 
     def _raster(self, box: Box) -> "_Raster":
         c, tol = self.c, min(self.spec.tol_cm, 0.49 * self.c)

@@ -21,6 +21,7 @@ from bpp3d.stability.rules import TREE_MARGIN
 MAX_LINE = 64 * 1024          # bytes per request line, newline excluded
 MAX_ID = 128                  # characters of a pallet id
 EDGE_CM = 10.0 * TREE_MARGIN  # the stacking tree's hull margin as a length (on 10 cm cells)
+MAX_CORRECTIONS = 3           # corrections the service issues for one box (0: none)
 OPS = ("hello", "open", "plan", "place", "status", "close", "list")
 
 
@@ -50,7 +51,8 @@ class PlanningService:
 
     def __init__(self, policy: str = "bph", stability: str = "stacking_tree",
                  journal: str | None = None, token: str | None = None, search=None,
-                 tol_cm: float = 1.0, support: str = "levels", edge_cm: float = EDGE_CM):
+                 tol_cm: float = 1.0, support: str = "levels", edge_cm: float = EDGE_CM,
+                 max_corrections: int = MAX_CORRECTIONS):
         from bpp3d.agents.registry import get_policy
         from bpp3d.stability.rules import get_rule
 
@@ -69,15 +71,20 @@ class PlanningService:
             raise ValueError(f"unknown support model {support!r}; choose levels or rounded")
         self.support = support
         self.search_cfg = search
+        if isinstance(max_corrections, bool) or not isinstance(max_corrections, int) \
+                or max_corrections < 0:
+            raise ValueError(f"max_corrections must be an integer ≥ 0, got {max_corrections!r}")
+        self.max_corrections = max_corrections
         self._per_cell: dict[float, tuple] = {}
         self.pallets: dict[str, Pallet] = {}
         self.journal = Journal(journal) if journal else None
         self.resumed = 0
         if self.journal is not None:
-            for spec, boxes in self.journal.open_pallets():
+            for spec, boxes, tries, pending in self.journal.open_pallets():
                 p = Pallet(spec)
                 for b in boxes:
                     p.apply(b)
+                p.tries, p.pending = tries, pending
                 self.pallets[spec.pallet] = p
                 self.resumed += 1
         model = getattr(self.policy, "model", None)
@@ -143,7 +150,7 @@ class PlanningService:
         try:
             out = getattr(self, "op_" + op)(req)
         except PalletError as e:
-            return _error(e.code, str(e), req)
+            return {**_error(e.code, str(e), req), **e.extra}
         except JournalError as e:
             return _error("journal", str(e), req)
         except Exception as e:  # a bug must not take the server down: report it, go on
@@ -228,28 +235,90 @@ class PlanningService:
 
                 search = (search[0], dataclasses.replace(search[1], time_budget=budget / 1e3))
         return {"pallet": p.spec.pallet,
-                **p.plan(req.get("items_cm"), self.policy, rule, search, seed)}
+                **p.plan(req.get("items_cm"), self.policy, rule, search, seed,
+                         self.rules_for(p.fine_cm)[0])}
 
     def op_place(self, req) -> dict:
+        """The robot's report. An unstable pose (the rule's verdict on it, the whole stack
+        included) is kept — the box is there — and answered with a ``correction``: the pose to
+        re-place it at, up to ``max_corrections`` times a box; the robot's re-placement comes
+        back as ``place`` with ``"replace": true`` and the same ``seq`` (docs/protocol.md)."""
         p = self._pallet(req)
         seq = req.get("seq")
         if seq is not None and (isinstance(seq, bool) or not isinstance(seq, int)):
             raise PalletError("bad_request", f"seq must be an integer, got {seq!r}")
+        replace = req.get("replace", False)
+        if not isinstance(replace, bool):
+            raise PalletError("bad_request", f"replace must be true or false, got {replace!r}")
         box = p.parse_box(req.get("item_cm"), req.get("pos_cm"), req.get("orientation"))
-        if seq is not None and seq != len(p.boxes):
-            if 0 <= seq < len(p.boxes) and p.boxes[seq] == box:  # a retried request
-                return {"pallet": p.spec.pallet, "seq": seq, "duplicate": True,
-                        "items": len(p.boxes), "utilization": round(p.utilization, 6)}
-            raise PalletError("seq_mismatch", f"seq {seq} but pallet {p.spec.pallet!r} "
-                              f"holds {len(p.boxes)} boxes")
-        p.check_place(box)
-        stable = p.stable(box, self.rules_for(p.c)[0])
         n = len(p.boxes)
-        if self.journal is not None:
-            self.journal.place(p.spec.pallet, n, box)  # before the state and the reply
+        if seq is not None and 0 <= seq < n and p.boxes[seq] == box:  # a retried request
+            out = {"pallet": p.spec.pallet, "seq": seq, "duplicate": True,
+                   "items": n, "utilization": round(p.utilization, 6)}
+            if seq == n - 1 and p.pending is not None:
+                out["correction"] = p.pending
+            return out
+        if replace:
+            if seq is None or seq != n - 1 or p.pending is None:
+                raise PalletError("no_correction", f"replace of box {seq} but pallet "
+                                  f"{p.spec.pallet!r} has no correction pending for it")
+            return self._replace(p, box, seq)
+        if seq is not None and seq != n:
+            raise PalletError("seq_mismatch", f"seq {seq} but pallet {p.spec.pallet!r} "
+                              f"holds {n} boxes")
+        rule = self.rules_for(p.c)[0]
+        try:
+            p.check_place(box)
+        except PalletError as e:  # the box is not where the twin can take it: put it back
+            target = p.correction_target(box, self.policy, rule, n,
+                                         self.rules_for(p.fine_cm)[0]) \
+                if self.max_corrections else None
+            if target is not None:
+                e.extra["correction"] = {"seq": n, "try": 0, **target, "reason": e.code}
+            raise
+        stable = p.stable(box, self.rules_for(p.fine_cm)[0])
+        correction = self._correction(p, box, rule, n, stable, 1)
+        if self.journal is not None:  # before the state and the reply
+            self.journal.place(p.spec.pallet, n, box, 1 if correction else 0, correction)
         p.apply(box)
-        return {"pallet": p.spec.pallet, "seq": n, "stable": stable, "items": len(p.boxes),
-                "utilization": round(p.utilization, 6)}
+        p.tries, p.pending = (1, correction) if correction else (0, None)
+        return self._placed(p, n, stable, correction)
+
+    def _correction(self, p: Pallet, box, rule, seq: int, stable: bool, k: int):
+        """The ``k``-th correction for an unstable box ``seq`` (None: stable, or no more)."""
+        if stable or k > self.max_corrections:
+            return None
+        target = p.correction_target(box, self.policy, rule, seq,
+                                     self.rules_for(p.fine_cm)[0])
+        return None if target is None else {"seq": seq, "try": k, **target,
+                                            "reason": "unstable"}
+
+    def _replace(self, p: Pallet, box, seq: int) -> dict:
+        """Box ``seq`` re-placed after a correction: it replaces the reported pose."""
+        old, tries, pending = p.boxes[-1], p.tries, p.pending
+        p.withdraw_last()
+        rule = self.rules_for(p.c)[0]
+        try:
+            p.check_place(box)
+            stable = p.stable(box, self.rules_for(p.fine_cm)[0])
+            correction = self._correction(p, box, rule, seq, stable, tries + 1)
+            if self.journal is not None:
+                self.journal.place(p.spec.pallet, seq, box, tries + bool(correction),
+                                   correction, replace=True)
+        except Exception:
+            p.apply(old)  # the twin as it was: the old pose stands until a good report
+            p.tries, p.pending = tries, pending
+            raise
+        p.apply(box)
+        p.tries, p.pending = (tries + 1, correction) if correction else (tries, None)
+        return self._placed(p, seq, stable, correction)
+
+    def _placed(self, p: Pallet, seq: int, stable: bool, correction) -> dict:
+        out = {"pallet": p.spec.pallet, "seq": seq, "stable": stable, "items": len(p.boxes),
+               "utilization": round(p.utilization, 6), "corrections": p.tries}
+        if correction is not None:
+            out["correction"] = correction
+        return out
 
     def op_status(self, req) -> dict:
         return self._pallet(req).status()

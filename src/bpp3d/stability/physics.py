@@ -138,15 +138,32 @@ def parse_placements_jsonl(lines, name: str = "<input>", validate: bool = True) 
             if key not in rec:
                 raise PlacementError(f"{where}: missing {key!r}")
         b = rec["bin"]
-        if not isinstance(b, list) or len(b) != 3 or not all(
-                isinstance(v, int) and v > 0 for v in b):
-            raise PlacementError(f"{where}: 'bin' must be three positive integers, got {b!r}")
+        real = "cell_m" in rec  # real poses (a cell's file): float sizes in units of cell_m
+        if real:
+            c = rec["cell_m"]
+            if isinstance(c, bool) or not isinstance(c, (int, float)) or not (
+                    math.isfinite(c) and c > 0):
+                raise PlacementError(f"{where}: 'cell_m' must be a positive number, got {c!r}")
+            ok = isinstance(b, list) and len(b) == 3 and all(
+                not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+                and v > 0 for v in b)
+            what = "three positive numbers"
+        else:
+            ok = isinstance(b, list) and len(b) == 3 and all(
+                isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in b)
+            what = "three positive integers"
+        if not ok:
+            raise PlacementError(f"{where}: 'bin' must be {what}, got {b!r}")
         if not isinstance(rec["placements"], list):
             raise PlacementError(f"{where}: 'placements' must be a list")
         rec["bin"] = tuple(b)
         if validate:
             try:
-                validate_placements(rec["bin"], rec["placements"])
+                if real:
+                    validate_real_poses(rec["bin"], rec["placements"],
+                                        REAL_TOL_M / float(rec["cell_m"]))
+                else:
+                    validate_placements(rec["bin"], rec["placements"])
             except PlacementError as e:
                 raise PlacementError(f"{where}: {e}") from None
         out.append(rec)
@@ -258,6 +275,78 @@ def _import_pybullet():
     finally:
         os.close(saved)
     return pybullet
+
+
+# A cell's real poses are checked to 5 mm: the give of cartons pushed together (3 mm) and the
+# rounding of reported poses fit inside it
+REAL_TOL_M = 0.005
+
+
+def _real_boxes(placements) -> np.ndarray:
+    """(N, 6) float ``[x, y, z, a, b, c]`` from placement dicts with float ``pos``/``size``."""
+    rows = []
+    for i, p in enumerate(placements):
+        if not isinstance(p, dict) or "pos" not in p or "size" not in p:
+            raise PlacementError(f"placement {i}: expected an object with 'pos' and 'size'")
+        try:
+            v = [float(t) for t in list(p["pos"]) + list(p["size"])]
+        except (TypeError, ValueError):
+            raise PlacementError(f"placement {i}: pos and size must be numbers") from None
+        if len(v) != 6 or not all(math.isfinite(t) for t in v):
+            raise PlacementError(f"placement {i}: pos and size must be three finite numbers")
+        if min(v[3:]) <= 0:
+            raise PlacementError(f"placement {i}: non-positive size {v[3:]}")
+        rows.append(v)
+    return np.array(rows, dtype=np.float64).reshape(-1, 6)
+
+
+def validate_real_poses(bin_size, placements, tol: float) -> None:
+    """:func:`validate_placements` for real (float) poses, each test within ``tol``: inside the
+    bin, no overlap deeper than ``tol`` with an earlier box, resting on the floor or on an
+    earlier box whose top is within ``tol`` of its bottom."""
+    L, W, H = (float(v) for v in bin_size)
+    bx = _real_boxes(placements)
+    lo, hi = bx[:, :3], bx[:, :3] + bx[:, 3:]
+    lim = np.array([L, W, H])
+    for i in range(len(bx)):
+        if (lo[i] < -tol).any() or (hi[i] > lim + tol).any():
+            raise PlacementError(f"placement {i}: box at {lo[i].tolist()} size "
+                                 f"{bx[i, 3:].tolist()} leaves the bin {[L, W, H]}")
+        if lo[i, 2] <= tol:
+            continue
+        ov = np.minimum(hi[:i], hi[i]) - np.maximum(lo[:i], lo[i])
+        if len(ov) and ((ov > tol).all(axis=1)).any():
+            j = int(np.flatnonzero((ov > tol).all(axis=1))[0])
+            raise PlacementError(f"placement {i}: overlaps placement {j}")
+        sup = (np.abs(hi[:i, 2] - lo[i, 2]) <= tol) & (ov[:, 0] > 0) & (ov[:, 1] > 0)
+        if not sup.any():
+            raise PlacementError(f"placement {i}: floats at z={lo[i, 2]:g} with nothing "
+                                 "directly beneath it")
+
+
+def check_real_poses(boxes_cm) -> "PhysicsResult":
+    """Bullet on a cell's real poses (``[x, y, z, a, b, c]`` rows in cm), placed one by one
+    on a 1 mm grid with the physical tolerances of the 10 cm-cell defaults: 2.5 cm position
+    tolerance, 5 mm rounded edges, 0.1 mm vertical gap, 5 mm/s rest speed. The cell
+    (``bpp3d cell``) and ``bpp3d physics-check`` of its files give the same verdicts."""
+    boxes = np.rint(np.asarray(boxes_cm, dtype=np.float64).reshape(-1, 6) * 10).astype(np.int64)
+    if len(boxes) == 0:
+        return PhysicsResult(None, None, 0.0, 0.0)
+    with PhysicsChecker(cell_size=0.001, pos_tol=25.0, edge_margin=5.0, margin=0.1,
+                        rest_lin=5.0) as chk:
+        return chk.check(boxes)
+
+
+def check_record(rec: dict, walls: bool = False) -> "PhysicsResult":
+    """Replay one record of a placements file: grid placements with a checker for the bin,
+    a cell's real poses (``cell_m`` set) with :func:`check_real_poses`."""
+    if "cell_m" in rec:
+        if walls:
+            raise PlacementError("--walls is for grid files; a cell's file holds real poses")
+        cm = _real_boxes(rec["placements"]) * (float(rec["cell_m"]) * 100.0)
+        return check_real_poses(cm)
+    with PhysicsChecker.for_bin(rec["bin"][0], walls=walls) as ck:
+        return ck.check(rec["placements"], bin_size=rec["bin"])
 
 
 class PhysicsChecker:
