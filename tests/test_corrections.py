@@ -226,3 +226,21 @@ def test_real_pose_validation():
         validate_real_poses((100, 100, 100), ok + [{"pos": [80, 80, 3], "size": [5, 5, 5]}], 0.5)
     with pytest.raises(PlacementError, match="leaves"):
         validate_real_poses((100, 100, 100), [{"pos": [98, 0, 0], "size": [5, 5, 5]}], 0.5)
+
+
+def test_drift_tolerance_plans_only_drift_robust_placements():
+    """``serve --drift-tolerance-cm 5``: the planning rule is ``drift=0.5`` cells on 10 cm
+    cells; the verdict on reported poses is the plain rule's."""
+    from bpp3d.stability.rules import get_rule
+
+    svc = _svc(drift_cm=5.0)
+    assert svc.rules_for(10.0)[0].drift == 0.5 and svc.rules_for(1.0, drift=False)[0].drift == 0
+    _place(svc, [40, 40, 20], [0, 0, 0], 0)
+    p = svc.pallets["p"]
+    robust = get_rule("stacking_tree:drift=0.5,margin=0.06")
+    for _ in range(4):
+        r = svc.handle({"op": "plan", "pallet": "p", "items_cm": [[30, 20, 10]]})
+        assert r["ok"]
+        x, y = r["cell"]
+        assert robust.mask(p.bin, (3, 2, 1))[r["orientation"], x, y]
+        _place(svc, [30, 20, 10], r["pos_cm"], len(p.boxes), orientation=r["orientation"])

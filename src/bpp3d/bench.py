@@ -47,6 +47,14 @@ def _median_time(fn, repeats: int, min_time: float = 0.2) -> float:
     return float(np.median(ts))
 
 
+def at_resolution(name: str, R: int) -> str:
+    """A rule name for an R×R bin of 1 m: ``drift=5cm`` becomes ``drift`` in cells."""
+    if "drift=" in name and name.endswith("cm"):
+        head, _, v = name.rpartition("drift=")
+        return f"{head}drift={float(v[:-2]) * R / 100:g}"
+    return name
+
+
 def mask_times(rules=("none", "heuristic", "centroid", "stacking_tree"), resolutions=(10, 100),
                reference_resolutions=(10, 100)) -> dict:
     from bpp3d.stability.reference import reference_mask
@@ -58,7 +66,7 @@ def mask_times(rules=("none", "heuristic", "centroid", "stacking_tree"), resolut
         out["scene_items"][str(R)] = b.n
         item = np.array([3, 2, 2]) * (R // 10)
         for name in rules:
-            rule = get_rule(name)
+            rule = get_rule(at_resolution(name, R))
             m = np.zeros((2, R, R), np.uint8)
             z = np.empty((2, R, R), np.int32)
             t = _median_time(lambda: rule.mask(b, item, m, z), 200)
@@ -109,7 +117,8 @@ def env_steps_per_s(resolution: int, seconds: float = 2.0, stability="centroid")
     return steps / (time.perf_counter() - t0)
 
 
-DEFAULT_RULES = ("none", "heuristic", "centroid", "stacking_tree:lp=0", "stacking_tree")
+DEFAULT_RULES = ("none", "heuristic", "centroid", "stacking_tree:lp=0", "stacking_tree",
+                 "stacking_tree:drift=5cm")
 
 
 def run(quick: bool = False, rules=DEFAULT_RULES) -> dict:

@@ -199,9 +199,10 @@ def evaluate(
 def bench(
     json_out: Optional[Path] = typer.Option(None, "--json"),
     quick: bool = typer.Option(False, "--quick", help="shorter env timing"),
-    rules: str = typer.Option("none,heuristic,centroid,stacking_tree:lp=0,stacking_tree",
-                              "--rules", help="comma-separated rules (options allowed: "
-                              "stacking_tree:lp=0)"),
+    rules: str = typer.Option("none,heuristic,centroid,stacking_tree:lp=0,stacking_tree,"
+                              "stacking_tree:drift=5cm", "--rules",
+                              help="comma-separated rules (options allowed: "
+                              "stacking_tree:lp=0; drift=5cm is 5 cm on a 1 m bin)"),
 ):
     """Mask time per rule (10×10, 100×100, ~30 items) and env steps/s; medians, one core."""
     def go():
@@ -215,7 +216,7 @@ def bench(
         if not names:
             raise UserError("--rules: name at least one rule")
         for n in names:
-            get_rule(n)
+            get_rule(B.at_resolution(n, 10))
         _out(json_out)
         r = B.run(quick=quick, rules=names)
         t = Table(title="feasibility mask, ms (median) — speed-up vs plain-Python reference")
@@ -529,6 +530,10 @@ def serve(
                                             "(default 0.6 cm)"),
     corrections: int = typer.Option(3, "--corrections", min=0, help="corrections issued "
                                     "for a box reported at an unstable pose (0: none)"),
+    drift_tolerance_cm: float = typer.Option(0.0, "--drift-tolerance-cm", min=0.0,
+                                             help="plan only placements that stay stable "
+                                             "for any drift within ± this (stacking_tree "
+                                             "drift=, scaled to each pallet's grid)"),
 ):
     """The planning terminal of a robot cell (section 4.1): NDJSON over TCP (docs/protocol.md)."""
     def go():
@@ -555,7 +560,7 @@ def serve(
 
         svc = PlanningService(policy, stability, str(journal) if journal else None, token,
                               cfg, tol_cm, support, EDGE_CM if edge_cm is None else edge_cm,
-                              corrections)
+                              corrections, drift_tolerance_cm)
         svc.warm_up()
 
         def ready(p):

@@ -180,6 +180,23 @@ class Bin:
         c.tree = None if self.tree is None else self.tree.copy()
         return c
 
+    def refined(self, k: int) -> "Bin":
+        """The same boxes on a ``k``× finer grid (masses and volumes × k³; no tree)."""
+        k = int(k)
+        c = Bin(self.L * k, self.W * k, self.H * k)
+        n = self.n
+        while c.boxes.shape[0] < n:
+            c._grow()
+        c.heightmap[...] = np.repeat(np.repeat(self.heightmap, k, 0), k, 1) * k
+        c.boxes[:n] = self.boxes[:n] * k
+        c.orient[:n] = self.orient[:n]
+        c.items[:n] = self.items[:n] * k
+        c.mass[:n] = self.mass[:n] * k ** 3
+        c.volume[:n] = self.volume[:n] * k ** 3
+        c.n = n
+        c.packed_volume = self.packed_volume * k ** 3
+        return c
+
     def reset(self) -> None:
         self.heightmap[:] = 0
         self.n = 0

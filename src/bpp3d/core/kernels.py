@@ -296,3 +296,37 @@ def full_mask(
         return 2 * c0
     c1 = mask_one(hm, boxes, n, w, l, h, H, rule, params, mask[1], zout[1])
     return c0 + c1
+
+
+@nb.njit(cache=True)
+def drift_lattice_and(out: np.ndarray, fine_mask: np.ndarray, fine_z: np.ndarray, k: int,
+                      J: int, hx: int, hy: int) -> None:
+    """Drift-robust feasibility (``stacking_tree:drift=D``), one orientation, in place: LP
+    ``(x, y)`` of ``out`` stays feasible only if ``fine_mask`` (the plain mask on the grid
+    ``k``× finer) holds at every fine LP ``(kx + jx, ky + jy)``, ``|jx|, |jy| ≤ J``, that
+    lies inside the bin (``≤ hx, hy``) and where the box comes down at the same height."""
+    L, W = out.shape
+    for x in range(L):
+        for y in range(W):
+            if out[x, y] == 0:
+                continue
+            fx, fy = k * x, k * y
+            if fx > hx or fy > hy:
+                continue
+            z0 = fine_z[fx, fy]
+            ok = True
+            for jx in range(-J, J + 1):
+                X = fx + jx
+                if X < 0 or X > hx:
+                    continue
+                for jy in range(-J, J + 1):
+                    Y = fy + jy
+                    if Y < 0 or Y > hy:
+                        continue
+                    if fine_z[X, Y] == z0 and fine_mask[X, Y] == 0:
+                        ok = False
+                        break
+                if not ok:
+                    break
+            if not ok:
+                out[x, y] = 0

@@ -263,7 +263,7 @@ class Pallet:
         info: dict = {}
         multi = search is not None and len(grid) > 1 and not veto
         if not multi and not veto and getattr(policy, "argmin_over_mask", False) \
-                and isinstance(rule, StackingTreeRule):
+                and isinstance(rule, StackingTreeRule) and not rule.drift:
             # exact, and the tree runs on the picks only (see lazy_act)
             action, checks = lazy_act(policy, rule, self.bin, first, obs, mass)
             if action is None:

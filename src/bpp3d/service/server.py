@@ -52,7 +52,7 @@ class PlanningService:
     def __init__(self, policy: str = "bph", stability: str = "stacking_tree",
                  journal: str | None = None, token: str | None = None, search=None,
                  tol_cm: float = 1.0, support: str = "levels", edge_cm: float = EDGE_CM,
-                 max_corrections: int = MAX_CORRECTIONS):
+                 max_corrections: int = MAX_CORRECTIONS, drift_cm: float = 0.0):
         from bpp3d.agents.registry import get_policy
         from bpp3d.stability.rules import get_rule
 
@@ -75,6 +75,9 @@ class PlanningService:
                 or max_corrections < 0:
             raise ValueError(f"max_corrections must be an integer ≥ 0, got {max_corrections!r}")
         self.max_corrections = max_corrections
+        if not (drift_cm >= 0 and math.isfinite(drift_cm)):
+            raise ValueError(f"drift_cm must be ≥ 0, got {drift_cm}")
+        self.drift_cm = float(drift_cm)
         self._per_cell: dict[float, tuple] = {}
         self.pallets: dict[str, Pallet] = {}
         self.journal = Journal(journal) if journal else None
@@ -104,19 +107,28 @@ class PlanningService:
         except ValueError:
             return False
 
-    def rules_for(self, cell_cm: float) -> tuple:
+    def rules_for(self, cell_cm: float, drift: bool = True) -> tuple:
         """(rule, search) for a grid of ``cell_cm`` cells. The stacking tree's hull margin is
         a length, ``edge_cm`` (default 6 mm: a carton's 5 mm rounded edge and 1 mm for the
         drop, 0.06 cell at 10 cm), so unless the rule name sets it, it is scaled to the grid:
-        0.6 cell at 1 cm."""
+        0.6 cell at 1 cm. So is ``drift_cm``, the drift-robust feasibility of the planning
+        rule (``drift=False``: the rule without it, for verdicts on poses already reached)."""
         from bpp3d.stability.rules import StackingTreeRule, get_rule
 
-        key = float(cell_cm)
+        key = (float(cell_cm), bool(drift))
         if key not in self._per_cell:
             rule = self.rule
-            if isinstance(rule, StackingTreeRule) and "margin=" not in self.rule_name:
-                sep = "," if ":" in self.rule_name else ":"
-                rule = get_rule(f"{self.rule_name}{sep}margin={self.edge_cm / key:.6g}")
+            if isinstance(rule, StackingTreeRule):
+                opts = []
+                if "margin=" not in self.rule_name:
+                    opts.append(f"margin={self.edge_cm / key[0]:.6g}")
+                if drift and self.drift_cm > 0 and "drift=" not in self.rule_name:
+                    opts.append(f"drift={self.drift_cm / key[0]:.6g}")
+                if not drift and rule.drift > 0:
+                    opts.append("drift=0")
+                if opts:
+                    sep = "," if ":" in self.rule_name else ":"
+                    rule = get_rule(f"{self.rule_name}{sep}{','.join(opts)}")
             search = None
             if self.search_cfg is not None:
                 from bpp3d.search.lookahead import Planner
@@ -236,7 +248,7 @@ class PlanningService:
                 search = (search[0], dataclasses.replace(search[1], time_budget=budget / 1e3))
         return {"pallet": p.spec.pallet,
                 **p.plan(req.get("items_cm"), self.policy, rule, search, seed,
-                         self.rules_for(p.fine_cm)[0])}
+                         self.rules_for(p.fine_cm, drift=False)[0])}
 
     def op_place(self, req) -> dict:
         """The robot's report. An unstable pose (the rule's verdict on it, the whole stack
@@ -271,12 +283,12 @@ class PlanningService:
             p.check_place(box)
         except PalletError as e:  # the box is not where the twin can take it: put it back
             target = p.correction_target(box, self.policy, rule, n,
-                                         self.rules_for(p.fine_cm)[0]) \
+                                         self.rules_for(p.fine_cm, drift=False)[0]) \
                 if self.max_corrections else None
             if target is not None:
                 e.extra["correction"] = {"seq": n, "try": 0, **target, "reason": e.code}
             raise
-        stable = p.stable(box, self.rules_for(p.fine_cm)[0])
+        stable = p.stable(box, self.rules_for(p.fine_cm, drift=False)[0])
         correction = self._correction(p, box, rule, n, stable, 1)
         if self.journal is not None:  # before the state and the reply
             self.journal.place(p.spec.pallet, n, box, 1 if correction else 0, correction)
@@ -289,7 +301,7 @@ class PlanningService:
         if stable or k > self.max_corrections:
             return None
         target = p.correction_target(box, self.policy, rule, seq,
-                                     self.rules_for(p.fine_cm)[0])
+                                     self.rules_for(p.fine_cm, drift=False)[0])
         return None if target is None else {"seq": seq, "try": k, **target,
                                             "reason": "unstable"}
 
@@ -300,7 +312,7 @@ class PlanningService:
         rule = self.rules_for(p.c)[0]
         try:
             p.check_place(box)
-            stable = p.stable(box, self.rules_for(p.fine_cm)[0])
+            stable = p.stable(box, self.rules_for(p.fine_cm, drift=False)[0])
             correction = self._correction(p, box, rule, seq, stable, tries + 1)
             if self.journal is not None:
                 self.journal.place(p.spec.pallet, seq, box, tries + bool(correction),

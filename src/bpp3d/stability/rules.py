@@ -17,6 +17,7 @@ More rules plug in with :func:`register_rule`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -117,10 +118,25 @@ class StackingTreeRule(KernelRule):
     the tree rejects a second chance (``bpp3d.stability.equilibrium``): by default (``lp=2``)
     they are feasible when the whole bin admits a static equilibrium; ``lp=0`` is the plain
     tree. ``mu`` (with ``lp=2``) lets the LP's contact forces carry friction.
+
+    ``drift`` (cells, default 0): *drift-robust* feasibility for a robot that places a box up
+    to ``±drift`` off target in x and y. A placement is feasible only if the rule accepts the
+    box, and every packed box with it, at every offset of a lattice covering ``[-drift,
+    drift]²`` — step ``1/k`` cell with ``k = ⌈2 / drift⌉``, so at most half the drift: at 1 cm
+    cells and ``drift=5`` every whole centimetre, at 10 cm cells and ``drift=0.5`` every
+    2.5 cm (checked on the bin refined ``k``×). Offsets beyond a wall are left out (the wall
+    stops the box there), and so are offsets at which the box would come down at another
+    height than planned: that is a different placement, on a neighbour it should not touch,
+    which the robot's report shows and the planning service corrects. It is **exact on the
+    lattice, not a bound between its points**: the tree's verdict is not monotone in the
+    offset (a shift can move the centroid towards one support edge while adding contact at
+    another), so no finite set of offsets proves the continuum; the lattice step is what
+    makes the residual small (at most half the drift, and one cell at 1 cm cells).
     """
 
     def __init__(self, mass_coef: float = 1.0, margin: float = TREE_MARGIN,
-                 tilt_deg: float = 0.0, cop: bool = True, lp: int = 2, mu: float = 0.0):
+                 tilt_deg: float = 0.0, cop: bool = True, lp: int = 2, mu: float = 0.0,
+                 drift: float = 0.0):
         if margin < 0:
             raise ValueError(f"margin must be ≥ 0, got {margin}")
         if not 0 <= tilt_deg < 45:
@@ -131,6 +147,8 @@ class StackingTreeRule(KernelRule):
             raise ValueError(f"mu must be in [0, 10], got {mu}")
         if mu and lp != 2:
             raise ValueError("mu (friction) needs lp=2")
+        if not 0 <= drift <= 50:
+            raise ValueError(f"drift must be in [0, 50] cells, got {drift}")
         super().__init__(K.RULE_CENTROID, np.array([margin, 0.0, 0.0]), "stacking_tree")
         self.mass_coef = float(mass_coef)
         self.margin = float(margin)
@@ -142,6 +160,33 @@ class StackingTreeRule(KernelRule):
         # physics-accuracy target; 1: the stack under the new item; 0: the plain tree
         self.lp = int(lp)
         self.mu = float(mu)
+        self.drift = float(drift)
+
+    def drift_lattice(self) -> tuple[int, int]:
+        """``(k, J)``: offsets of ``j/k`` cell for integers ``|j| ≤ J`` (see the class)."""
+        k = max(1, math.ceil(2.0 / self.drift - 1e-9))
+        return k, int(math.floor(self.drift * k + 1e-9))
+
+    def _drift_filter(self, bin, item, out, z_out, m) -> None:
+        """Clear, in place, the LPs of ``out`` (the plain mask) that some offset of the drift
+        lattice makes infeasible."""
+        k, J = self.drift_lattice()
+        l, w, h = int(item[0]), int(item[1]), int(item[2])
+        if k == 1:
+            Mk, Zk, fine = out.copy(), z_out, bin
+        else:
+            fine = bin.refined(k)
+            plain = StackingTreeRule(self.mass_coef, self.margin * k, self.tilt_deg, self.cop,
+                                     self.lp, self.mu)
+            Zk = np.empty((2, fine.L, fine.W), dtype=np.int32)
+            Mk = plain.mask(fine, (l * k, w * k, h * k), z_out=Zk, mass=m * k ** 3 /
+                            self.mass_coef)
+        for o in (0, 1):
+            if o == 1 and l == w:
+                out[1] = out[0]
+                break
+            a, b = ((l, w) if o == 0 else (w, l))
+            K.drift_lattice_and(out[o], Mk[o], Zk[o], k, J, fine.L - a * k, fine.W - b * k)
 
     def tree_of(self, bin: Bin):
         """The bin's stacking tree, built (or rebuilt for another margin) when needed."""
@@ -188,15 +233,20 @@ class StackingTreeRule(KernelRule):
                                                       self.margin, tilt=self.tilt)
             if l == w:
                 out[1] = out[0]
+        if self.drift > 0:
+            self._drift_filter(bin, item, out, z_out, m)
         return out
 
     def feasible(self, bin, item, o, x, y, mass=None):
         """One LP: the centroid screen there, then the tree on that LP alone — the mask's
-        code path, so the same answer as ``mask(...)[o, x, y]`` at a fraction of its cost."""
+        code path, so the same answer as ``mask(...)[o, x, y]`` at a fraction of its cost
+        (with ``drift``, the mask itself: the lattice needs the neighbouring LPs)."""
         from bpp3d.stability.stacking_tree import tree_mask_one
 
         if not super().feasible(bin, item, o, x, y):
             return False
+        if self.drift > 0:
+            return bool(self.mask(bin, item, mass=mass)[o, x, y])
         a, b, h = oriented(item, o)
         one = np.zeros((bin.L, bin.W), dtype=np.uint8)
         one[x, y] = 1
