@@ -244,3 +244,20 @@ def test_drift_tolerance_plans_only_drift_robust_placements():
         x, y = r["cell"]
         assert robust.mask(p.bin, (3, 2, 1))[r["orientation"], x, y]
         _place(svc, [30, 20, 10], r["pos_cm"], len(p.boxes), orientation=r["orientation"])
+
+
+def test_fine_planning_stacks_on_a_box_between_grid_levels():
+    """A 15 cm tall box on 10 cm cells: the grid's levels model lets it carry nothing; the
+    fine twin's mask, with real heights, puts a box on it at 15 cm — and Bullet agrees."""
+    from bpp3d.stability.physics import check_real_poses
+
+    for plan_on, z in (("grid", None), ("fine", 15.0)):
+        svc = PlanningService(plan_on=plan_on)
+        svc.handle({"op": "open", "pallet": "p", "bin_cm": [50, 50, 50], "cell_cm": 10})
+        _place(svc, [50, 50, 15], [0, 0, 0], 0)
+        r = svc.handle({"op": "plan", "pallet": "p", "items_cm": [[50, 50, 10]]})
+        if z is None:
+            assert r["code"] == "no_fit"  # the grid sees no support at 20 cm
+        else:
+            assert r["ok"] and r["pos_cm"] == [0.0, 0.0, z]
+    assert check_real_poses([[0, 0, 0, 50, 50, 15], [0, 0, 15, 50, 50, 10]]).stable

@@ -534,6 +534,9 @@ def serve(
                                              help="plan only placements that stay stable "
                                              "for any drift within ± this (stacking_tree "
                                              "drift=, scaled to each pallet's grid)"),
+    plan_on: str = typer.Option("auto", "--plan-on", help="mask from the fine twin (real "
+                                "heights and sizes, ~1 cm) or the grid; auto: fine where it "
+                                "is finer than the pallet's cells"),
 ):
     """The planning terminal of a robot cell (section 4.1): NDJSON over TCP (docs/protocol.md)."""
     def go():
@@ -556,11 +559,13 @@ def serve(
             raise UserError(f"journal {journal} is a directory")
         if support not in ("levels", "rounded"):
             raise UserError(f"unknown --support {support!r}; choose levels or rounded")
+        if plan_on not in ("auto", "grid", "fine"):
+            raise UserError(f"unknown --plan-on {plan_on!r}; choose auto, grid or fine")
         from bpp3d.service.server import EDGE_CM
 
         svc = PlanningService(policy, stability, str(journal) if journal else None, token,
                               cfg, tol_cm, support, EDGE_CM if edge_cm is None else edge_cm,
-                              corrections, drift_tolerance_cm)
+                              corrections, drift_tolerance_cm, plan_on)
         svc.warm_up()
 
         def ready(p):

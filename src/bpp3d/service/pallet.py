@@ -171,13 +171,16 @@ class Pallet:
 
     # -- planning ---------------------------------------------------------------------------
     def plan(self, items_cm, policy, rule, search=None, seed: int = 0, fine_rule=None,
-             veto=()) -> dict:
+             veto=(), fine_mask: bool = False) -> dict:
         """Where to put the first of the visible items (arrival order). ``search``: a
         ``(Planner, SearchConfig)`` pair for BPP-k with k > 1 (section 3.4). ``fine_rule``:
         the rule on the fine twin's cells; a pick it finds unstable where the box would
         really rest (the grid's raster of drifted or non-unit boxes is only conservative in
         space, not in balance) is vetoed and the policy picks again, up to
-        :data:`MAX_VETOES` times. ``veto``: placements ``(o, x, y)`` not to choose."""
+        :data:`MAX_VETOES` times. ``veto``: placements ``(o, x, y)`` not to choose.
+        ``fine_mask``: the mask itself comes from the fine twin (``rule`` on its cells, at
+        the grid's LPs): real heights and real sizes, so a 15 cm box on 10 cm cells carries
+        what fits on it (see :meth:`fine_mask`)."""
         t0 = time.perf_counter()
         if not isinstance(items_cm, list) or not items_cm:
             raise PalletError("bad_request", "items_cm must be a non-empty list of [l, w, h]")
@@ -190,9 +193,14 @@ class Pallet:
         veto = set(tuple(int(v) for v in a) for a in veto)
         vetoed = 0
         while True:
-            action, info = self._decide(items[0], grid, policy, rule, search, seed, veto)
+            fmask = self.fine_mask(items[0], fine_rule) if fine_mask else None
+            action, info = self._decide(items[0], grid, policy, rule, search, seed, veto,
+                                        fmask)
             o, x, y = action
-            if fine_rule is None or vetoed >= MAX_VETOES or \
+            if fine_mask:
+                if vetoed >= MAX_VETOES or self.clear(self._box_at(items[0], o, x, y)):
+                    break
+            elif fine_rule is None or vetoed >= MAX_VETOES or \
                     self.fine_ok(items[0], o, x, y, fine_rule):
                 break
             veto.add(action)
@@ -201,6 +209,8 @@ class Pallet:
         z = self.bin.z_at(x, y, a, b)
         size = oriented_f(items[0], o)
         pos = [x * self.c, y * self.c, z * self.c]
+        if fine_mask:  # where it really comes down
+            pos[2] = self._box_at(items[0], o, x, y).pos_cm[2]
         out = {"pos_cm": pos, "orientation": o, "size_cm": list(size), "cell": [x, y],
                "z_cell": z, "k": len(grid), "robot": self.robot_pose(pos, size, o)}
         if "tree_checks" in info:
@@ -247,11 +257,30 @@ class Pallet:
         :data:`FINE_SHRINK_CM` (empty spans possible)."""
         fc, s = self.fine_cm, FINE_SHRINK_CM
         L, W, _ = self.fine.size
-        return (max(0, round((x + s) / fc)), min(L, round((x + a - s) / fc)),
-                max(0, round((y + s) / fc)), min(W, round((y + b - s) / fc)))
+        r = _round_half_up
+        return (max(0, r((x + s) / fc)), min(L, r((x + a - s) / fc)),
+                max(0, r((y + s) / fc)), min(W, r((y + b - s) / fc)))
 
-    def _decide(self, item_cm, grid, policy, rule, search, seed, veto) -> tuple:
-        """The policy's pick ``(o, x, y)`` for ``grid[0]`` on the grid, and what it reports."""
+    def fine_mask(self, item_cm, rule) -> np.ndarray:
+        """``M[o, x, y]`` on the planning grid, taken on the fine twin: the box, at its real
+        size (shrunk as every box there), at the fine LP of grid LP ``(x, y)``, where it
+        really comes down, under ``rule`` (the rule for the fine cells)."""
+        fc, k = self.fine_cm, round(self.c / self.fine_cm)
+        x0, x1, y0, y1 = self._fine_span(0.0, 0.0, float(item_cm[0]), float(item_cm[1]))
+        h = max(1, _round_half_up(float(item_cm[2]) / fc))
+        L, W = self.bin.L, self.bin.W
+        out = np.zeros((2, L, W), dtype=np.uint8)
+        if x1 <= x0 or y1 <= y0:
+            return out
+        m = rule.mask(self.fine, (x1 - x0, y1 - y0, h), mass=self._fine_mass(item_cm))
+        for o, (ox, oy) in enumerate(((x0, y0), (y0, x0))):
+            sub = m[o, ox::k, oy::k][:L, :W]
+            out[o, :sub.shape[0], :sub.shape[1]] = sub
+        return out
+
+    def _decide(self, item_cm, grid, policy, rule, search, seed, veto, fmask=None) -> tuple:
+        """The policy's pick ``(o, x, y)`` for ``grid[0]`` on the grid, and what it reports
+        (``fmask``: the mask to pick on, from :meth:`fine_mask`)."""
         from bpp3d.stability.rules import StackingTreeRule, lazy_act
 
         first = grid[0]
@@ -262,7 +291,16 @@ class Pallet:
         action = None
         info: dict = {}
         multi = search is not None and len(grid) > 1 and not veto
-        if not multi and not veto and getattr(policy, "argmin_over_mask", False) \
+        if fmask is not None:
+            mask = fmask
+            for o, x, y in veto:
+                mask[o, x, y] = 0
+                if first[0] == first[1]:
+                    mask[1 - o, x, y] = 0
+            if not mask.any():
+                raise no_fit
+            obs["mask"] = mask
+        elif not multi and not veto and getattr(policy, "argmin_over_mask", False) \
                 and isinstance(rule, StackingTreeRule) and not rule.drift:
             # exact, and the tree runs on the picks only (see lazy_act)
             action, checks = lazy_act(policy, rule, self.bin, first, obs, mass)
@@ -370,11 +408,11 @@ class Pallet:
         x0, x1, y0, y1 = self._fine_span(x, y, a, b)
         if x1 <= x0 or y1 <= y0:
             return None
-        top = min(H, round((z + h) / fc))
+        top = min(H, _round_half_up((z + h) / fc))
         zg = self.fine.z_at(x0, y0, x1 - x0, y1 - y0)
         if top <= zg:
             return None
-        return x0, y0, x1 - x0, y1 - y0, top - zg, round(z / fc)
+        return x0, y0, x1 - x0, y1 - y0, top - zg, _round_half_up(z / fc)
 
     def apply(self, box: Box) -> None:
         """Add a validated box to both views.
@@ -409,7 +447,8 @@ class Pallet:
         (self.bin, self.fine), self.before = self.before, None
         return self.boxes.pop()
 
-    def correction_target(self, box: Box, policy, rule, seq: int, fine_rule=None) -> dict | None:
+    def correction_target(self, box: Box, policy, rule, seq: int, fine_rule=None,
+                          fine_mask: bool = False) -> dict | None:
         """Where a box reported at an unstable (or refused) pose should go instead, on the
         grid without it: the planned pose if the plan was for this box and the robot missed
         it; else — the box was put where planned, and it is still not right there — a fresh
@@ -422,7 +461,8 @@ class Pallet:
                     "size_cm": list(p["size_cm"])}
         veto = {(box.orientation, round(box.pos_cm[0] / self.c), round(box.pos_cm[1] / self.c))}
         try:
-            q = self.plan([list(box.item_cm)], policy, rule, fine_rule=fine_rule, veto=veto)
+            q = self.plan([list(box.item_cm)], policy, rule, fine_rule=fine_rule, veto=veto,
+                          fine_mask=fine_mask)
         except PalletError:
             return None
         return {"pos_cm": q["pos_cm"], "orientation": q["orientation"], "size_cm": q["size_cm"]}
@@ -483,6 +523,10 @@ def _inner(x: float, a: float, c: float, tol: float, lo: int, hi: int) -> tuple[
     cover = [min(x + a, (k + 1) * c) - max(x, k * c) for k in range(lo, hi)]
     k = lo + int(np.argmax(cover))
     return k, k + 1
+
+
+def _round_half_up(v: float) -> int:
+    return int(math.floor(v + 0.5))
 
 
 def oriented_f(item, o: int) -> tuple[float, float, float]:

@@ -52,7 +52,8 @@ class PlanningService:
     def __init__(self, policy: str = "bph", stability: str = "stacking_tree",
                  journal: str | None = None, token: str | None = None, search=None,
                  tol_cm: float = 1.0, support: str = "levels", edge_cm: float = EDGE_CM,
-                 max_corrections: int = MAX_CORRECTIONS, drift_cm: float = 0.0):
+                 max_corrections: int = MAX_CORRECTIONS, drift_cm: float = 0.0,
+                 plan_on: str = "auto"):
         from bpp3d.agents.registry import get_policy
         from bpp3d.stability.rules import get_rule
 
@@ -78,6 +79,9 @@ class PlanningService:
         if not (drift_cm >= 0 and math.isfinite(drift_cm)):
             raise ValueError(f"drift_cm must be ≥ 0, got {drift_cm}")
         self.drift_cm = float(drift_cm)
+        if plan_on not in ("auto", "grid", "fine"):
+            raise ValueError(f"plan_on must be auto, grid or fine, got {plan_on!r}")
+        self.plan_on = plan_on
         self._per_cell: dict[float, tuple] = {}
         self.pallets: dict[str, Pallet] = {}
         self.journal = Journal(journal) if journal else None
@@ -248,7 +252,7 @@ class PlanningService:
                 search = (search[0], dataclasses.replace(search[1], time_budget=budget / 1e3))
         return {"pallet": p.spec.pallet,
                 **p.plan(req.get("items_cm"), self.policy, rule, search, seed,
-                         self.rules_for(p.fine_cm, drift=False)[0])}
+                         *self._fine(p)[:1], fine_mask=self._fine(p)[1])}
 
     def op_place(self, req) -> dict:
         """The robot's report. An unstable pose (the rule's verdict on it, the whole stack
@@ -282,8 +286,7 @@ class PlanningService:
         try:
             p.check_place(box)
         except PalletError as e:  # the box is not where the twin can take it: put it back
-            target = p.correction_target(box, self.policy, rule, n,
-                                         self.rules_for(p.fine_cm, drift=False)[0]) \
+            target = p.correction_target(box, self.policy, rule, n, *self._fine(p)) \
                 if self.max_corrections else None
             if target is not None:
                 e.extra["correction"] = {"seq": n, "try": 0, **target, "reason": e.code}
@@ -296,12 +299,18 @@ class PlanningService:
         p.tries, p.pending = (1, correction) if correction else (0, None)
         return self._placed(p, n, stable, correction)
 
+    def _fine(self, p: Pallet) -> tuple:
+        """(rule on the fine twin's cells, whether the plan's mask comes from it): with
+        ``plan_on="fine"`` the planning rule itself there, drift tolerance included; else the
+        plain rule that vetoes the grid's picks."""
+        fine = self.plan_on == "fine" or (self.plan_on == "auto" and p.fine_cm < p.c)
+        return self.rules_for(p.fine_cm, drift=fine)[0], fine
+
     def _correction(self, p: Pallet, box, rule, seq: int, stable: bool, k: int):
         """The ``k``-th correction for an unstable box ``seq`` (None: stable, or no more)."""
         if stable or k > self.max_corrections:
             return None
-        target = p.correction_target(box, self.policy, rule, seq,
-                                     self.rules_for(p.fine_cm, drift=False)[0])
+        target = p.correction_target(box, self.policy, rule, seq, *self._fine(p))
         return None if target is None else {"seq": seq, "try": k, **target,
                                             "reason": "unstable"}
 
