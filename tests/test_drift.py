@@ -90,3 +90,18 @@ def test_drift_rule_in_env_and_evaluate():
     assert (obs["mask"] <= pobs["mask"]).all()
     with pytest.raises(ValueError, match="drift"):
         get_rule("stacking_tree:drift=-1")
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10_000), st.integers(2, 14),
+       st.sampled_from(["stacking_tree", "stacking_tree:drift=2", "stacking_tree:drift=0.5",
+                        "stacking_tree:lp=0"]))
+def test_mask_on_some_lps_is_the_full_mask_there(seed, steps, name):
+    """``mask(..., only=S)`` — how the service asks the fine twin about the grid's LPs — is
+    the full mask on S and 0 elsewhere."""
+    b, item = _scene(seed, steps)
+    rule = get_rule(name)
+    only = np.random.default_rng(seed).random((2, 10, 10)) < 0.3
+    full = rule.mask(b, item)
+    part = rule.mask(b, item, only=only)
+    np.testing.assert_array_equal(part, full & only)

@@ -272,7 +272,11 @@ class Pallet:
         out = np.zeros((2, L, W), dtype=np.uint8)
         if x1 <= x0 or y1 <= y0:
             return out
-        m = rule.mask(self.fine, (x1 - x0, y1 - y0, h), mass=self._fine_mass(item_cm))
+        only = np.zeros((2, self.fine.L, self.fine.W), dtype=bool)
+        for o, (ox, oy) in enumerate(((x0, y0), (y0, x0))):
+            only[o, ox::k, oy::k] = True
+        m = rule.mask(self.fine, (x1 - x0, y1 - y0, h), mass=self._fine_mass(item_cm),
+                      only=only)
         for o, (ox, oy) in enumerate(((x0, y0), (y0, x0))):
             sub = m[o, ox::k, oy::k][:L, :W]
             out[o, :sub.shape[0], :sub.shape[1]] = sub

@@ -198,12 +198,20 @@ class StackingTreeRule(KernelRule):
             bin.tree = StackingTree.build(bin, self.margin, self.tilt, self.cop)
         return bin.tree
 
-    def mask(self, bin, item, out=None, z_out=None, mass=None):
+    def mask(self, bin, item, out=None, z_out=None, mass=None, only=None):
+        """The mask; ``only`` (bool, shape (2, L, W)): evaluate just those LPs (the rest
+        come back 0) — the planning service asks the fine twin about the planning grid's LPs
+        alone. With ``drift`` the lattice's neighbours of each are evaluated too."""
         from bpp3d.stability.stacking_tree import tree_mask_one
 
         if z_out is None:
             z_out = np.empty((2, bin.L, bin.W), dtype=np.int32)
         out = super().mask(bin, item, out, z_out)  # the centroid screen, then the tree
+        if only is not None:
+            keep = only | only[::-1] if _square(item) else only
+            if self.drift > 0 and self.drift_lattice()[0] == 1:
+                keep = _dilate(keep, self.drift_lattice()[1])
+            out &= keep.astype(out.dtype)
         l, w, h = int(item[0]), int(item[1]), int(item[2])
         t = self.tree_of(bin)
         m = float(l * w * h) if mass is None else float(mass)
@@ -235,6 +243,8 @@ class StackingTreeRule(KernelRule):
                 out[1] = out[0]
         if self.drift > 0:
             self._drift_filter(bin, item, out, z_out, m)
+        if only is not None:  # (a square item's orientations share one pass)
+            out &= only.astype(out.dtype)
         return out
 
     def feasible(self, bin, item, o, x, y, mass=None):
@@ -268,6 +278,24 @@ class StackingTreeRule(KernelRule):
             return equilibrium_exists(bin, t, item, o, x, y, m * self.mass_coef, self.margin,
                                       tilt=self.tilt)
         return bool(one[x, y])
+
+
+def _square(item) -> bool:
+    return int(item[0]) == int(item[1])
+
+
+def _dilate(m: np.ndarray, J: int) -> np.ndarray:
+    """``m`` (2, L, W) grown by ``J`` cells in x and y (a square window)."""
+    out = m.astype(bool).copy()
+    for o in range(m.shape[0]):
+        acc = np.zeros_like(out[o])
+        L, W = acc.shape
+        for dx in range(-J, J + 1):
+            for dy in range(-J, J + 1):
+                acc[max(0, dx):L + min(0, dx), max(0, dy):W + min(0, dy)] |= \
+                    out[o][max(0, -dx):L + min(0, -dx), max(0, -dy):W + min(0, -dy)]
+        out[o] = acc
+    return out
 
 
 def lazy_act(policy, rule: "StackingTreeRule", bin: Bin, item, obs: dict, mass=None,
