@@ -204,6 +204,10 @@ def test_cell_placements_file_round_trips_through_physics_check(tmp_path):
     rows = json.loads(chk.read_text())["bins"]
     assert [row["first_unstable"] is None for row in rows] == \
         [e["stable"] for e in res["episodes"]]
+    png = tmp_path / "cell.png"  # the viewer reads it too
+    r = subprocess.run(BPP3D + ["render", str(f), "--index", "1", "-o", str(png)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and png.stat().st_size > 1000, r.stderr
     # a broken real-pose file is one line and exit 2
     bad = tmp_path / "bad.jsonl"
     rec = recs[0]
