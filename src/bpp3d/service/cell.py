@@ -370,7 +370,8 @@ def run_cell(client, cfg: CellConfig, progress=None, camera: DepthCamera | None 
     err = np.array(size_err) if size_err else np.zeros((1, 3))
     out = {
         "config": {k: v for k, v in cfg.__dict__.items()} | {"cell_cm": cell},
-        "server": {k: hello.get(k) for k in ("policy", "stability", "version", "support")},
+        "server": {k: hello.get(k) for k in ("policy", "stability", "version", "support",
+                                              "corrections", "plan_on", "drift_tolerance_cm")},
         "utilization_mean": float(np.mean([ep["utilization"] for ep in episodes])),
         "utilization_std": float(np.std([ep["utilization"] for ep in episodes])),
         "items_mean": float(np.mean([ep["items"] for ep in episodes])),

@@ -193,6 +193,8 @@ class PlanningService:
         return {"service": "bpp3d", "version": __version__, "policy": self.policy_name,
                 "stability": self.rule_name, "pallets": len(self.pallets),
                 "lookahead": self.search_cfg is not None, "support": self.support,
+                "corrections": self.max_corrections, "plan_on": self.plan_on,
+                "drift_tolerance_cm": self.drift_cm,
                 "grid": list(self.policy_grid) if self.policy_grid else None}
 
     def op_list(self, req) -> dict:
