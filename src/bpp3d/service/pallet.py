@@ -192,10 +192,10 @@ class Pallet:
         first = grid[0]
         veto = set(tuple(int(v) for v in a) for a in veto)
         vetoed = 0
+        fmask = self.fine_mask(items[0], fine_rule) if fine_mask else None
         while True:
-            fmask = self.fine_mask(items[0], fine_rule) if fine_mask else None
             action, info = self._decide(items[0], grid, policy, rule, search, seed, veto,
-                                        fmask)
+                                        None if fmask is None else fmask.copy())
             o, x, y = action
             if fine_mask:
                 if vetoed >= MAX_VETOES or self.clear(self._box_at(items[0], o, x, y)):

@@ -252,9 +252,10 @@ class PlanningService:
                 import dataclasses
 
                 search = (search[0], dataclasses.replace(search[1], time_budget=budget / 1e3))
+        fine_rule, fine = self._fine(p)
         return {"pallet": p.spec.pallet,
-                **p.plan(req.get("items_cm"), self.policy, rule, search, seed,
-                         *self._fine(p)[:1], fine_mask=self._fine(p)[1])}
+                **p.plan(req.get("items_cm"), self.policy, rule, search, seed, fine_rule,
+                         fine_mask=fine)}
 
     def op_place(self, req) -> dict:
         """The robot's report. An unstable pose (the rule's verdict on it, the whole stack
@@ -328,9 +329,11 @@ class PlanningService:
             if self.journal is not None:
                 self.journal.place(p.spec.pallet, seq, box, tries + bool(correction),
                                    correction, replace=True)
-        except Exception:
+        except Exception as e:
             p.apply(old)  # the twin as it was: the old pose stands until a good report
             p.tries, p.pending = tries, pending
+            if isinstance(e, PalletError):
+                e.extra.setdefault("correction", pending)  # still the one to carry out
             raise
         p.apply(box)
         p.tries, p.pending = (tries + 1, correction) if correction else (tries, None)
