@@ -57,6 +57,12 @@ def test_a_plan_never_goes_into_a_gap_narrower_than_the_box():
     box = p._box_at((100.0, 20.0, 30.0), 0, 0, 0)
     assert not p.clear(box)
     assert p.clear(p._box_at((100.0, 19.0, 30.0), 0, 0, 0))  # a 19 cm box fits
+    # a box higher up that overhangs the spot by 8 mm blocks the way down to it
+    q = Pallet(PalletSpec("o", (100.0,) * 3, 10.0))
+    q.apply(q.validate_place([50, 100, 40], [0, 0, 0], 0))
+    q.apply(q.validate_place([50.8, 30, 50], [0, 0, 40], 0))
+    assert not q.clear(q._box_at((50.0, 50.0, 30.0), 0, 5, 0))
+    assert q.clear(q._box_at((50.0, 50.0, 30.0), 0, 5, 5))
 
 
 # -------------------------------------------------------------- corrections, protocol

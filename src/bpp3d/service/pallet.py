@@ -235,14 +235,16 @@ class Pallet:
         return self.clear(box) and self.stable(box, fine_rule)
 
     def clear(self, box: Box) -> bool:
-        """No reported box is in the way of ``box``: none overlaps it by more than
-        :data:`CLEAR_CM` in x, in y and in height. The grid's tolerance lets a 20 cm box
-        into a 19.3 cm gap beside a drifted neighbour; the real pallet does not."""
-        (x, y, z), (a, b, h) = box.pos_cm, box.size_cm
+        """Nothing is in the way of ``box`` coming down from above to its pose: no reported
+        box overlaps its footprint by more than :data:`CLEAR_CM` in x and y with a top above
+        its bottom — beside it, or overhanging it higher up. The grid's tolerance lets a
+        20 cm box into a 19.3 cm gap beside a drifted neighbour, and under a neighbour's
+        8 mm overhang; the real pallet does not."""
+        (x, y, z), (a, b, _) = box.pos_cm, box.size_cm
         t = CLEAR_CM
         return not any(_overlap(x, a, q.pos_cm[0], q.size_cm[0]) > t
                        and _overlap(y, b, q.pos_cm[1], q.size_cm[1]) > t
-                       and _overlap(z, h, q.pos_cm[2], q.size_cm[2]) > t for q in self.boxes)
+                       and q.pos_cm[2] + q.size_cm[2] > z + t for q in self.boxes)
 
     def _box_at(self, item_cm, o: int, x: int, y: int) -> Box:
         """The box as it would really rest at grid LP ``(x, y)``: its real size, on the fine
