@@ -1,11 +1,18 @@
 """``bpp3d/OnlineBPP-v0``: the online packing MDP of section 3.1 as a Gymnasium environment.
 
-Observation: ``heightmap`` (L×W), ``items`` (k×3, the current item first, zero-padded) and
-``mask`` (2×L×W). Action: ``(o, x, y)`` in ``MultiDiscrete([2, L, W])``. Reward 10·l·w·h/(L·W·H)
-per placed item (section 3.3). The episode ends when the current item has no feasible
-placement or the sequence runs out; an infeasible action ends it with reward 0 and
-``info["invalid"] = True``. Masks follow sb3-contrib: ``action_masks()`` returns the flat
-concatenation of per-dimension masks ``[o(2) | x(L) | y(W)]``; the joint mask is ``obs["mask"]``.
+Observation: ``heightmap`` (L×W), ``boxes`` (k×3, the current item first, zero-padded; the
+key was ``items`` before, see :class:`~bpp3d.env.types.Observation`) and ``mask`` (2×L×W).
+Reward 10·l·w·h/(L·W·H) per placed item (section 3.3). The episode ends when the current item
+has no feasible placement or the sequence runs out; an infeasible action ends it with reward
+0 and ``info["invalid"] = True``.
+
+Two action spaces, both with sb3-contrib's ``action_masks()``:
+
+- ``"multidiscrete"`` (``bpp3d/OnlineBPP-v0``): ``(o, x, y)`` in ``MultiDiscrete([2, L, W])``;
+  its masks are per-dimension marginals only (see :meth:`OnlineBPPEnv.action_masks`).
+- ``"flat"`` (``bpp3d/OnlineBPP-flat-v0``): ``Discrete(2·L·W)``, action
+  ``np.ravel_multi_index((o, x, y), (2, L, W))``; its mask is the exact joint mask, so a
+  masked policy (MaskablePPO) never samples an infeasible action.
 """
 
 from __future__ import annotations
@@ -20,8 +27,11 @@ from gymnasium import spaces
 from bpp3d.core.bin import Bin, check_bin_size
 from bpp3d.env.generator import SequenceGenerator, sequence_with_volumes
 from bpp3d.env.reward import PackingReward
-from bpp3d.env.types import State
+from bpp3d.env.types import BOXES, Observation, State
 from bpp3d.stability.rules import get_rule
+
+
+ACTION_SPACES = ("multidiscrete", "flat")
 
 
 class OnlineBPPEnv(gym.Env):
@@ -30,7 +40,8 @@ class OnlineBPPEnv(gym.Env):
     Options: ``bin_size`` (or ``resolution`` R for R×R×R), ``sequences`` (``rs``, ``cut1``,
     ``cut2``, a file, or a :class:`~bpp3d.core.datasets.SequenceSet`), ``item_set`` ("125",
     "64"), ``nonunit`` sizes, ``lookahead`` k, ``stability`` rule, ``reward_alpha`` and
-    ``reward_beta`` (the collision-free term, arm entering from side ``entrance``).
+    ``reward_beta`` (the collision-free term, arm entering from side ``entrance``),
+    ``action_space`` ("multidiscrete" or "flat", see the module docstring).
     """
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
@@ -39,13 +50,17 @@ class OnlineBPPEnv(gym.Env):
                  stability="stacking_tree", reward_alpha: float = 10.0, reward_beta: float = 0.0,
                  entrance: str = "+x", safe_lps: str = "feasible", nonunit: bool = False,
                  render_mode: str | None = None, resolution: int | None = None,
-                 item_set: str = "125"):
+                 item_set: str = "125", action_space: str = "multidiscrete"):
         if resolution is not None:
             bin_size = (resolution, resolution, resolution)
         self.L, self.W, self.H = check_bin_size(bin_size)
         if int(lookahead) < 1:
             raise ValueError(f"lookahead must be ≥ 1, got {lookahead}")
         self.k = int(lookahead)
+        if action_space not in ACTION_SPACES:
+            raise ValueError(f"unknown action_space {action_space!r}; choose "
+                             f"{' or '.join(ACTION_SPACES)}")
+        self.flat = action_space == "flat"
         self.rule = get_rule(stability)
         self.reward_fn = PackingReward(reward_alpha, reward_beta, entrance, safe_lps)
         self.generator = SequenceGenerator(sequences, (self.L, self.W, self.H), nonunit, item_set)
@@ -53,10 +68,11 @@ class OnlineBPPEnv(gym.Env):
         side = max(self.L, self.W, self.H)
         self.observation_space = spaces.Dict({
             "heightmap": spaces.Box(0, self.H, (self.L, self.W), dtype=np.int32),
-            "items": spaces.Box(0, side, (self.k, 3), dtype=np.int32),
+            BOXES: spaces.Box(0, side, (self.k, 3), dtype=np.int32),
             "mask": spaces.Box(0, 1, (2, self.L, self.W), dtype=np.uint8),
         })
-        self.action_space = spaces.MultiDiscrete([2, self.L, self.W])
+        self.action_space = (spaces.Discrete(2 * self.L * self.W) if self.flat
+                             else spaces.MultiDiscrete([2, self.L, self.W]))
         self._z = np.empty((2, self.L, self.W), dtype=np.int32)
         self.state: State | None = None
         self.mask_ms = 0.0  # time of the last mask computation, part of a decision's cost
@@ -73,9 +89,29 @@ class OnlineBPPEnv(gym.Env):
         self.mask_ms = (time.perf_counter() - t0) * 1e3
         return int(s.mask.any())
 
-    def _obs(self) -> dict[str, np.ndarray]:
+    def _obs(self) -> Observation:
         s = self.state
-        return {"heightmap": s.bin.heightmap.copy(), "items": s.visible(), "mask": s.mask.copy()}
+        return Observation(heightmap=s.bin.heightmap.copy(), boxes=s.visible(),
+                           mask=s.mask.copy())
+
+    def _decode(self, action) -> tuple[int, int, int] | None:
+        """``(o, x, y)`` of an action of this env's space, None when it is not one."""
+        try:
+            if self.flat:
+                a = np.asarray(action)
+                if a.shape != () or not np.issubdtype(a.dtype, np.integer):
+                    return None
+                a = int(a)
+                if not 0 <= a < 2 * self.L * self.W:
+                    return None
+                return tuple(int(v) for v in np.unravel_index(a, (2, self.L, self.W)))
+            o, x, y = action
+            o, x, y = int(o), int(x), int(y)
+        except (TypeError, ValueError):
+            return None
+        if not (0 <= o < 2 and 0 <= x < self.L and 0 <= y < self.W):
+            return None
+        return o, x, y
 
     def _info(self, **extra) -> dict[str, Any]:
         s = self.state
@@ -107,14 +143,10 @@ class OnlineBPPEnv(gym.Env):
         s = self.state
         if s is None:
             raise RuntimeError("call reset() before step()")
-        try:
-            o, x, y = action
-            o, x, y = int(o), int(x), int(y)
-        except (TypeError, ValueError):
+        a = self._decode(action)
+        if s.done or a is None or not s.mask[a]:
             return self._obs(), 0.0, True, False, self._info(invalid=True)
-        if s.done or not (0 <= o < 2 and 0 <= x < self.L and 0 <= y < self.W) \
-                or not s.mask[o, x, y]:
-            return self._obs(), 0.0, True, False, self._info(invalid=True)
+        o, x, y = a
         item = s.sequence[s.index]
         vol = float(s.volumes[s.index])
         s.bin.place(item, o, x, y, volume=vol)
@@ -123,7 +155,7 @@ class OnlineBPPEnv(gym.Env):
         reward = self.reward_fn(vol, s.bin.heightmap, self.H, s.mask)
         return self._obs(), reward, terminated, False, self._info()
 
-    def reorder(self, j: int) -> dict[str, np.ndarray]:
+    def reorder(self, j: int) -> Observation:
         """BPP-k *with* re-ordering (the relaxed setting OnlineBPH is compared in, section
         5.6): make the j-th visible item the current one (swapping it with the current item)
         and return the new observation. The paper's own planner never calls this."""
@@ -140,8 +172,19 @@ class OnlineBPPEnv(gym.Env):
         return self._obs()
 
     def action_masks(self) -> np.ndarray:
-        """Per-dimension masks for sb3-contrib's MultiDiscrete convention: [o | x | y]."""
+        """The action mask in sb3-contrib's convention, bool.
+
+        ``"flat"``: the exact joint mask, length 2·L·W, entry
+        ``np.ravel_multi_index((o, x, y), (2, L, W))``; every allowed action is feasible.
+
+        ``"multidiscrete"``: per-dimension marginals ``[o(2) | x(L) | y(W)]`` (a value is
+        allowed when *some* feasible placement uses it). They are not the joint mask: a
+        triple (o, x, y) whose three values are each allowed can still be infeasible
+        together, so a masked policy can sample an action that ends the episode as
+        invalid. Use the flat space, or ``obs["mask"]``, for the exact mask."""
         m = self.state.mask
+        if self.flat:
+            return m.reshape(-1).astype(bool)
         return np.concatenate([m.any(axis=(1, 2)), m.any(axis=(0, 2)), m.any(axis=(0, 1))])
 
     def render(self):

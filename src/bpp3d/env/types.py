@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,3 +32,33 @@ class State:
         seg = self.sequence[self.index:self.index + self.lookahead]
         out[: len(seg)] = seg
         return out
+
+
+BOXES = "boxes"        # observation key of the visible items (k×3), the current one first
+OLD_BOXES = "items"    # its old name, deprecated: it clashed with ``nn.ModuleDict.items``
+_RENAMED = ('the observation key "items" is now "boxes" (it clashed with nn.ModuleDict.items '
+            'in SB3\'s CombinedExtractor); "items" will be removed in a later release')
+
+
+class Observation(dict):
+    """The environment's observation: a plain dict of ``heightmap``, ``boxes`` and ``mask``.
+
+    Its keys are exactly the observation space's; reading the old key ``obs["items"]`` still
+    gives ``boxes``, with a :class:`DeprecationWarning` (``"items" in obs`` is False)."""
+
+    def __missing__(self, key):
+        if key == OLD_BOXES and BOXES in self:
+            warnings.warn(_RENAMED, DeprecationWarning, stacklevel=2)
+            return self[BOXES]
+        raise KeyError(key)
+
+
+def visible(obs: Mapping) -> np.ndarray:
+    """The visible items (k×3) of an observation: ``obs["boxes"]``, or an old-style
+    ``obs["items"]`` (a :class:`DeprecationWarning`). ``KeyError`` when it has neither."""
+    if BOXES in obs:
+        return obs[BOXES]
+    if OLD_BOXES in obs:
+        warnings.warn(_RENAMED, DeprecationWarning, stacklevel=2)
+        return obs[OLD_BOXES]
+    raise KeyError(f"observation has no {BOXES!r} key (keys: {', '.join(map(str, obs))})")
