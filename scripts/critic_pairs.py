@@ -57,7 +57,7 @@ def pack_rest(policy, rule, games):
             m = rule.mask(b, seq[idx[g]], mass=float(vol[idx[g]]))
             if not m.any():
                 continue
-            obs.append({"heightmap": b.heightmap, "items": seq[idx[g]][None], "mask": m})
+            obs.append({"heightmap": b.heightmap, "boxes": seq[idx[g]][None], "mask": m})
             keep.append(g)
         for k in range(0, len(obs), 4096):
             for g, a in zip(keep[k:k + 4096], policy.act_batch(obs[k:k + 4096])):

@@ -22,7 +22,7 @@ from bpp3d.search.critic import CriticConfig, CriticLookahead
 
 class JointArgmax(CriticLookahead):
     def act(self, obs):
-        return self.candidates(np.asarray(obs["heightmap"]), obs["items"][0],
+        return self.candidates(np.asarray(obs["heightmap"]), obs["boxes"][0],
                                np.asarray(obs["mask"]))[0][0]
 
 

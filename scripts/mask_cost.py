@@ -58,7 +58,7 @@ for name in _rule_list(args.rules):
             ts.append(time.perf_counter() - t0)
             if not m.any():
                 break
-            b.place(it, *pol.act({"heightmap": b.heightmap, "items": np.asarray(it)[None],
+            b.place(it, *pol.act({"heightmap": b.heightmap, "boxes": np.asarray(it)[None],
                                   "mask": m}))
         util.append(b.utilization)
     ts = np.array(ts) * 1e3

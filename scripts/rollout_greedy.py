@@ -45,7 +45,7 @@ def rollout(b, items, rule, base, depth: int) -> float:
     total = 0.0
     for it in items[:depth]:
         vol = float(np.prod(it.astype(np.float64)))
-        obs = {"heightmap": b.heightmap, "items": it[None]}
+        obs = {"heightmap": b.heightmap, "boxes": it[None]}
         if base.argmin_over_mask:
             a, _ = lazy_act(base, rule, b, it, obs, mass=vol)
         else:

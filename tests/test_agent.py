@@ -375,3 +375,17 @@ def test_train_with_imitation_warm_start(tmp_path):
     bc = torch.load(tmp_path / "run" / "bc.pt", weights_only=True)
     assert bc["state"]["history"][0]["bc"] == "dblf"
     assert (tmp_path / "run" / "checkpoint.pt").is_file()
+
+
+def test_model_policy_reads_boxes_and_still_the_old_items_key():
+    pol = get_policy("pretrained:rs-10")
+    env = OnlineBPPEnv()
+    obs, _ = env.reset(seed=4)
+    for _ in range(4):
+        obs, *_ = env.step(pol.act(obs))
+    old = {"heightmap": obs["heightmap"], "items": obs["boxes"], "mask": obs["mask"]}
+    with pytest.warns(DeprecationWarning, match='"boxes"'):
+        a_old = pol.act(old)
+    assert a_old == pol.act(obs) and obs["mask"][a_old]
+    with pytest.raises(KeyError, match="boxes"):
+        pol.act({"heightmap": obs["heightmap"], "mask": obs["mask"]})

@@ -73,7 +73,7 @@ def test_k1_is_the_plain_policy():
     env.reset(options={"sequence": items[:1]})
     planner = Planner(get_policy("br"), "stacking_tree")
     act, _ = search(planner, bn.copy(), items[:1], SearchConfig(method="brute"))
-    obs = {"heightmap": bn.heightmap, "items": items[:1].astype(np.int32),
+    obs = {"heightmap": bn.heightmap, "boxes": items[:1].astype(np.int32),
            "mask": get_rule("stacking_tree").mask(bn.copy(), items[0])}
     assert act == get_policy("br").act(obs)
 
@@ -280,7 +280,7 @@ def test_net_policy_batched_calls_equal_single_calls():
         m = rule.mask(b, items[0])
         if m.any():
             bins.append((b, items))
-            obs.append({"heightmap": b.heightmap, "items": items[:1].astype(np.int32),
+            obs.append({"heightmap": b.heightmap, "boxes": items[:1].astype(np.int32),
                         "mask": m})
     assert pol.act_batch(obs) == [pol.act(o) for o in obs]
     items = bins[0][1]
@@ -350,7 +350,7 @@ def test_env_reorder_swaps_the_current_item():
     seq = np.array([[2, 2, 2], [3, 1, 2], [1, 4, 1], [2, 2, 1]])
     obs, _ = env.reset(options={"sequence": seq})
     obs = env.reorder(2)
-    assert obs["items"].tolist() == [[1, 4, 1], [3, 1, 2], [2, 2, 2]]
+    assert obs["boxes"].tolist() == [[1, 4, 1], [3, 1, 2], [2, 2, 2]]
     assert (obs["mask"] == get_rule("stacking_tree").mask(env.state.bin, [1, 4, 1])).all()
     with pytest.raises(ValueError):
         env.reorder(3)

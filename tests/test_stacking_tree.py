@@ -287,7 +287,7 @@ def test_lazy_act_picks_what_the_full_mask_picks(seed, name):
     b = random_bin(rng, n_items=int(rng.integers(3, 30)), rule="centroid")
     item = rng.integers(1, 6, 3)
     pol = get_policy(name)
-    obs = {"heightmap": b.heightmap.copy(), "items": item[None].astype(np.int32)}
+    obs = {"heightmap": b.heightmap.copy(), "boxes": item[None].astype(np.int32)}
     full = TREE.mask(b, item)
     action, _ = lazy_act(pol, TREE, b, item, obs)
     if not full.any():

@@ -81,7 +81,7 @@ def estimator_time_us(rule: str, seqset, states: int = 20, seed: int = 0) -> dic
             if term:
                 break
         b = env.state.bin
-        item = obs["items"][0] if obs["items"][0].any() else np.array([2, 2, 2])
+        item = obs["boxes"][0] if obs["boxes"][0].any() else np.array([2, 2, 2])
         c = b.copy()
         r.mask(c, item)
         t0 = time.perf_counter()
@@ -120,7 +120,7 @@ def sample_candidates(seqset, n_samples: int, checker, rules, seed: int = 0,
         b = env.state.bin
         if term or b.n == 0:
             continue
-        item = np.asarray(obs["items"][0])
+        item = np.asarray(obs["boxes"][0])
         z = np.empty((2, b.L, b.W), dtype=np.int32)
         free = none.mask(b, item, z_out=z)  # the mask also gives each LP's height
         # a square item's two orientations are one placement: count it once

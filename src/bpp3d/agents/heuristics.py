@@ -22,6 +22,7 @@ import numba as nb
 import numpy as np
 
 from bpp3d.core.kernels import window_max
+from bpp3d.env.types import visible
 
 
 class Policy:
@@ -45,7 +46,7 @@ class Policy:
 def _candidates(obs):
     """Feasible LPs of the current item per orientation: list of (o, a, b, c, xs, ys, z)."""
     hm = obs["heightmap"]
-    l, w, h = (int(v) for v in obs["items"][0])
+    l, w, h = (int(v) for v in visible(obs)[0])
     mask = obs["mask"]
     out = []
     for o in (0, 1):
@@ -231,7 +232,7 @@ class ReorderBPH(Policy):
 
     def choose(self, obs, env):
         """(j, action) for the best visible item j, or (None, None) when none fits."""
-        items = np.asarray(obs["items"])
+        items = np.asarray(visible(obs))
         best = None
         for j in range(len(items)):
             if not items[j].any():
@@ -243,7 +244,7 @@ class ReorderBPH(Policy):
                 mask = env.rule.mask(st.bin, items[j], mass=float(st.volumes[st.index + j]))
             if not mask.any():
                 continue
-            o = {"heightmap": obs["heightmap"], "items": items[j:j + 1], "mask": mask}
+            o = {"heightmap": obs["heightmap"], "boxes": items[j:j + 1], "mask": mask}
             key, act = self._bph.best(o)
             key = (1, 0, 0, 0, 0) if key is None else (0,) + tuple(key)  # corners before DBL
             if best is None or key + (j,) < best[0]:

@@ -15,6 +15,7 @@ import torch
 
 from bpp3d.agents.heuristics import Policy
 from bpp3d.agents.networks import ActorCritic, NetConfig, state_tensor
+from bpp3d.env.types import visible
 
 
 class NetPolicy(Policy):
@@ -51,7 +52,7 @@ class NetPolicy(Policy):
     def act_batch(self, obs_list) -> list[tuple[int, int, int]]:
         """``act`` for several observations in one forward pass (lookahead search)."""
         hm = np.stack([np.asarray(o["heightmap"]) for o in obs_list])
-        it = np.stack([np.asarray(o["items"]) for o in obs_list])
+        it = np.stack([np.asarray(visible(o)) for o in obs_list])
         mk = np.stack([np.asarray(o["mask"]) for o in obs_list])
         f, hm, it, mk_c = self._view(hm, it, mk)
         s = state_tensor(hm, it, mk_c, self.H)

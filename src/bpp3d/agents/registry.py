@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from bpp3d.agents.heuristics import HEURISTICS, Policy
+from bpp3d.extras import requires
 
 
 def policy_names() -> list[str]:
@@ -44,14 +45,16 @@ def pretrained_names() -> list[str]:
 
 
 def get_policy(name: str | Policy, seed: int | None = 0) -> Policy:
-    """A policy instance by name. Unknown names raise ``ValueError`` with the choices."""
+    """A policy instance by name. Unknown names raise ``ValueError`` with the choices; a
+    model without torch installed :class:`~bpp3d.extras.MissingExtra`."""
     if isinstance(name, Policy):
         return name
     if "+critic" in name:  # one-step critic lookahead over the network's top placements
         base, _, opts = name.partition("+critic")
         if opts and not opts.startswith(":"):
             raise ValueError(f"bad policy {name!r}: write NAME+critic or NAME+critic:top=N,...")
-        from bpp3d.search.critic import CriticLookahead, parse_critic
+        with requires(f"policy {name!r}"):
+            from bpp3d.search.critic import CriticLookahead, parse_critic
 
         cfg = parse_critic(opts[1:])
         if not cfg.value and base.startswith("pretrained:"):  # the model's judge, if it names one
@@ -69,7 +72,8 @@ def get_policy(name: str | Policy, seed: int | None = 0) -> Policy:
         f = _models_dir() / f"{_aliases().get(model, model)}.pt"
         if not f.is_file():
             raise ValueError(f"policy {name!r} is not available: no trained model {model!r} ships")
-        from bpp3d.agents.policy import NetPolicy
+        with requires(f"policy {name!r}"):
+            from bpp3d.agents.policy import NetPolicy
 
         p = NetPolicy.load(f)
         p.name = name
@@ -79,7 +83,8 @@ def get_policy(name: str | Policy, seed: int | None = 0) -> Policy:
 
         if not os.path.isfile(name):
             raise ValueError(f"no model file {name!r}")
-        from bpp3d.agents.policy import NetPolicy
+        with requires(f"policy {name!r}"):
+            from bpp3d.agents.policy import NetPolicy
 
         try:
             return NetPolicy.load(name)

@@ -23,7 +23,7 @@ class BatchEnv:
 
     def observations(self):
         o = self._obs
-        return (np.stack([x["heightmap"] for x in o]), np.stack([x["items"] for x in o]),
+        return (np.stack([x["heightmap"] for x in o]), np.stack([x["boxes"] for x in o]),
                 np.stack([x["mask"] for x in o]))
 
     def step(self, actions: np.ndarray):

@@ -98,7 +98,7 @@ class Game:
             if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < hi:
                 raise GameError(422, f"{name} must be an integer in [0, {hi}), got {v!r}")
         if not self.obs["mask"][o, x, y]:
-            item = [int(v) for v in self.obs["items"][0]]
+            item = [int(v) for v in self.obs["boxes"][0]]
             raise GameError(409, f"item {item} cannot go at ({x}, {y}) with orientation {o}: "
                             "it would collide, leave the bin or be unstable")
         self._step(o, x, y)

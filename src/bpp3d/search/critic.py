@@ -142,7 +142,7 @@ class CriticLookahead(Policy):
         lp = base.model.joint_logp(s, torch.as_tensor(mk_c, dtype=torch.bool))[0].flatten()
         n = int(torch.isfinite(lp).sum())
         if n == 0:  # nothing on the lattice: the network's own fallback (first fine LP)
-            return [(base.act({"heightmap": heightmap, "items": it[0], "mask": mask}), 0.0)]
+            return [(base.act({"heightmap": heightmap, "boxes": it[0], "mask": mask}), 0.0)]
         shape = mk_c.shape[1:]
         out = []
         for i in torch.topk(lp, min(self.cfg.top, n)).indices.tolist():

@@ -44,6 +44,7 @@ import numpy as np
 
 from bpp3d.agents.heuristics import Policy
 from bpp3d.core.bin import Bin
+from bpp3d.env.types import visible
 from bpp3d.stability.rules import Rule, get_rule
 
 SAMPLINGS = ("normal", "random", "1/x", "5^x", "(1/5)^x", "fixed")
@@ -170,7 +171,7 @@ class Planner:
             if mask.any():
                 todo.append(n)
                 obs.append({"heightmap": b.heightmap,
-                            "items": np.asarray(items[j], np.int32)[None],
+                            "boxes": np.asarray(items[j], np.int32)[None],
                             "mask": mask.astype(np.uint8)})
         if not todo:
             return out
@@ -573,7 +574,7 @@ class LookaheadPolicy(Policy):
         self.seed, self.t = (self.cfg.seed if seed is None else int(seed)), 0
 
     def act(self, obs):
-        items = np.asarray(obs["items"])
+        items = np.asarray(visible(obs))
         items = items[items.any(axis=1)]
         self.t += 1
         if len(items) <= 1 or self.env is None:

@@ -287,7 +287,7 @@ class Pallet:
         mass = self._mass(item_cm)
         no_fit = PalletError("no_fit", f"item {list(item_cm)} cm has no stable placement "
                              f"left on pallet {self.spec.pallet!r}")
-        obs = {"heightmap": self.bin.heightmap.copy(), "items": grid}
+        obs = {"heightmap": self.bin.heightmap.copy(), "boxes": grid}
         action = None
         info: dict = {}
         multi = search is not None and len(grid) > 1 and not veto

@@ -21,6 +21,7 @@ import torch
 
 from bpp3d.agents.networks import ActorCritic, state_tensor
 from bpp3d.agents.vec import BatchEnv
+from bpp3d.env.types import visible
 
 
 @dataclass
@@ -61,7 +62,7 @@ def play(envs: BatchEnv, teacher, episodes: int) -> list[list]:
         labels = np.array(labels, dtype=np.int64)
         r, d = envs.step(labels)
         for i, o in enumerate(obs):
-            open_[i].append((o["heightmap"], o["items"][:1], o["mask"], labels[i], r[i]))
+            open_[i].append((o["heightmap"], visible(o)[:1], o["mask"], labels[i], r[i]))
             if d[i]:
                 done_eps.append(open_[i])
                 open_[i] = []
