@@ -217,3 +217,38 @@ def test_evaluate_time_budget(tmp_path):
     assert r.exit_code == 0, r.output
     s = json.loads(out.read_text())  # the budget, not the cap, stopped every search
     assert s["search"]["time_budget"] == pytest.approx(1e-9) and s["simulations_median"] == 4
+
+
+# -- a missing optional dependency: one line naming the extra ---------------------------------
+_NO_TORCH = ("import sys; sys.modules['torch'] = None\n"  # `import torch` now fails
+             "from bpp3d.cli import main; sys.argv = ['bpp3d', *sys.argv[1:]]; main()\n")
+
+
+@pytest.mark.parametrize("args, extra", [
+    (["evaluate", "--policy", "pretrained:rs-10", "--episodes", "1"], "torch"),
+    (["evaluate", "--policy", "pretrained:rs-10+critic", "--episodes", "1"], "torch"),
+    (["train", "--steps", "1", "--out", "run"], "train"),
+])
+def test_missing_torch_is_one_line_naming_the_extra(tmp_path, args, extra):
+    p = subprocess.run([sys.executable, "-c", _NO_TORCH, *args], capture_output=True,
+                       text=True, cwd=tmp_path, timeout=120)
+    assert p.returncode == 2, p.stderr
+    err = p.stderr.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in p.stderr, p.stderr
+    assert err[0].startswith("error:") and "needs torch" in err[0]
+    assert f"pip install 'bpp3d[{extra}]'" in err[0]
+    if args[0] == "evaluate":
+        assert args[2] in err[0]  # names the policy
+    assert not list(tmp_path.iterdir())
+
+
+def test_missing_extra_only_for_optional_modules():
+    from bpp3d.extras import MissingExtra, missing_extra, requires
+
+    m = missing_extra(ModuleNotFoundError("no", name="pybullet"), "physics-check")
+    assert isinstance(m, MissingExtra) and "pip install 'bpp3d[physics]'" in str(m)
+    assert missing_extra(ModuleNotFoundError("no", name="torchvision_x"), "x") is None
+    with pytest.raises(ModuleNotFoundError) as e:  # a bug, not a missing extra: unchanged
+        with requires("x"):
+            raise ModuleNotFoundError("No module named 'bpp3d.nope'", name="bpp3d.nope")
+    assert not isinstance(e.value, MissingExtra)

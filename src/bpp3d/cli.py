@@ -66,13 +66,20 @@ def _dataset(name: str, resolution: Optional[int], nonunit: bool = False):
 
 
 def _run(fn):
-    """Run ``fn`` turning expected errors into one line and exit code 2."""
+    """Run ``fn`` turning expected errors into one line and exit code 2 (a missing optional
+    dependency too: the line names the extra to install)."""
     from bpp3d.core.datasets import DatasetError
+    from bpp3d.extras import missing_extra
 
     try:
         return fn()
     except typer.Exit:
         raise
+    except ImportError as e:
+        m = missing_extra(e, "this command")
+        if m is None:
+            raise
+        _fail(str(m))
     except (UserError, DatasetError, OSError, ValueError, FileNotFoundError, IsADirectoryError,
             PermissionError) as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
@@ -336,7 +343,10 @@ def train(
         from rich.console import Console
         from rich.progress import Progress
 
-        from bpp3d.agents.actor_critic.train import TrainConfig, train as run_train
+        from bpp3d.extras import requires
+
+        with requires("bpp3d train", extra="train"):
+            from bpp3d.agents.actor_critic.train import TrainConfig, train as run_train
         from bpp3d.core import datasets
         from bpp3d.stability.rules import get_rule
 
