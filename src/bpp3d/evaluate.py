@@ -105,18 +105,30 @@ def _policy(name, seed: int, rule: str, search: dict | None):
     return _SEARCH_POLICIES[key]
 
 
+def warm_up(env: OnlineBPPEnv, policy, seq, vol) -> None:
+    """Compile (or load) the kernels before the first timed decision: the rule's on scratch
+    bins, every path (:func:`bpp3d.stability.rules.warm_up`), then the policy's on the first
+    items of ``seq`` (JIT dispatch, torch's first forward pass, caches). Changes no result:
+    every episode resets the env and the policy."""
+    from bpp3d.stability.rules import warm_up as warm_rule
+
+    warm_rule(env.rule)
+    n = max(3, env.k + 2)
+    run_episode(env, policy, seq[:n], vol[:n])
+
+
 def _run_chunk(args) -> list[EpisodeResult]:
-    policy_name, seqset, indices, bin_size, rule, seed, record, lookahead, search = args
+    (policy_name, seqset, indices, bin_size, rule, seed, record, lookahead, search,
+     warm) = args
     env = OnlineBPPEnv(bin_size=bin_size, stability=rule, lookahead=lookahead)
     from bpp3d.env.generator import sequence_with_volumes
 
     key = (policy_name if isinstance(policy_name, str) else id(policy_name), bin_size, rule,
            lookahead, str(search))
-    if indices and key not in _WARMED:  # once per process: JIT dispatch and caches, so the
-        _WARMED.add(key)                # first timed decision is not an outlier
+    if warm and indices and key not in _WARMED:  # once per process, so that the first
+        _WARMED.add(key)                         # timed decision is not an outlier
         seq, vol = sequence_with_volumes(seqset, indices[0])
-        n = max(3, lookahead + 2)
-        run_episode(env, _policy(policy_name, seed, rule, search), seq[:n], vol[:n])
+        warm_up(env, _policy(policy_name, seed, rule, search), seq, vol)
     import sys
 
     if "torch" in sys.modules:  # a model policy: one tiny forward pass a decision, so
@@ -137,13 +149,15 @@ def _run_chunk_ray(policy, seqset, *rest) -> list[EpisodeResult]:
 def evaluate(policy: str, seqset, *, rule: str = "stacking_tree", episodes: int | None = None,
              seed: int = 0, workers: int = 1, record: bool = False, progress=None,
              ray_address: str | None = None, lookahead: int = 1,
-             search: dict | None = None, reorder: bool = False) -> dict:
+             search: dict | None = None, reorder: bool = False,
+             warm: bool = True) -> dict:
     """Evaluate ``policy`` on the first ``episodes`` sequences of ``seqset``: in this process,
     in ``workers`` local processes, or as tasks on the Ray cluster at ``ray_address`` (with a
     root-parallel search, the episodes run here and the search workers are Ray actors).
     ``lookahead`` k > 1 shows the policy the next k items; ``search`` (SearchConfig fields)
     makes it decide by searching their virtual orders (section 3.4); ``reorder`` lets OnlineBPH
-    place any of the k items (``policy="bph"``)."""
+    place any of the k items (``policy="bph"``). ``warm``: run :func:`warm_up` in each process
+    before its first timed decision (False only to show that it changes no result)."""
     if search:
         from bpp3d.search.lookahead import SearchConfig
 
@@ -170,7 +184,7 @@ def evaluate(policy: str, seqset, *, rule: str = "stacking_tree", episodes: int 
     if ray_search:
         search = dict(search, ray=True)
     jobs = [(policy, seqset, list(range(s, min(n, s + chunk))), bin_size, rule, seed, record,
-             int(lookahead), search) for s in range(0, n, chunk)]
+             int(lookahead), search, bool(warm)) for s in range(0, n, chunk)]
     results: list[EpisodeResult] = []
     if ray_address:
         from bpp3d.agents.vec import ray_init

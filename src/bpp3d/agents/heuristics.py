@@ -56,7 +56,9 @@ def _candidates(obs):
         if a > hm.shape[0] or b > hm.shape[1]:
             continue
         m = mask[o, : hm.shape[0] - a + 1, : hm.shape[1] - b + 1]
-        xs, ys = np.nonzero(m)
+        # contiguous: np.nonzero's are strided views unless there is one LP, and each layout
+        # is one more compiled signature of the kernels below (compiled mid-episode)
+        xs, ys = (np.ascontiguousarray(v) for v in np.nonzero(m))
         if len(xs) == 0:
             continue
         z = window_max(hm, a, b)[xs, ys]

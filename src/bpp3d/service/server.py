@@ -360,7 +360,12 @@ class PlanningService:
 
     def warm_up(self) -> None:
         """Compile the numba kernels and load caches on a scratch pallet, so that the first
-        client's first decision is not a ~0.5 s outlier."""
+        client's first decision is not a ~0.5 s outlier: first the rule's kernels, every
+        path (:func:`bpp3d.stability.rules.warm_up`), then three plans."""
+        from bpp3d.stability.rules import warm_up as warm_rule
+
+        for drift in (True, False):  # the planning rule, and the verdicts' one
+            warm_rule(self.rules_for(1.0, drift=drift)[0])
         L, W, H = self.policy_grid or (10, 10, 10)
         p = Pallet(PalletSpec("__warm_up__", (float(L), float(W), float(H)), 1.0, self.tol_cm))
         items = [[max(1, L // 5), max(1, W // 4), max(1, H // 5)]] * 2

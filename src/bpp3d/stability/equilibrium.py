@@ -591,7 +591,9 @@ def rescue(bin, tree, item, lps: np.ndarray, mass: float, margin: float,
     where the caller has them (a mask's ``z_out``), else computed here; ``tilt`` as in
     :func:`_body_margin` (the rigid-group test keeps the plain margin: a group that tips past
     the larger hull tips past the smaller too)."""
-    lps = np.asarray(lps, dtype=np.int64).reshape(-1, 3)
+    # C order whatever the caller's layout (np.argwhere gives F): one compiled signature of
+    # the kernels below, which a warm-up (rules.warm_up) can cover
+    lps = np.ascontiguousarray(np.asarray(lps, dtype=np.int64).reshape(-1, 3))
     res = np.zeros(len(lps), dtype=bool)
     if len(lps) == 0:
         return res

@@ -400,6 +400,36 @@ def get_rule(rule: str | Rule | None = None, **options) -> Rule:
         raise ValueError(f"bad options for rule {name!r}: {e}") from None
 
 
+# Scratch scenes of :func:`warm_up`: random items (sides 1-5) at random feasible LPs of a
+# 10×10×10 bin. These two seeds reach every kernel of the default rule, its LP second chance
+# and the reuse of collapse certificates included (found by tracing the kernels' calls over
+# 40 seeds; tests/test_packer.py checks that nothing compiles after the warm-up).
+WARM_UP_SEEDS = (1, 35)
+WARM_UP_ITEMS = 40
+
+
+def warm_up(rule: str | Rule | None = None) -> None:
+    """Run ``rule``'s kernels on scratch bins, masks and single-LP verdicts, so that numba
+    compiles them (or loads them from its cache) now and not inside the first timed decision
+    that reaches them: on a fresh machine that is seconds. Deterministic; it changes nothing
+    but the kernels' compiled code. Rules without kernels (``physics``) are left alone."""
+    rule = get_rule(rule)
+    if not isinstance(rule, KernelRule):
+        return
+    for seed in WARM_UP_SEEDS:
+        rng = np.random.default_rng(seed)
+        b = Bin(10, 10, 10)
+        for _ in range(WARM_UP_ITEMS):
+            item = rng.integers(1, 6, 3)
+            m = rule.mask(b, item)
+            idx = np.flatnonzero(m)
+            if not len(idx):
+                continue
+            o, x, y = (int(v) for v in np.unravel_index(idx[rng.integers(len(idx))], m.shape))
+            rule.feasible(b, item, o, x, y)
+            b.place(item, o, x, y)
+
+
 def compute_mask(bin: Bin, item, rule: str | Rule | None = None) -> np.ndarray:
     """``M[o, x, y]`` for ``item`` on ``bin`` under ``rule`` (default: the environment's)."""
     return get_rule(rule).mask(bin, item)
