@@ -111,7 +111,9 @@ def generate(
 
 @app.command()
 def evaluate(
-    policy: str = typer.Option("dblf", "--policy", help="heuristic name, pretrained:NAME or PATH; "
+    policy: str = typer.Option("dblf", "--policy", help="heuristic name, pretrained:NAME, "
+                               "PATH.pt or sb3:PATH.zip (a MaskablePPO model of the flat "
+                               "env); "
                                "MODEL+critic[:top=N,samples=K] picks among the model's N best "
                                "placements by its critic (one-step lookahead)"),
     dataset: str = typer.Option("rs", "--dataset", help="rs | cut1 | cut2 | FILE"),

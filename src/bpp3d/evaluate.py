@@ -74,10 +74,10 @@ def _model_key(name):
         return None
     if name.startswith("pretrained:"):
         return name
-    if name.endswith(".pt"):
+    if name.endswith(".pt") or name.startswith("sb3:"):
         import os
 
-        return (name, os.stat(name).st_mtime_ns)
+        return (name, os.stat(name.removeprefix("sb3:")).st_mtime_ns)
     return None
 
 

@@ -15,6 +15,8 @@ EXTRAS = {  # top-level module -> the extra that installs it
     "fastapi": "app",
     "uvicorn": "app",
     "plotly": "app",
+    "stable_baselines3": "sb3",
+    "sb3_contrib": "sb3",
 }
 
 

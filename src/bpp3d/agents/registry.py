@@ -1,4 +1,5 @@
-"""Policies by name: the heuristics now, trained models (``pretrained:NAME`` or a path) later."""
+"""Policies by name: the heuristics, trained models (``pretrained:NAME`` or a ``.pt`` path) and
+Stable-Baselines3 models (``sb3:PATH.zip``)."""
 
 from __future__ import annotations
 
@@ -78,6 +79,21 @@ def get_policy(name: str | Policy, seed: int | None = 0) -> Policy:
         p = NetPolicy.load(f)
         p.name = name
         return p
+    if name.startswith("sb3:"):  # a MaskablePPO .zip trained on bpp3d/OnlineBPP-flat-v0
+        import os
+
+        path = name.split(":", 1)[1]
+        if not os.path.isfile(path):
+            raise ValueError(f"no model file {path!r}")
+        with requires(f"policy {name!r}", extra="sb3"):
+            import sb3_contrib  # noqa: F401 - the extra, named if missing
+
+            from bpp3d.agents.sb3 import SB3Policy
+        try:
+            return SB3Policy.load(path)
+        except Exception as e:  # a broken or foreign file: one line, not a traceback
+            raise ValueError(f"cannot load model {path!r}: "
+                             f"{(str(e).strip() or type(e).__name__).splitlines()[0]}") from None
     if name.endswith(".pt"):
         import os
 
