@@ -13,6 +13,14 @@ Two action spaces, both with sb3-contrib's ``action_masks()``:
 - ``"flat"`` (``bpp3d/OnlineBPP-flat-v0``): ``Discrete(2·L·W)``, action
   ``np.ravel_multi_index((o, x, y), (2, L, W))``; its mask is the exact joint mask, so a
   masked policy (MaskablePPO) never samples an infeasible action.
+
+Placement drift (``drift_cm``, ``drift_prob``, ``corrections``; :mod:`bpp3d.env.drift`): the
+box may land whole cells off the chosen LP, as a robot's does, and the observation, mask and
+reward follow where it landed; ``info["drift"]`` is that offset ``[dx, dy]`` in cells and
+``info["corrections"]`` how often the box was taken back (``corrections + 1`` when it
+finally went exactly to the plan). A grid-level model (whole cells,
+stochastic rounding below one cell); the planning service's fine twin
+(:mod:`bpp3d.service.pallet`) is the real-pose one. Off by default.
 """
 
 from __future__ import annotations
@@ -24,7 +32,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from bpp3d.core.bin import Bin, check_bin_size
+from bpp3d.core.bin import Bin, check_bin_size, oriented
+from bpp3d.env.drift import DriftModel
 from bpp3d.env.generator import SequenceGenerator, sequence_with_volumes
 from bpp3d.env.reward import PackingReward
 from bpp3d.env.types import BOXES, Observation, State
@@ -42,7 +51,17 @@ class OnlineBPPEnv(gym.Env):
     "64"), ``nonunit`` sizes, ``lookahead`` k, ``stability`` rule, ``reward_alpha`` and
     ``reward_beta`` (the collision-free term, arm entering from side ``entrance``),
     ``action_space`` ("multidiscrete" or "flat", see the module docstring).
+
+    Drift: with probability ``drift_prob`` a box lands up to ``±drift_cm`` (cm on the bin's
+    x side taken as 1 m, so ``drift_cm · L / 100`` cells) off its LP in x and y, rounded to
+    whole cells stochastically; a landing the rule rejects is placed again, drifting again,
+    up to ``corrections`` times, then exactly as planned
+    (:class:`~bpp3d.env.drift.DriftModel`). Its randomness is ``np_random``'s, seeded by
+    ``reset(seed=...)``; with ``drift_prob=0`` (the default) the env draws nothing and is
+    the plain env.
     """
+
+    drift = DriftModel()  # (envs pickled before drift existed unpickle without it)
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
 
@@ -50,7 +69,8 @@ class OnlineBPPEnv(gym.Env):
                  stability="stacking_tree", reward_alpha: float = 10.0, reward_beta: float = 0.0,
                  entrance: str = "+x", safe_lps: str = "feasible", nonunit: bool = False,
                  render_mode: str | None = None, resolution: int | None = None,
-                 item_set: str = "125", action_space: str = "multidiscrete"):
+                 item_set: str = "125", action_space: str = "multidiscrete",
+                 drift_cm: float = 0.0, drift_prob: float = 0.0, corrections: int = 3):
         if resolution is not None:
             bin_size = (resolution, resolution, resolution)
         self.L, self.W, self.H = check_bin_size(bin_size)
@@ -61,6 +81,7 @@ class OnlineBPPEnv(gym.Env):
             raise ValueError(f"unknown action_space {action_space!r}; choose "
                              f"{' or '.join(ACTION_SPACES)}")
         self.flat = action_space == "flat"
+        self.drift = DriftModel(drift_cm, drift_prob, corrections)
         self.rule = get_rule(stability)
         self.reward_fn = PackingReward(reward_alpha, reward_beta, entrance, safe_lps)
         self.generator = SequenceGenerator(sequences, (self.L, self.W, self.H), nonunit, item_set)
@@ -149,11 +170,15 @@ class OnlineBPPEnv(gym.Env):
         o, x, y = a
         item = s.sequence[s.index]
         vol = float(s.volumes[s.index])
-        s.bin.place(item, o, x, y, volume=vol)
+        fa, fb, _ = oriented(item, o)
+        # where the box lands: the current mask (this item, this bin) says which landings stand
+        land = self.drift.land(self.np_random, s.mask[o], x, y, fa, fb)
+        s.bin.place(item, o, land.x, land.y, volume=vol)
         s.index += 1
         terminated = not self._update_mask()
         reward = self.reward_fn(vol, s.bin.heightmap, self.H, s.mask)
-        return self._obs(), reward, terminated, False, self._info()
+        return self._obs(), reward, terminated, False, self._info(
+            drift=[land.dx, land.dy], corrections=land.corrections)
 
     def reorder(self, j: int) -> Observation:
         """BPP-k *with* re-ordering (the relaxed setting OnlineBPH is compared in, section
