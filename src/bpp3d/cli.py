@@ -149,6 +149,11 @@ def evaluate(
     reorder: bool = typer.Option(False, "--reorder", help="with --policy bph: place any of the "
                                  "k visible items (BPP-k with re-ordering)"),
     nonunit: bool = typer.Option(False, "--nonunit"),
+    drift_cm: float = typer.Option(0.0, "--drift-cm", help="placement drift: a box lands up "
+                                   "to ± this off its LP (cm on a 1 m bin side; whole cells, "
+                                   "stochastic rounding)"),
+    drift_prob: float = typer.Option(0.0, "--drift-prob", help="the share of boxes that "
+                                     "drift"),
     save_placements: Optional[Path] = typer.Option(None, "--save-placements"),
     json_out: Optional[Path] = typer.Option(None, "--json"),
 ):
@@ -162,8 +167,11 @@ def evaluate(
         from bpp3d.evaluate import evaluate as run_eval, placements_jsonl, write_atomic
         from bpp3d.stability.rules import get_rule
 
+        from bpp3d.env.drift import DriftModel
+
         get_policy(policy)
         get_rule(stability)
+        DriftModel(drift_cm, drift_prob)  # bad values: one line
         if plans not in ("buildable", "any"):
             raise UserError(f"unknown --plans {plans!r}; choose buildable or any")
         spec = None
@@ -186,10 +194,13 @@ def evaluate(
             res = run_eval(policy, ss, rule=stability, episodes=n, seed=seed, workers=workers,
                            record=save_placements is not None, ray_address=ray,
                            lookahead=lookahead, search=spec, reorder=reorder,
+                           drift_cm=drift_cm, drift_prob=drift_prob,
                            progress=lambda k: prog.advance(task, k))
         s = res["summary"]
         s["dataset"] = dataset
         la = f" · k={lookahead} {spec['method']}" if spec else ""
+        if drift_cm > 0 and drift_prob > 0:
+            la += f" · drift ±{drift_cm:g} cm p={drift_prob:g}"
         t = Table(title=f"{policy} · {dataset} · {s['bin']} · {stability}{la} · {n} episodes")
         for c in ("utilization", "items", "decision ms (median)", "decision ms (p99)"):
             t.add_column(c, justify="right")
@@ -339,6 +350,11 @@ def train(
     nonunit: bool = typer.Option(False, "--nonunit", help="non-unit item sizes (section 5.4)"),
     pool: int = typer.Option(1, "--pool", min=1, help="average-pool the trunk's feature map "
                              "P×P before its Linear layer (e.g. 2 at 50×50 and 100×100)"),
+    drift_cm: float = typer.Option(0.0, "--drift-cm", help="placement drift in the envs and "
+                                   "the evaluations: a box lands up to ± this off its LP (cm "
+                                   "on a 1 m bin side); --resume keeps the run's own"),
+    drift_prob: float = typer.Option(0.0, "--drift-prob", help="the share of boxes that "
+                                     "drift"),
 ):
     """Train the decoupled actor-critic (section 3.3) on CPU."""
     def go():
@@ -359,7 +375,10 @@ def train(
         if action_space not in ("decomposed", "unified", "continuous"):
             raise UserError(f"unknown action space {action_space!r}; choose decomposed, "
                             "unified or continuous")
+        from bpp3d.env.drift import DriftModel
+
         get_rule(stability)
+        DriftModel(drift_cm, drift_prob)  # bad values: one line
         datasets.generate(dataset, 1, resolution, 0, nonunit=nonunit)  # validates the resolution
         if heads not in ("mlp", "spatial"):
             raise UserError(f"unknown heads {heads!r}; choose mlp or spatial")
@@ -386,7 +405,7 @@ def train(
                           bc=bc or "", bc_episodes=bc_episodes, bc_epochs=bc_epochs,
                           bc_lr=bc_lr, fisher=fisher, channels=channels, hidden=hidden,
                           threads=threads,
-                          pool=pool,
+                          pool=pool, drift_cm=drift_cm, drift_prob=drift_prob,
                           lr=lr if lr is not None else {"acktr": 0.25, "a2c": 7e-4,
                                                         "ppo": 2.5e-4}[algo])
         console = Console(stderr=True)

@@ -25,18 +25,22 @@ class EpisodeResult:
     placements: list[dict] = field(default_factory=list)
     fallbacks: int = 0  # lookahead decisions left to the plain policy (no order scored)
     simulations: list[int] = field(default_factory=list)  # per lookahead search
+    drifted: int = 0      # boxes that landed off their planned LP (the env's drift)
+    corrections: int = 0  # times a drifted box was taken back and placed again
 
 
-def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False) -> EpisodeResult:
+def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False,
+                seed: int | None = None) -> EpisodeResult:
     """Pack one sequence. A decision's time is the item's mask computation plus ``act``.
+    ``seed`` seeds the env's ``np_random`` (its drift, if any) for this episode.
 
     A policy with ``reorders = True`` (BPP-k with re-ordering) picks one of the visible items
     and its placement by ``choose(obs, env)``; the episode then ends when no visible item
     fits."""
     if hasattr(policy, "bind"):  # a search policy simulates on the env's own bin
         policy.bind(env)
-    obs, info = env.reset(options={"sequence": seq, "volumes": vol})
-    times = []
+    obs, info = env.reset(seed=seed, options={"sequence": seq, "volumes": vol})
+    times, drifted, corrections = [], 0, 0
     reorders = getattr(policy, "reorders", False)
     fb0 = getattr(policy, "fallbacks", 0)
     sims0 = len(getattr(policy, "simulations", ()))
@@ -54,13 +58,15 @@ def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False) -> Ep
         obs, _, terminated, truncated, info = env.step(action)
         if info.get("invalid"):
             raise RuntimeError(f"policy {policy.name!r} chose an infeasible action {action}")
+        drifted += info.get("drift", [0, 0]) != [0, 0]
+        corrections += info.get("corrections", 0)
         terminated = (env.state.done if reorders else terminated) or truncated
     placements = [p.to_dict() for p in env.state.bin.placements()] if record else []
     for p in placements:
         p.pop("mass", None)
     return EpisodeResult(env.state.bin.utilization, env.state.bin.n, times, placements,
                          getattr(policy, "fallbacks", 0) - fb0,
-                         list(getattr(policy, "simulations", [])[sims0:]))
+                         list(getattr(policy, "simulations", [])[sims0:]), drifted, corrections)
 
 
 _WARMED: set = set()
@@ -119,8 +125,8 @@ def warm_up(env: OnlineBPPEnv, policy, seq, vol) -> None:
 
 def _run_chunk(args) -> list[EpisodeResult]:
     (policy_name, seqset, indices, bin_size, rule, seed, record, lookahead, search,
-     warm) = args
-    env = OnlineBPPEnv(bin_size=bin_size, stability=rule, lookahead=lookahead)
+     warm, drift) = args
+    env = OnlineBPPEnv(bin_size=bin_size, stability=rule, lookahead=lookahead, **drift)
     from bpp3d.env.generator import sequence_with_volumes
 
     key = (policy_name if isinstance(policy_name, str) else id(policy_name), bin_size, rule,
@@ -138,7 +144,7 @@ def _run_chunk(args) -> list[EpisodeResult]:
         policy = _policy(policy_name, seed + i, rule, search)
         policy.reset(seed + i)
         seq, vol = sequence_with_volumes(seqset, i)
-        out.append(run_episode(env, policy, seq, vol, record))
+        out.append(run_episode(env, policy, seq, vol, record, seed=seed + i))
     return out
 
 
@@ -150,14 +156,20 @@ def evaluate(policy: str, seqset, *, rule: str = "stacking_tree", episodes: int 
              seed: int = 0, workers: int = 1, record: bool = False, progress=None,
              ray_address: str | None = None, lookahead: int = 1,
              search: dict | None = None, reorder: bool = False,
-             warm: bool = True) -> dict:
+             warm: bool = True, drift_cm: float = 0.0, drift_prob: float = 0.0) -> dict:
     """Evaluate ``policy`` on the first ``episodes`` sequences of ``seqset``: in this process,
     in ``workers`` local processes, or as tasks on the Ray cluster at ``ray_address`` (with a
     root-parallel search, the episodes run here and the search workers are Ray actors).
     ``lookahead`` k > 1 shows the policy the next k items; ``search`` (SearchConfig fields)
     makes it decide by searching their virtual orders (section 3.4); ``reorder`` lets OnlineBPH
     place any of the k items (``policy="bph"``). ``warm``: run :func:`warm_up` in each process
-    before its first timed decision (False only to show that it changes no result)."""
+    before its first timed decision (False only to show that it changes no result).
+    ``drift_cm``, ``drift_prob``: the robot's placement drift, on the grid
+    (:class:`~bpp3d.env.drift.DriftModel`, episode i's draws seeded by ``seed + i``)."""
+    from bpp3d.env.drift import DriftModel
+
+    dm = DriftModel(drift_cm, drift_prob)  # fail early on bad values
+    drift = {"drift_cm": dm.drift_cm, "drift_prob": dm.drift_prob} if dm.active else {}
     if search:
         from bpp3d.search.lookahead import SearchConfig
 
@@ -184,7 +196,7 @@ def evaluate(policy: str, seqset, *, rule: str = "stacking_tree", episodes: int 
     if ray_search:
         search = dict(search, ray=True)
     jobs = [(policy, seqset, list(range(s, min(n, s + chunk))), bin_size, rule, seed, record,
-             int(lookahead), search, bool(warm)) for s in range(0, n, chunk)]
+             int(lookahead), search, bool(warm), drift) for s in range(0, n, chunk)]
     results: list[EpisodeResult] = []
     if ray_address:
         from bpp3d.agents.vec import ray_init
@@ -229,6 +241,8 @@ def evaluate(policy: str, seqset, *, rule: str = "stacking_tree", episodes: int 
         "search": search or None,
         "episodes": n,
         "seed": seed,
+        "drift_cm": dm.drift_cm,
+        "drift_prob": dm.drift_prob,
         "utilization_mean": float(util.mean()),
         "utilization_std": float(util.std()),
         "items_mean": float(items.mean()),
@@ -239,6 +253,10 @@ def evaluate(policy: str, seqset, *, rule: str = "stacking_tree", episodes: int 
         "utilization_per_episode": [round(float(u), 6) for u in util],
         "items_per_episode": [int(v) for v in items],
     }
+    if dm.active:
+        boxes = max(1, int(items.sum()))
+        summary["drifted_share"] = sum(r.drifted for r in results) / boxes
+        summary["corrections_per_episode"] = float(np.mean([r.corrections for r in results]))
     if search:
         summary["fallbacks"] = int(sum(r.fallbacks for r in results))
         sims = [n for r in results for n in r.simulations]

@@ -29,6 +29,8 @@ class TrainConfig:
     nonunit: bool = False          # the non-unit item sizes (section 5.4): fine grids only
     resolution: int = 10
     stability: str = "stacking_tree"
+    drift_cm: float = 0.0          # the robot's placement drift (bpp3d.env.drift), in the
+    drift_prob: float = 0.0        # training envs and the held-out evaluations alike
     algo: str = "acktr"            # acktr | a2c | ppo
     steps: int = 1_000_000         # environment steps in total
     envs: int = 16
@@ -110,7 +112,7 @@ def evaluate_model(model, cfg: TrainConfig, seqset, episodes: int) -> dict:
         clone.load_state_dict(model.state_dict())
         pol = NetPolicy(clone.eval(), cfg.resolution)
     res = evaluate(pol, seqset, rule=cfg.stability, episodes=episodes,
-                   ray_address=cfg.ray or None)
+                   ray_address=cfg.ray or None, drift_cm=cfg.drift_cm, drift_prob=cfg.drift_prob)
     return res["summary"]
 
 
@@ -151,7 +153,8 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
         envs = BatchEnv(cfg.envs, seed=cfg.seed + step, bin_size=(R, R, R),
                         sequences=cfg.dataset, nonunit=cfg.nonunit, stability=cfg.stability,
                         reward_beta=cfg.reward_beta, entrance=cfg.entrance,
-                        safe_lps=cfg.safe_lps)
+                        safe_lps=cfg.safe_lps, drift_cm=cfg.drift_cm,
+                        drift_prob=cfg.drift_prob)
     if cfg.ray:
         envs = RayBatchEnv(envs, max(1, cfg.rollout_workers or 2), cfg.ray)
     elif cfg.rollout_workers > 0:
@@ -263,7 +266,8 @@ def _warm_start(cfg: TrainConfig, model, optimizer, out: Path, log) -> None:
     t0 = time.time()
     envs = BatchEnv(cfg.envs, seed=cfg.seed + 1_000_003, bin_size=(R, R, R),
                     sequences=cfg.dataset, nonunit=cfg.nonunit, stability=cfg.stability,
-                    reward_beta=cfg.reward_beta, entrance=cfg.entrance, safe_lps=cfg.safe_lps)
+                    reward_beta=cfg.reward_beta, entrance=cfg.entrance, safe_lps=cfg.safe_lps,
+                    drift_cm=cfg.drift_cm, drift_prob=cfg.drift_prob)
     demos = imitation.collect(envs, get_policy(cfg.bc), cfg.bc_episodes)
     log(f"imitation of {cfg.bc}: {len(demos)} states from {cfg.bc_episodes} episodes")
     fit = imitation.fit(model, demos, R, epochs=cfg.bc_epochs, lr=cfg.bc_lr, seed=cfg.seed,
