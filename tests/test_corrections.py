@@ -155,6 +155,9 @@ def test_slide_to_contact():
     assert w.slide(34.5, 3.2, 40, 20, 20, 10) == (0.0, 0.0, 40.0)  # above it: to the edge
     w.add(30, 0, 0, 20, 20, 10)
     assert w.slide(55.0, 0.0, 0, 20, 20, 10) == (50.0, 0.0, 0.0)
+    # the robot pushes back towards its target, never past it
+    assert w.slide(58.0, 24.0, 0, 20, 20, 10, 53.0, 21.0) == (53.0, 21.0, 0.0)
+    assert w.slide(58.0, 5.0, 0, 20, 20, 10, 45.0, 0.0) == (50.0, 0.0, 0.0)  # contact first
 
 
 def test_cell_corrections_make_drifted_pallets_stand():

@@ -154,23 +154,25 @@ class World:
                     return True
         return False
 
-    def slide(self, x, y, z, a, b, c):
+    def slide(self, x, y, z, a, b, c, x_min: float = 0.0, y_min: float = 0.0):
         """Push a box resting at (x, y, z) towards −x until it touches a box beside it (one
-        whose height range overlaps its own by more than the give) or the pallet's edge, then
-        towards −y; it then rests on what is beneath its new footprint."""
+        whose height range overlaps its own by more than the give), the pallet's edge or
+        ``x_min``, then likewise towards −y; it then rests on what is beneath its new
+        footprint. The robot passes its target as ``x_min, y_min``: it pushes back the drift
+        away from the target, never past it (the plan may leave a gap there on purpose)."""
         g = self.give_cm
         side = [bx for bx in self.boxes
                 if bx[2] + bx[5] > z + g and bx[2] < z + c - g]  # boxes at its height
-        stop = 0.0
+        stop = max(0.0, x_min)
         for bx in side:
             if _ov(y, b, bx[1], bx[4]) > g and bx[0] + bx[3] <= x + g:
                 stop = max(stop, bx[0] + bx[3])
-        x = min(x, max(stop, 0.0))
-        stop = 0.0
+        x = min(x, stop)
+        stop = max(0.0, y_min)
         for bx in side:
             if _ov(x, a, bx[0], bx[3]) > g and bx[1] + bx[4] <= y + g:
                 stop = max(stop, bx[1] + bx[4])
-        y = min(y, max(stop, 0.0))
+        y = min(y, stop)
         x, y = round(x, 2), round(y, 2)
         return x, y, self.drop(x, y, a, b)
 
@@ -216,7 +218,7 @@ class Robot:
         if z + h > H + world.give_cm:  # drifted onto a stack too tall: the arm tries again,
             x, y, z = world.settle(x0, y0, a, b, h)  # on target (the twin keeps room there)
         if self.slide:
-            x, y, z = world.slide(x, y, z, a, b, h)
+            x, y, z = world.slide(x, y, z, a, b, h, x0, y0)
         hit = world.collides(x, y, z, a, b, h, self.entrance)
         world.add(x, y, z, a, b, h)
         return (x, y, z), (a, b, h), hit
