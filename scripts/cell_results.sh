@@ -16,7 +16,7 @@ BIN=.venv/bin/bpp3d
 $BIN serve --policy "$POLICY" --search none --port 0 $SERVE_ARGS > "$OUT/server-$TAG.port" 2> "$OUT/server-$TAG.log" &
 SRV=$!
 trap 'kill $SRV 2>/dev/null || true' EXIT
-for _ in $(seq 200); do grep -q listening "$OUT/server-$TAG.port" && break; sleep 0.5; done
+for _ in $(seq 800); do grep -q listening "$OUT/server-$TAG.port" && break; sleep 0.5; done
 PORT=$(awk '/listening/{print $2}' "$OUT/server-$TAG.port")
 IFS=, read -ra DR <<< "$DRIFTS"
 for R in $GRIDS; do
