@@ -297,16 +297,8 @@ class Pallet:
         action = None
         info: dict = {}
         multi = search is not None and len(grid) > 1 and not veto
-        if fmask is not None:
-            mask = fmask
-            for o, x, y in veto:
-                mask[o, x, y] = 0
-                if first[0] == first[1]:
-                    mask[1 - o, x, y] = 0
-            if not mask.any():
-                raise no_fit
-            obs["mask"] = mask
-        elif not multi and not veto and getattr(policy, "argmin_over_mask", False) \
+        if fmask is None and not multi and not veto \
+                and getattr(policy, "argmin_over_mask", False) \
                 and isinstance(rule, StackingTreeRule) and not rule.drift:
             # exact, and the tree runs on the picks only (see lazy_act)
             action, checks = lazy_act(policy, rule, self.bin, first, obs, mass)
@@ -315,7 +307,7 @@ class Pallet:
             mask = None
             info = {"tree_checks": checks}  # picks the tree checked (1: the first was stable)
         else:
-            mask = rule.mask(self.bin, first, mass=mass)
+            mask = fmask if fmask is not None else rule.mask(self.bin, first, mass=mass)
             for o, x, y in veto:
                 mask[o, x, y] = 0
                 if first[0] == first[1]:
