@@ -179,8 +179,8 @@ class Pallet:
         space, not in balance) is vetoed and the policy picks again, up to
         :data:`MAX_VETOES` times. ``veto``: placements ``(o, x, y)`` not to choose.
         ``fine_mask``: the mask itself comes from the fine twin (``fine_rule``, at the grid's
-        LPs; only the clearance test vetoes then): real heights and real sizes, so a 15 cm box on 10 cm cells carries
-        what fits on it (see :meth:`fine_mask`)."""
+        LPs; only the clearance test vetoes then): real heights and real sizes, so a 15 cm
+        box on 10 cm cells carries what fits on it (see :meth:`fine_mask`)."""
         t0 = time.perf_counter()
         if not isinstance(items_cm, list) or not items_cm:
             raise PalletError("bad_request", "items_cm must be a non-empty list of [l, w, h]")

@@ -82,7 +82,7 @@ class PlanningService:
         if plan_on not in ("auto", "grid", "fine"):
             raise ValueError(f"plan_on must be auto, grid or fine, got {plan_on!r}")
         self.plan_on = plan_on
-        self._per_cell: dict[float, tuple] = {}
+        self._per_cell: dict[tuple[float, bool], tuple] = {}  # (cell_cm, drift) -> rules
         self.pallets: dict[str, Pallet] = {}
         self.journal = Journal(journal) if journal else None
         self.resumed = 0
