@@ -193,8 +193,8 @@ def _ov(a0, la, b0, lb) -> float:
 class Robot:
     """Places boxes with drift: with probability ``drift_prob`` a box lands up to
     ``±drift_cm`` off target in x and y (uniform; the pallet's edge stops it). ``slide``: a
-    compliant arm that, once the box is down, pushes it towards −x until it touches a
-    neighbour or the pallet's edge, then towards −y."""
+    compliant arm that, once the box is down, pushes it back towards its target, −x then −y,
+    stopping at a neighbour, the pallet's edge or the target (:meth:`World.slide`)."""
 
     drift_cm: float = 0.0
     drift_prob: float = 0.0
@@ -251,18 +251,6 @@ def sequences_cm(cfg: CellConfig) -> list[np.ndarray]:
                            nonunit=cfg.nonunit)
     src = ss.true_sizes if ss.true_sizes is not None else ss.sequences
     return [np.asarray(s, dtype=np.float64) for s in src]
-
-
-def physics_result(world: World):
-    """Bullet on the real poses (:func:`bpp3d.stability.physics.check_real_poses`)."""
-    from bpp3d.stability.physics import check_real_poses
-
-    return check_real_poses(world.boxes)
-
-
-def physics_stable(world: World) -> bool:
-    """Every box stays put in Bullet, placed one by one on the real poses."""
-    return physics_result(world).first_unstable is None
 
 
 def place_box(client, world: World, robot: Robot, pid: str, i: int, item_cm, true_item,
@@ -350,7 +338,9 @@ def run_cell(client, cfg: CellConfig, progress=None, camera: DepthCamera | None 
               "collisions": sum(g["collisions"] for g in log),
               "corrections": sum(g["corrections"] for g in log), "stable": None}
         if cfg.physics:
-            res = physics_result(world)
+            from bpp3d.stability.physics import check_real_poses
+
+            res = check_real_poses(world.boxes)  # Bullet on the real poses
             ep["stable"] = res.first_unstable is None
             if res.moved_item is not None:
                 j = res.moved_item
