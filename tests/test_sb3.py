@@ -19,7 +19,24 @@ import bpp3d  # noqa: F401 - registers the env ids
 needs_sb3 = pytest.mark.skipif(importlib.util.find_spec("sb3_contrib") is None,
                                reason="the sb3 extra is not installed")
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "maskable_ppo.py"
-STEPS = 256
+STEPS = 20_000  # the issue's budget: enough to beat random by a clear margin
+
+
+class CountInfeasible(gym.Wrapper):
+    """Counts the steps whose action the env found infeasible (``info["invalid"]``)."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.infeasible = self.steps = 0
+
+    def step(self, action):
+        out = self.env.step(action)
+        self.steps += 1
+        self.infeasible += bool(out[4].get("invalid"))
+        return out
+
+    def action_masks(self):
+        return self.env.unwrapped.action_masks()
 
 
 def _flat_env():
@@ -28,24 +45,27 @@ def _flat_env():
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    """A MaskablePPO trained 256 steps on the flat env, and its saved .zip."""
+    """A MaskablePPO trained 20k steps on the flat env (the example's settings), its saved
+    .zip, and the training env's count of infeasible actions sampled."""
     pytest.importorskip("sb3_contrib")
     import torch
     from sb3_contrib import MaskablePPO
 
     torch.set_num_threads(1)
-    model = MaskablePPO("MultiInputPolicy", _flat_env(), n_steps=128, batch_size=64,
-                        n_epochs=2, seed=0, device="cpu")
+    env = CountInfeasible(_flat_env())
+    model = MaskablePPO("MultiInputPolicy", env, n_steps=256, batch_size=64, seed=0,
+                        device="cpu")
     model.learn(total_timesteps=STEPS)
     path = tmp_path_factory.mktemp("sb3") / "model.zip"
     model.save(path)
-    return model, path
+    return model, path, env
 
 
 @needs_sb3
 def test_maskable_ppo_trains_on_the_flat_env_and_never_acts_infeasibly(trained):
-    model, path = trained
+    model, path, train_env = trained
     assert model.num_timesteps >= STEPS and path.is_file()
+    assert train_env.steps >= STEPS and train_env.infeasible == 0
     env = _flat_env()
     steps = unmasked_infeasible = 0
     for ep in range(3):
@@ -70,7 +90,7 @@ def test_sb3_policy_maps_the_flat_action_back_to_o_x_y(trained):
     from bpp3d.agents.registry import get_policy
     from bpp3d.agents.sb3 import SB3Policy
 
-    model, path = trained
+    model, path, _ = trained
     policy = get_policy(f"sb3:{path}")
     assert isinstance(policy, SB3Policy) and policy.grid == (10, 10, 10) and policy.k == 1
     env = _flat_env()
@@ -108,7 +128,7 @@ def test_sb3_policy_refuses_another_grid_in_one_line(trained):
     from bpp3d.evaluate import evaluate
     from bpp3d.core import datasets
 
-    _, path = trained
+    _, path, _ = trained
     with pytest.raises(ValueError, match=r"plays 10×10×10 bins, not 20×20×20"):
         evaluate(f"sb3:{path}", datasets.generate("rs", 2, 20, 0), episodes=1)
 
@@ -118,7 +138,7 @@ def test_the_saved_zip_evaluates_in_process_and_through_the_cli(trained, tmp_pat
     from bpp3d.core import datasets
     from bpp3d.evaluate import evaluate
 
-    _, path = trained
+    _, path, _ = trained
     res = evaluate(f"sb3:{path}", datasets.test_set("rs", 10), episodes=2)
     s = res["summary"]
     assert s["episodes"] == 2 and s["utilization_mean"] > 0 and s["items_mean"] >= 1
@@ -131,6 +151,21 @@ def test_the_saved_zip_evaluates_in_process_and_through_the_cli(trained, tmp_pat
     assert cli["episodes"] == 2
     # deterministic: the CLI packs what the adapter packed in this process
     assert cli["utilization_per_episode"] == s["utilization_per_episode"]
+
+
+@needs_sb3
+def test_the_trained_greedy_policy_beats_random_on_50_held_out_sequences(trained):
+    from bpp3d.core import datasets
+    from bpp3d.evaluate import evaluate
+
+    _, path, _ = trained
+    seqs = datasets.test_set("rs", 10)  # held out: the env trains on freshly drawn ones
+    got = {p: np.array(evaluate(p, seqs, episodes=50)["summary"]["utilization_per_episode"])
+           for p in (f"sb3:{path}", "random")}
+    diff = got[f"sb3:{path}"] - got["random"]
+    se = diff.std(ddof=1) / np.sqrt(len(diff))
+    # measured: 49.5% vs 39.5%, a paired difference of about 5 standard errors
+    assert diff.mean() > 0.05 and diff.mean() > 3 * se, (diff.mean(), se)
 
 
 @needs_sb3
