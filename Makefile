@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml constraints.txt | cksum | cut -d' ' -f1)
 
-.PHONY: demo test install bench clean
+.PHONY: demo test install bench clean wheel-test
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -23,8 +23,24 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -n 2 --dist loadfile tests
 
+# the built wheel, installed with its extras into a fresh venv: the CLI from site-packages,
+# the pretrained models and the app's files inside it, and a cold server's first plans
+WHEEL_VENV := .wheel-venv
+wheel-test: $(STAMP)
+	rm -rf dist $(WHEEL_VENV)
+	$(PY) -m build --wheel --outdir dist . >/dev/null
+	$(PYTHON) -m venv $(WHEEL_VENV) || python3 -m venv $(WHEEL_VENV)
+	$(WHEEL_VENV)/bin/pip install -q --upgrade pip
+	$(WHEEL_VENV)/bin/pip install -q -c constraints.txt "$$(ls dist/bpp3d-*.whl)[train,app,physics]"
+	cd $$(mktemp -d) && $(CURDIR)/$(WHEEL_VENV)/bin/python -c "import bpp3d, pathlib; \
+		p = pathlib.Path(bpp3d.__file__).parent; assert 'site-packages' in str(p), p; \
+		assert (p / 'models' / 'rs-10.pt').is_file() and (p / 'app' / 'static' / 'play.html').is_file()"
+	cd $$(mktemp -d) && $(CURDIR)/$(WHEEL_VENV)/bin/python $(CURDIR)/scripts/first_plan.py \
+		--bpp3d $(CURDIR)/$(WHEEL_VENV)/bin/bpp3d
+	cd $$(mktemp -d) && $(CURDIR)/$(WHEEL_VENV)/bin/bpp3d evaluate --policy pretrained:rs-10 --episodes 2
+
 bench: $(STAMP)
 	$(VENV)/bin/bpp3d bench
 
 clean:
-	rm -rf $(VENV) build *.egg-info src/*.egg-info .pytest_cache
+	rm -rf $(VENV) $(WHEEL_VENV) build dist *.egg-info src/*.egg-info .pytest_cache
