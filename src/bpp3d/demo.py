@@ -7,7 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 # Preference order: a trained model once one ships (issue: agent), else the strongest heuristic
-# on the RS test set (docs/RESULTS.md, "Heuristic baselines").
+# on the RS test set (docs/results/heuristics.md).
 PREFERENCE = ("pretrained:rs-10", "br")
 
 

@@ -35,7 +35,7 @@ def _aliases() -> dict[str, str]:
 def _critics() -> dict[str, str]:
     """Shipped models whose ``+critic`` lookahead scores with another model's critic
     (models/critics.json): a network distilled by imitation has a worse judge than its
-    teacher's (docs/RESULTS.md, critic lookahead)."""
+    teacher's (docs/results/what-did-not-work.md, critic lookahead)."""
     return _models_table("critics.json")
 
 

@@ -374,7 +374,7 @@ class PhysicsChecker:
     is within a few hundredths of a cell of a support edge sometimes topple from solver
     error alone. Going from 50 to 200 iterations changes 6 of the 14,000 audit labels, and
     going on to 400 changes 1 (``scripts/stability_analysis.py convergence``, and
-    docs/RESULTS.md). Tolerances: ``pos_tol=0.25`` cell and
+    docs/results/physics.md). Tolerances: ``pos_tol=0.25`` cell and
     ``tilt_tol_deg=1``. Items physics keeps where they were put tilt 0.2° (99th percentile
     of 2000 audit candidates); a box that
     tilts more has tipped and come to rest leaning on a neighbour — not the pose the robot

@@ -29,7 +29,7 @@ from bpp3d.core import kernels as K
 
 # Default margin: strictly inside. A centroid exactly over a support edge is an unstable
 # equilibrium — an ideal simulation keeps it, but a stack built on such items falls at the
-# first nudge (measured: docs/RESULTS.md, stability audit) — so the boundary counts unstable.
+# first nudge (measured: docs/results/physics.md) — so the boundary counts unstable.
 STRICT = 1e-6
 # The stacking tree's default: 0.06 cell (6 mm on the paper's 10 cm cells). Cartons have
 # rounded edges; the physics reference models them by a 0.05-cell shrink, and loaded
@@ -38,7 +38,7 @@ STRICT = 1e-6
 # extra 0.01 is for the dynamics of placing: a box dropped onto a support whose loaded
 # centroid is 0.06 cell inside its edge still tips (chosen on draws 1–10 of the audit, which
 # has fewest disagreements there, 17 of 20,000 against 24 at 0.05; then checked on fresh
-# draws: docs/RESULTS.md). Until session 10 it was 0.05.
+# draws: docs/results/physics.md). Until session 10 it was 0.05.
 TREE_MARGIN = 0.06
 
 

@@ -2,8 +2,9 @@
 returns, before reinforcement learning takes over (``bpp3d train --bc br``).
 
 Not in the paper, which trains from scratch. On two CPU cores ACKTR from scratch plateaus
-below the boundary-rule heuristic within the steps we can afford (docs/RESULTS.md), so a run may
-first copy a heuristic and let the actor-critic improve on it. Flat, in the training file's style:
+below the boundary-rule heuristic within the steps we can afford (docs/results/agent.md), so a
+run may first copy a heuristic and let the actor-critic improve on it. Flat, in the training
+file's style:
 
 1. *Collect*: ``envs`` environments step the teacher's actions. Each state keeps its height
    map, item, mask, the teacher's action and the return from there to the end of its episode
