@@ -35,9 +35,20 @@ from bpp3d.core import datasets
 from bpp3d.env.env import OnlineBPPEnv
 from bpp3d.search.critic import CriticConfig, CriticLookahead
 from bpp3d.stability.rules import get_rule, lazy_act
-from critic_draws import episode as critic_episode  # scripts/critic_draws.py
 
 G: dict = {}
+
+
+def critic_episode(pol, env, seqset, ep: int) -> float:
+    """Utilization of search policy ``pol`` (bound to ``env``) on sequence ``ep``, its next-item
+    draws seeded 7 + ep (as scripts/critic_greedy.py)."""
+    pol.reset(7 + ep)
+    pol.bind(env)
+    obs, _ = env.reset(options={"seqset": seqset, "index": ep})
+    done = False
+    while not done:
+        obs, _, done, _, _ = env.step(pol.act(obs))
+    return env.state.bin.utilization
 
 
 def rollout(b, items, rule, base, depth: int) -> float:
