@@ -1,7 +1,8 @@
-# Sourced by scripts/budget_curve.sh and scripts/lookahead_k.sh.
+#!/usr/bin/env bash
+# Helper for the docs/results/lookahead.md tables: sourced by lookahead_k.sh and budget_curve.sh.
 # ev NAME [evaluate options]: the first $n RS test sequences at 10×10 under $STABILITY
-# (default stacking_tree:lp=0,margin=0.05, the plain tree the RESULTS rows ran under; plain stacking_tree
-# has meant the tree with the LP rescue, lp=2, since session 10),
+# (default stacking_tree:lp=0,margin=0.05, the plain tree those tables ran under; plain
+# stacking_tree is the default rule, the tree with the LP rescue, lp=2),
 # JSON to $out/NAME.json; skipped when that file exists (a stopped script resumes).
 bpp3d=${BPP3D:-.venv/bin/bpp3d}
 ev() {

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Ablation and action-space runs at a fixed, short budget (docs/RESULTS.md, "Agent").
+# Regenerates the ablation, action-space and resolution tables of docs/results/agent.md.
+# Runs at a fixed, short budget.
 # Usage: scripts/ablation.sh [STEPS] [OUTDIR] [VARIANT ...]   then   scripts/ablation_table.py OUTDIR
 # Several instances may share OUTDIR (one per core): a variant is claimed by OUTDIR/VARIANT.lock;
 # after a crash, remove the stale .lock folders and rerun to resume.
@@ -9,8 +10,8 @@
 # a K-FAC step costs 2.6 s, and 35 s every 10th (the 10,001² factor's inverse; idle machine,
 # scripts/kfac_cost.py 50 1).
 # STABILITY: the rule (default stacking_tree:lp=0,margin=0.05, the plain tree with the
-# 0.05-cell margin its RESULTS rows ran under;
-# plain stacking_tree has meant the tree with the LP rescue, lp=2, since session 10)
+# 0.05-cell margin its tables ran under; plain stacking_tree is the default rule, the tree
+# with the LP rescue, lp=2)
 set -euo pipefail
 rule=${STABILITY:-stacking_tree:lp=0,margin=0.05}
 steps=${1:-150000}

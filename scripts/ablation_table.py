@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Markdown table of scripts/ablation.sh runs: scripts/ablation_table.py DIR.
+"""Regenerates the ablation and resolution tables of docs/results/agent.md.
+
+Usage: scripts/ablation_table.py DIR (the runs of scripts/ablation.sh).
 
 Per run: held-out utilization (100 RS sequences, greedy, the training rule) at each
 evaluation, the best, the network's parameters and the measured seconds per update

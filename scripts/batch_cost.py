@@ -1,7 +1,9 @@
 #!/usr/bin/env python
-"""Cost of one greedy decision pass of a model by batch size (one thread, random states):
-`scripts/batch_cost.py [POLICY]` (default pretrained:rs-10). What batched lookahead search
-(`--search-batch`) buys: RESULTS, "Batched search"."""
+"""Regenerates the per-batch network cost of docs/results/lookahead.md ("Batched search").
+
+Cost of one greedy decision pass of a model by batch size (one thread, random states):
+`scripts/batch_cost.py [POLICY]` (default pretrained:rs-10): what batched lookahead search
+(`--search-batch`) buys."""
 
 import sys
 import time

@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Markdown tables from `bpp3d bench --json F`: scripts/bench_table.py F."""
+"""Regenerates the bench-scene tables of docs/results/speed.md from `bpp3d bench --json F`.
+
+Usage: scripts/bench_table.py F."""
 
 import json
 import sys

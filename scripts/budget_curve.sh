@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Serial vs root-parallel MCTS at equal wall time (docs/RESULTS.md, "Serial vs root-parallel at
-# equal wall time"): k = 10 on the first N RS test sequences, each search stopped by
+# Regenerates the equal-wall-time table of docs/results/lookahead.md (serial vs root-parallel).
+# MCTS at k = 10 on the first N RS test sequences, each search stopped by
 # --time-budget B ms. Serial: two evaluation processes, one search (one core) each. Parallel:
 # one evaluation, its search on 2 root-parallel workers (both cores). Nothing else should
 # run meanwhile.

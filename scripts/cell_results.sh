@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The simulated-cell tables of docs/RESULTS.md: drift, grid resolution, non-unit items,
-# corrections. Each row: a planning server + `bpp3d cell --episodes EP --seed 0`.
+# Regenerates rows of the cell table of docs/results/cell.md (then scripts/cell_table.py).
+# Drift, grid resolution, non-unit items, corrections. Each row: a planning server +
+# `bpp3d cell --episodes EP --seed 0`.
 #   scripts/cell_results.sh POLICY TAG "GRIDS" [EPISODES]
 # e.g. scripts/cell_results.sh pretrained:rs-10 rs10 "10" 50
 # Environment: SERVE_ARGS (extra `serve` options, e.g. "--corrections 0"), CELL_ARGS (extra

@@ -1,4 +1,6 @@
-"""Markdown table of `bpp3d cell` results: python scripts/cell_table.py runs/cell/*.json"""
+"""Regenerates the cell table of docs/results/cell.md.
+
+Usage: python scripts/cell_table.py runs/cell/*.json"""
 
 import json
 import os

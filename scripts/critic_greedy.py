@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""One-step critic lookahead at k = 1 (an experiment, docs/RESULTS.md "Agent"):
+"""Regenerates the critic-lookahead option table of docs/results/agent.md.
+
+One-step critic lookahead at k = 1:
 `scripts/critic_greedy.py DATASET SEED N MODEL TOP [TOP ...] [--samples K] [--tau T]
 [--critic MODEL2]`.
 

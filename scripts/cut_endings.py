@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Where the space goes when an episode ends (a diagnostic, docs/RESULTS.md "Agent"):
+"""Regenerates the episode-endings table of docs/results/agent.md ("The CUT gap").
+
+Where the space goes when an episode ends (a diagnostic):
 `scripts/cut_endings.py DATASET N POLICY [POLICY ...]`.
 
 An episode ends at the first item that fits nowhere. Its bin's volume then splits into what

@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Decision time of the network policy at a resolution, before any training (the time depends
+"""Regenerates the 100×100 decision time of docs/results/agent.md (resolution section).
+
+Decision time of the network policy at a resolution, before any training (the time depends
 on the architecture and the mask, not on the weights): the item's feasibility mask plus one
 greedy forward pass, median over every decision of N test-set episodes, one thread.
 

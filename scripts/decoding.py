@@ -1,6 +1,8 @@
 #!/usr/bin/env python
-"""Greedy o → x → y against the argmax of the joint π(o, x, y) for a network (an experiment,
-docs/RESULTS.md "Agent"): `scripts/decoding.py DATASET MODEL [N]`.
+"""Regenerates the greedy-against-joint-argmax figures of docs/results/agent.md.
+
+Greedy o → x → y against the argmax of the joint π(o, x, y) for a network:
+`scripts/decoding.py DATASET MODEL [N]`.
 
 `bpp3d evaluate` plays a network greedily head by head: the most probable o, then the most
 probable x given o, then y. The joint argmax (`ActorCritic.joint_logp`, as the critic

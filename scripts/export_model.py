@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Strip a training checkpoint to what a policy needs: scripts/export_model.py CKPT OUT.pt
+"""Exports the models of docs/results/agent.md: a checkpoint stripped to what a policy needs.
+
+Usage: scripts/export_model.py CKPT OUT.pt
 
 Keeps the network config, the weights, the training config and the evaluation history
 (drops the optimizer, whose K-FAC factors are most of the file). The result loads with

@@ -1,13 +1,15 @@
 #!/usr/bin/env python
-"""Utilization on a training run's held-out sequences (what `bpp3d train` prints as
+"""Regenerates the held-out figures of docs/results/agent.md and what-did-not-work.md.
+
+Utilization on a training run's held-out sequences (what `bpp3d train` prints as
 eval_utilization): `scripts/heldout.py [--resolution R] [--nonunit] DATASET SEED N POLICY [POLICY ...]`.
 
 The held-out set is the first N of `datasets.generate(DATASET, N, R, 10_000 + SEED)` (N = 100
 is what a run with the default --eval-episodes sees), disjoint from the test sets, so a
 checkpoint can be picked on it before the one test-set evaluation. Each policy's figure is
 followed by its mean paired difference to the first policy, with its standard error.
-The rule is $STABILITY, default `stacking_tree:lp=0,margin=0.05`: the plain tree the training runs in
-docs/RESULTS.md used (plain `stacking_tree` has meant lp=2 since session 10).
+The rule is $STABILITY, default `stacking_tree:lp=0,margin=0.05`: the plain tree the training
+runs used (plain `stacking_tree` is the default rule, the tree with the LP rescue, lp=2).
 """
 
 import os

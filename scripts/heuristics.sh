@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Heuristic baselines on the 2000-sequence test sets (docs/RESULTS.md, "Heuristic baselines").
+# Regenerates the heuristic tables of docs/results/heuristics.md (2000-sequence test sets).
 # Usage: scripts/heuristics.sh [RULES] [RESOLUTION] [OUTDIR]   then   scripts/table.py OUTDIR
 set -euo pipefail
 rules=${1:-"stacking_tree centroid heuristic"}

@@ -1,6 +1,8 @@
 #!/usr/bin/env python
-"""MLP vs spatial heads at imitating a teacher on the same demonstrations (docs/RESULTS.md,
-"Agent"): scripts/imitation_heads.py [EPISODES] [EPOCHS] [TEACHER]
+"""Regenerates the MLP-against-spatial-heads imitation figures of docs/results/agent.md.
+
+MLP vs spatial heads at imitating a teacher on the same demonstrations:
+scripts/imitation_heads.py [EPISODES] [EPOCHS] [TEACHER]
 
 Collects EPISODES teacher episodes (RS, 10×10, `stacking_tree:lp=0,margin=0.05`, 16 envs, seed 123), fits a
 fresh network with each kind of head for EPOCHS epochs (same seed) and prints the last epoch's

@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Seconds per K-FAC step of the MLP-head network on random states:
+"""Regenerates the K-FAC step costs of docs/results/agent.md (resolution section).
+
+Seconds per K-FAC step of the MLP-head network on random states:
 `scripts/kfac_cost.py R POOL [d|u]` (resolution, NetConfig.pool, decomposed or unified).
 
 Twelve steps of 80 states (16 envs × 5 steps), one thread; each printed as (step total, of

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# BPP-k for k = 1…10 with the shipped model (docs/RESULTS.md, "k = 1…10 with pretrained:rs-10"):
+# Regenerates the k = 1…10 and node-sampling tables of docs/results/lookahead.md.
+# BPP-k for k = 1…10 with the shipped model:
 # brute force while it finishes (k ≤ 5), serial MCTS (150 simulations, two evaluation
 # processes, one search each) and root-parallel MCTS (2 workers, 300 simulations in all,
 # one evaluation), on the first N RS test sequences; and OnlineBPH allowed to place any of

@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Markdown table of scripts/lookahead.sh results: scripts/lookahead_table.py DIR."""
+"""Regenerates the k = 1…10 and batched-search tables of docs/results/lookahead.md.
+
+Usage: scripts/lookahead_table.py DIR (the `bpp3d evaluate --json` files in DIR)."""
 
 import json
 import sys

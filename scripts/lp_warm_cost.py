@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Mask time of `stacking_tree` with one warm-started HiGHS model per mask against a fresh
+"""Regenerates the warm-start figures of docs/results/speed.md (one HiGHS model per mask).
+
+Mask time of `stacking_tree` with one warm-started HiGHS model per mask against a fresh
 model per LP, on random scenes heavy with LP rescues (45 scenes: 10×10, 50×50, 100×100,
 half packed under `centroid`, half under `stacking_tree`); checks the masks are identical.
 With --cases, the same check on every stored audit candidate's mask, under `stacking_tree`

@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Cost of each rule's mask *while packing* (every state a policy meets, not one bench scene),
+"""Regenerates the mask-while-packing table of docs/results/speed.md.
+
+Cost of each rule's mask *while packing* (every state a policy meets, not one bench scene),
 and how many HiGHS solves the equilibrium LP needed:
 
     scripts/mask_cost.py --rules stacking_tree,stacking_tree:lp=2 --policy br --episodes 200

@@ -1,5 +1,7 @@
 #!/usr/bin/env python3
-"""Paired comparison of two `bpp3d evaluate --json` runs on the same sequences.
+"""Regenerates the paired differences (± SE) in docs/results/agent.md and lookahead.md.
+
+Paired comparison of two `bpp3d evaluate --json` runs on the same sequences.
 
 Usage: scripts/paired.py A.json B.json [C.json ...]   (each against the first)
 

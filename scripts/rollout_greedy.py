@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Rollout lookahead at k = 1 (an experiment, docs/RESULTS.md "Agent"):
+"""Regenerates the rollout and oracle table of docs/results/agent.md ("The CUT gap").
+
+Rollout lookahead at k = 1:
 `scripts/rollout_greedy.py DATASET SEED N MODEL TOP R [--depth D] [--base br] [--workers W]
 [--critic] [--oracle]`.
 

@@ -1,6 +1,7 @@
 #!/usr/bin/env python
-"""Tools behind the stability notes; they read the labelled cases of
-`bpp3d audit-stability --cases CASES.jsonl`.
+"""Regenerates the accuracy tables and analyses of docs/results/physics.md (pool, sweep, ...).
+
+The tools read the labelled cases of `bpp3d audit-stability --cases CASES.jsonl`.
 
   scripts/stability_analysis.py sweep CASES.jsonl RULE [RULE ...]
       every rule's verdict on the same physics labels (agreement, false stable/unstable)

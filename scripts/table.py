@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Markdown tables from `bpp3d evaluate --json` files: scripts/table.py DIR [DIR...]."""
+"""Regenerates the heuristic tables of docs/results/heuristics.md (`bpp3d evaluate --json` files).
+
+Usage: scripts/table.py DIR [DIR...]."""
 
 import json
 import sys
