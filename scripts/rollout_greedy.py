@@ -1,5 +1,7 @@
 #!/usr/bin/env python
-"""Rollout lookahead at k = 1 (an experiment, docs/RESULTS.md "Agent"):
+"""Regenerates the rollout and oracle table of docs/results/agent.md ("The CUT gap").
+
+Rollout lookahead at k = 1:
 `scripts/rollout_greedy.py DATASET SEED N MODEL TOP R [--depth D] [--base br] [--workers W]
 [--critic] [--oracle]`.
 
@@ -35,9 +37,20 @@ from bpp3d.core import datasets
 from bpp3d.env.env import OnlineBPPEnv
 from bpp3d.search.critic import CriticConfig, CriticLookahead
 from bpp3d.stability.rules import get_rule, lazy_act
-from critic_draws import episode as critic_episode  # scripts/critic_draws.py
 
 G: dict = {}
+
+
+def critic_episode(pol, env, seqset, ep: int) -> float:
+    """Utilization of search policy ``pol`` (bound to ``env``) on sequence ``ep``, its next-item
+    draws seeded 7 + ep (as scripts/critic_greedy.py)."""
+    pol.reset(7 + ep)
+    pol.bind(env)
+    obs, _ = env.reset(options={"seqset": seqset, "index": ep})
+    done = False
+    while not done:
+        obs, _, done, _, _ = env.step(pol.act(obs))
+    return env.state.bin.utilization
 
 
 def rollout(b, items, rule, base, depth: int) -> float:
