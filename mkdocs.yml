@@ -71,7 +71,14 @@ validation:
 
 nav:
   - Home: index.md
+  - Quickstart: quickstart.md
+  - Concepts: concepts.md
+  - Environment: environment.md
+  - Agents and policies: agents.md
+  - Lookahead (BPP-k): lookahead.md
   - Planning service protocol: protocol.md
+  - Robot cell: cell.md
+  - Web app: app.md
   - Results:
       - Overview: results/index.md
       - Mask and env speed: results/speed.md
