@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml constraints.txt | cksum | cut -d' ' -f1)
 
-.PHONY: demo test install bench clean wheel-test
+.PHONY: demo test install bench docs clean wheel-test
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -42,5 +42,8 @@ wheel-test: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/bpp3d bench
 
+docs: $(STAMP)
+	$(VENV)/bin/mkdocs build --strict -d site
+
 clean:
-	rm -rf $(VENV) $(WHEEL_VENV) build dist *.egg-info src/*.egg-info .pytest_cache
+	rm -rf $(VENV) $(WHEEL_VENV) build dist site *.egg-info src/*.egg-info .pytest_cache
