@@ -773,4 +773,4 @@ class PhysicsRule(Rule):
         return f"PhysicsRule({', '.join(f'{k}={v!r}' for k, v in self.options.items())})"
 
 
-register_rule("physics", PhysicsRule)  # (also reachable lazily through rules.get_rule)
+register_rule("physics", PhysicsRule)  # imported by bpp3d.stability, so always registered

@@ -349,20 +349,8 @@ RULES: dict[str, Callable[..., Rule]] = {
     "heuristic": heuristic_rule,
     "centroid": centroid_rule,
     "stacking_tree": StackingTreeRule,
-}
+}  # and "physics", which bpp3d.stability.physics registers (the package imports it)
 
-
-def _physics_rule(**options) -> Rule:
-    """The ``physics`` rule, imported on first use (pybullet is an optional dependency)."""
-    try:
-        from bpp3d.stability.physics import PhysicsRule
-    except ImportError as e:  # pragma: no cover - only without the [physics] extra
-        raise ValueError(f"rule 'physics' needs pybullet (pip install bpp3d[physics]): {e}") \
-            from None
-    return PhysicsRule(**options)
-
-
-RULES["physics"] = _physics_rule
 
 DEFAULT_RULE = "stacking_tree"
 
