@@ -15,6 +15,8 @@ import time
 
 import numpy as np
 
+from bpp3d.search.planner import MCTS, Planner, deadline
+
 _POOLS: dict = {}
 
 
@@ -24,16 +26,12 @@ class _Worker:
     def __init__(self, policy, rule, mass_coef, alpha):
         import sys
 
-        from bpp3d.search.lookahead import Planner
-
         if "torch" in sys.modules:  # W workers on W cores: intra-op threads would oversubscribe
             sys.modules["torch"].set_num_threads(1)
         self.planner = Planner(policy, rule, mass_coef, alpha)
         self.tree, self.base = None, {}
 
     def root(self, b, items, cfg, seed) -> bool:
-        from bpp3d.search.lookahead import MCTS
-
         self.tree, self.base = MCTS(self.planner, b, items, cfg, seed), {}
         return True
 
@@ -124,8 +122,6 @@ def root_parallel(planner, b, items, cfg, seed: int = 0):
     ``cfg.rounds`` merges. With ``cfg.time_budget`` round r ends (no simulation begins) at
     r/rounds of the budget, and a worker runs as many simulations as fit, up to its share of
     ``cfg.simulations``. Returns (action, info) like ``search``."""
-    from bpp3d.search.lookahead import deadline
-
     start = time.monotonic()
     end = deadline(cfg, start)
     pool = _pool(planner, cfg.workers, cfg.ray)
