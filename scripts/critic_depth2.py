@@ -2,7 +2,7 @@
 """Two-item critic lookahead at k = 1 (an experiment, docs/RESULTS.md "Agent"):
 `scripts/critic_depth2.py DATASET SEED N MODEL [TOP K1 TOP2 K2]` (default 4 8 2 4).
 
-Depth 1 is `MODEL+critic` (bpp3d.search.critic). Depth 2 also plays the unknown next item:
+Depth 1 is `MODEL+critic` (bpp3d.agents.critic). Depth 2 also plays the unknown next item:
 for each of the TOP candidates a, K1 next items j are drawn; where j fits, the network's TOP2
 best placements of j are played too, and each is scored by the critic averaged over K2
 further draws (0 for a draw that fits nowhere). Then
@@ -23,7 +23,7 @@ import torch
 from bpp3d.agents.registry import get_policy
 from bpp3d.core import datasets
 from bpp3d.env.env import OnlineBPPEnv
-from bpp3d.search.critic import CriticConfig, CriticLookahead
+from bpp3d.agents.critic import CriticConfig, CriticLookahead
 
 
 class Depth2(CriticLookahead):

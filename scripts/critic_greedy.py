@@ -10,7 +10,7 @@ scores 0, as the episode would end), plus T · log π(a). TOP = 1 is the argmax 
 π(o, x, y), which is not always the network's greedy choice (o first, then x, then y: what
 `bpp3d evaluate` plays).
 ``--critic MODEL2``: MODEL proposes, MODEL2's critic scores. It runs `MODEL+critic`
-(bpp3d.search.critic) with these options, episode i's next-item draws seeded 7 + i.
+(bpp3d.agents.critic) with these options, episode i's next-item draws seeded 7 + i.
 Sequences: the held-out set of scripts/heldout.py (the first N of
 `datasets.generate(DATASET, N, 10, 10_000 + SEED)`); rule $STABILITY (default the
 `stacking_tree` default). Prints mean utilization per TOP and the paired difference to TOP 1.
@@ -28,13 +28,14 @@ import torch
 from bpp3d.agents.registry import get_policy
 from bpp3d.core import datasets
 from bpp3d.env.env import OnlineBPPEnv
-from bpp3d.search.critic import CriticConfig, CriticLookahead
+from bpp3d.agents.critic import CriticConfig, CriticLookahead
 
 
 def run(policy, rule, seqset, n, top, K, tau, rng_seed, critic=""):
     """Per-episode utilization and decision times of ``policy+critic`` with these options
     (episode i's draws seeded ``rng_seed + i``)."""
-    pol = CriticLookahead(policy, CriticConfig(top=top, samples=K, tau=tau, value=critic))
+    pol = CriticLookahead(policy, CriticConfig(top=top, samples=K, tau=tau, value=critic),
+                          get_policy(critic) if critic else None)
     env = OnlineBPPEnv(bin_size=tuple(seqset.bin_size), stability=rule)
     out, ms = [], []
     for ep in range(n):

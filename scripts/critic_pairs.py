@@ -37,7 +37,7 @@ from bpp3d.agents.networks import state_tensor
 from bpp3d.agents.registry import get_policy
 from bpp3d.core import datasets
 from bpp3d.core.bin import Bin
-from bpp3d.search.critic import CriticConfig, CriticLookahead
+from bpp3d.agents.critic import CriticConfig, CriticLookahead
 from bpp3d.stability.rules import get_rule
 from critic_fit import adam_step, save_critic, trailing_options, values  # scripts/critic_fit.py
 

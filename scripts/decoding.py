@@ -17,7 +17,7 @@ import torch
 from bpp3d.agents.registry import get_policy
 from bpp3d.core import datasets
 from bpp3d.evaluate import evaluate
-from bpp3d.search.critic import CriticConfig, CriticLookahead
+from bpp3d.agents.critic import CriticConfig, CriticLookahead
 
 
 class JointArgmax(CriticLookahead):

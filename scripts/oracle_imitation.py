@@ -34,7 +34,7 @@ from bpp3d.agents.actor_critic import imitation
 from bpp3d.agents.registry import get_policy
 from bpp3d.core import datasets
 from bpp3d.core.bin import Bin
-from bpp3d.search.critic import CriticConfig, CriticLookahead
+from bpp3d.agents.critic import CriticConfig, CriticLookahead
 from bpp3d.stability.rules import get_rule
 from critic_fit import save_critic, trailing_options  # scripts/critic_fit.py
 from critic_pairs import pack_rest  # scripts/critic_pairs.py

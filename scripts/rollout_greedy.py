@@ -33,7 +33,7 @@ import torch
 from bpp3d.agents.registry import get_policy
 from bpp3d.core import datasets
 from bpp3d.env.env import OnlineBPPEnv
-from bpp3d.search.critic import CriticConfig, CriticLookahead
+from bpp3d.agents.critic import CriticConfig, CriticLookahead
 from bpp3d.stability.rules import get_rule, lazy_act
 from critic_draws import episode as critic_episode  # scripts/critic_draws.py
 

@@ -55,14 +55,16 @@ def get_policy(name: str | Policy, seed: int | None = 0) -> Policy:
         if opts and not opts.startswith(":"):
             raise ValueError(f"bad policy {name!r}: write NAME+critic or NAME+critic:top=N,...")
         with requires(f"policy {name!r}"):
-            from bpp3d.search.critic import CriticLookahead, parse_critic
+            from bpp3d.agents.critic import CriticLookahead, parse_critic
 
         cfg = parse_critic(opts[1:])
         if not cfg.value and base.startswith("pretrained:"):  # the model's judge, if it names one
             judge = _critics().get(base.split(":", 1)[1])
             if judge:
                 cfg = dataclasses.replace(cfg, value=f"pretrained:{judge}")
-        p = CriticLookahead(get_policy(base, seed=seed), cfg)
+        proposer = get_policy(base, seed=seed)
+        CriticLookahead.check_base(proposer)  # before loading another model as the judge
+        p = CriticLookahead(proposer, cfg, get_policy(cfg.value) if cfg.value else None)
         p.name = name
         return p
     if name in HEURISTICS:

@@ -1,0 +1,202 @@
+"""One-step critic lookahead at k = 1: the network's own actor proposes, its critic decides.
+
+The policy sees only the current item, as in BPP-1. Its ``top`` most probable feasible
+placements (the joint π(o, x, y) of the three heads) are each played on a copy of the bin,
+and each resulting bin is scored by the critic's estimate of what is still to come:
+
+    Q(a) ≈ E_{next item} V(s'_a) + τ · log π(a)
+
+The next item is unknown, so the expectation runs over ``samples`` item types drawn uniformly
+from the item set (the same draws for every candidate: common random numbers); a drawn item
+that fits nowhere on s'_a scores 0, because the episode would end there. Every placement's
+own reward α·vol/(L·W·H) is the same for all a (it is the current item's volume), so it drops
+out; the collision-free term (β = 0.1 in training) is left out (at most 0.1, against values
+of up to ~7). ``top`` = 1 is the network itself. With a bound environment (``bind(env)``,
+which ``evaluate`` does) the candidates are simulated on the environment's own bin under its
+rule; the service calls ``plan`` with its pallet's bin instead. Unbound, ``act`` falls back to
+the network's greedy choice (so an order search, which places virtual items through ``act``,
+would silently run the plain network: ``evaluate`` refuses that combination).
+
+This is decision-time search with the learned value, as in the lookahead of section 3.4, but
+over placements of one item instead of orders of k items; it uses no knowledge of the sequence
+beyond the current item.
+
+It is built from agents alone (a network policy, its heads and critic), so it lives here, beside
+the registry that names it ``BASE+critic[:OPTIONS]``; ``bpp3d.search.critic`` re-exports it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from bpp3d.agents.heuristics import Policy
+from bpp3d.agents.networks import state_tensor
+from bpp3d.agents.policy import _lift
+
+
+@dataclass(frozen=True)
+class CriticConfig:
+    """``top`` candidates, ``samples`` next-item draws, weight ``tau`` of log π, item set;
+    ``value``: another model whose critic scores (default: the proposing network's own)."""
+
+    top: int = 4
+    samples: int = 16
+    tau: float = 0.0
+    items: str = "125"
+    value: str = ""
+
+    def __post_init__(self):
+        if int(self.top) < 1:
+            raise ValueError(f"critic top must be ≥ 1, got {self.top}")
+        if int(self.samples) < 1:
+            raise ValueError(f"critic samples must be ≥ 1, got {self.samples}")
+        if not math.isfinite(float(self.tau)):
+            raise ValueError(f"critic tau must be finite, got {self.tau}")
+        from bpp3d.core.items import get_spec
+
+        get_spec(self.items)  # fails on an unknown set
+
+    def spec(self) -> str:
+        v = f",value={self.value}" if self.value else ""
+        return f"top={self.top},samples={self.samples},tau={self.tau:g},items={self.items}{v}"
+
+
+def parse_critic(opts: str) -> CriticConfig:
+    """``CriticConfig`` from ``"top=4,samples=16"`` (any subset of the fields; "" = defaults)."""
+    kw: dict = {}
+    for part in filter(None, (p.strip() for p in opts.split(","))):
+        key, eq, val = part.partition("=")
+        if not eq or key not in ("top", "samples", "tau", "items", "value"):
+            raise ValueError(f"bad critic option {part!r}: use top=N, samples=N, tau=X, "
+                             "items=SET, value=MODEL")
+        try:
+            kw[key] = val if key in ("items", "value") else \
+                (float(val) if key == "tau" else int(val))
+        except ValueError:
+            raise ValueError(f"bad critic option {part!r}: {val!r} is not a number") from None
+    return CriticConfig(**kw)
+
+
+class CriticLookahead(Policy):
+    """A network policy (``NetPolicy``) that picks among its ``top`` placements by the critic
+    (module docstring). Named ``BASE+critic[:OPTIONS]``, e.g. ``pretrained:rs-10+critic``."""
+
+    def __init__(self, base, cfg: CriticConfig | None = None, critic=None):
+        """``critic``: the policy whose critic scores, the one ``cfg.value`` names (the
+        registry resolves the name: ``get_policy("BASE+critic:value=MODEL")``); default
+        ``base``'s own."""
+        self.check_base(base)
+        self.base, self.cfg = base, cfg or CriticConfig()
+        if self.cfg.value and critic is None:
+            raise ValueError(f"critic value={self.cfg.value!r}: pass its policy as critic= "
+                             "(bpp3d.agents.registry.get_policy builds both from the name)")
+        self.critic = base
+        if critic is not None:  # another network's critic scores the candidates
+            self.critic = critic
+            if not hasattr(self.critic, "model") or \
+                    (self.critic.model.cfg.L, self.critic.model.cfg.W, self.critic.H) != \
+                    (base.model.cfg.L, base.model.cfg.W, base.H):
+                raise ValueError(f"critic value={self.cfg.value!r} must be a network on the "
+                                 f"proposing network's grid")
+        self.name = f"{getattr(base, 'name', 'net')}+critic:{self.cfg.spec()}"
+        self.env = None
+        self.rng = np.random.default_rng(0)
+        self._types: dict = {}
+
+    @staticmethod
+    def check_base(base) -> None:
+        """Raise ``ValueError`` unless ``base`` is a network policy with a discrete action
+        space (the critic lookahead ranks its joint π over placements)."""
+        if not hasattr(base, "model"):
+            raise ValueError("critic lookahead needs a trained network policy (pretrained:NAME "
+                             "or a .pt file)")
+        if base.model.cfg.action_space == "continuous":
+            raise ValueError("critic lookahead needs a discrete action space, not continuous")
+
+    def bind(self, env) -> None:
+        self.env = env
+
+    def reset(self, seed: int | None = None) -> None:
+        self.base.reset(seed)
+        self.rng = np.random.default_rng(0 if seed is None else int(seed))
+
+    def _item_types(self, bin_size) -> np.ndarray:
+        key = tuple(int(v) for v in bin_size)
+        if key not in self._types:
+            from bpp3d.core.items import get_spec, item_set, item_set_units
+
+            try:
+                types = item_set(self.cfg.items, key)
+            except ValueError:  # sides the set's lattice does not divide (a pallet in the
+                spec = get_spec(self.cfg.items)  # service): the same fractions, rounded up
+                u = item_set_units(self.cfg.items).astype(np.float64)
+                types = np.ceil(u * np.array(key) / spec.divisions - 1e-9)
+            self._types[key] = np.unique(np.asarray(types, np.int32), axis=0)
+        return self._types[key]
+
+    def act(self, obs):
+        env = self.env
+        if env is None or self.cfg.top == 1 or env.state is None or env.state.done:
+            return self.base.act(obs)
+        s = env.state
+        return self.plan(s.bin, s.sequence[s.index], float(s.volumes[s.index]),
+                         np.asarray(obs["heightmap"]), np.asarray(obs["mask"]), env.rule)
+
+    def candidates(self, heightmap: np.ndarray, item, mask: np.ndarray) -> list:
+        """The ``top`` most probable feasible (o, x, y) on the bin's grid, best first."""
+        base = self.base
+        hm, it, mk = heightmap[None], np.asarray(item, np.int32)[None, None], mask[None]
+        f, hm_c, it_c, mk_c = base._view(hm, it, mk)
+        s = state_tensor(hm_c, it_c, mk_c, base.H)
+        lp = base.model.joint_logp(s, torch.as_tensor(mk_c, dtype=torch.bool))[0].flatten()
+        n = int(torch.isfinite(lp).sum())
+        if n == 0:  # nothing on the lattice: the network's own fallback (first fine LP)
+            return [(base.act({"heightmap": heightmap, "boxes": it[0], "mask": mask}), 0.0)]
+        shape = mk_c.shape[1:]
+        out = []
+        for i in torch.topk(lp, min(self.cfg.top, n)).indices.tolist():
+            o, x, y = (int(v) for v in np.unravel_index(i, shape))
+            out.append(((o, x, y) if f == 1 else _lift((o, x, y), mask, mk_c[0], f),
+                        float(lp[i])))
+        return out
+
+    def draw(self, bin_size, n: int) -> np.ndarray:
+        """``n`` next items drawn uniformly from the item set, (n, 3)."""
+        types = self._item_types(bin_size)
+        return types[self.rng.integers(len(types), size=n)]
+
+    def judge(self, bins: list, items: np.ndarray, rule) -> np.ndarray:
+        """The critic's value of each bin, averaged over ``items`` as its next item (0 for an
+        item that fits nowhere there): one batched pass, shape (len(bins),)."""
+        hms, its, mks, alive = [], [], [], []
+        for c in bins:
+            for it in items:
+                m = rule.mask(c, it, mass=float(np.prod(it.astype(np.float64))))
+                hms.append(c.heightmap)
+                its.append(it[None])
+                mks.append(m)
+                alive.append(bool(m.any()))
+        crit = self.critic
+        _, hm_c, it_c, mk_c = crit._view(np.stack(hms), np.stack(its), np.stack(mks))
+        with torch.no_grad():
+            v = crit.model.value(state_tensor(hm_c, it_c, mk_c, crit.H)).numpy()
+        return np.where(alive, v, 0.0).reshape(len(bins), len(items)).mean(1)
+
+    def plan(self, b, item, volume: float, heightmap: np.ndarray, mask: np.ndarray, rule):
+        """The placement of ``item`` (true ``volume``, which is its mass) on bin ``b`` (its
+        ``mask`` under ``rule``) by the critic's score of the bins it leaves."""
+        cand = self.candidates(heightmap, item, mask)
+        if len(cand) == 1:
+            return cand[0][0]
+        bins = []
+        for (o, x, y), _ in cand:
+            c = b.copy()
+            c.place(item, o, x, y, volume=volume)  # as the environment places it
+            bins.append(c)
+        v = self.judge(bins, self.draw((b.L, b.W, b.H), self.cfg.samples), rule)
+        score = v + self.cfg.tau * np.array([lp for _, lp in cand])
+        return cand[int(np.argmax(score))][0]
