@@ -365,6 +365,7 @@ def train(
 
         with requires("bpp3d train", extra="train"):
             from bpp3d.agents.actor_critic.train import TrainConfig, train as run_train
+        from bpp3d import evaluate as E  # its held-out evaluations: the one `evaluate` runs
         from bpp3d.core import datasets
         from bpp3d.stability.rules import get_rule
 
@@ -412,7 +413,7 @@ def train(
         with Progress(console=console) as prog:
             task = prog.add_task(f"{algo} {dataset}-{resolution}", total=steps)
             r = run_train(cfg, out, resume=resume, progress=lambda k: prog.advance(task, k),
-                          log=lambda m: prog.console.print(m))
+                          log=lambda m: prog.console.print(m), evaluate=E.evaluate)
         typer.echo(f"best held-out utilization {100 * r['best_eval_utilization']:.1f}% "
                    f"after {r['step']} steps; checkpoints in {out}")
     _run(go)

@@ -2,106 +2,28 @@
 
 Episodes are independent and seeded by index, so ``workers > 1`` (processes) gives exactly
 the results of a serial run.
+
+The evaluation itself is :mod:`bpp3d.agents.evaluation` (the agents layer, where training
+evaluates); this module adds the lookahead search (``search=``, section 3.4), which wraps the
+policy in each process, and is where the commands, the app and the scripts import it from.
 """
 
 from __future__ import annotations
 
-import json
-import time
-from dataclasses import dataclass, field
-
-import numpy as np
-
+from bpp3d.agents import evaluation as _evaluation
 from bpp3d.agents.registry import get_policy
-from bpp3d.env.env import OnlineBPPEnv
-from bpp3d.io import write_text_atomic
+from bpp3d.agents.evaluation import (_MODELS, _WARMED, EpisodeResult, _model_key,  # noqa: F401
+                                     placements_jsonl, run_episode, warm_up, write_atomic)
 
-
-@dataclass
-class EpisodeResult:
-    utilization: float
-    items: int
-    decision_ms: list[float]
-    placements: list[dict] = field(default_factory=list)
-    fallbacks: int = 0  # lookahead decisions left to the plain policy (no order scored)
-    simulations: list[int] = field(default_factory=list)  # per lookahead search
-    drifted: int = 0      # boxes that landed off their planned LP (the env's drift)
-    corrections: int = 0  # times a drifted box was taken back and placed again
-
-
-def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False,
-                seed: int | None = None) -> EpisodeResult:
-    """Pack one sequence. A decision's time is the item's mask computation plus ``act``.
-    ``seed`` seeds the env's ``np_random`` (its drift, if any) for this episode.
-
-    A policy with ``reorders = True`` (BPP-k with re-ordering) picks one of the visible items
-    and its placement by ``choose(obs, env)``; the episode then ends when no visible item
-    fits."""
-    if hasattr(policy, "bind"):  # a search policy simulates on the env's own bin
-        policy.bind(env)
-    obs, info = env.reset(seed=seed, options={"sequence": seq, "volumes": vol})
-    times, drifted, corrections = [], 0, 0
-    reorders = getattr(policy, "reorders", False)
-    fb0 = getattr(policy, "fallbacks", 0)
-    sims0 = len(getattr(policy, "simulations", ()))
-    terminated = not reorders and not obs["mask"].any()
-    while not terminated:
-        t0 = time.perf_counter()
-        if reorders:
-            j, action = policy.choose(obs, env)
-            if j is None:
-                break
-            obs = env.reorder(j)
-        else:
-            action = policy.act(obs)
-        times.append((time.perf_counter() - t0) * 1e3 + env.mask_ms)
-        obs, _, terminated, truncated, info = env.step(action)
-        if info.get("invalid"):
-            raise RuntimeError(f"policy {policy.name!r} chose an infeasible action {action}")
-        drifted += info.get("drift", [0, 0]) != [0, 0]
-        corrections += info.get("corrections", 0)
-        terminated = (env.state.done if reorders else terminated) or truncated
-    placements = [p.to_dict() for p in env.state.bin.placements()] if record else []
-    for p in placements:
-        p.pop("mass", None)
-    return EpisodeResult(env.state.bin.utilization, env.state.bin.n, times, placements,
-                         getattr(policy, "fallbacks", 0) - fb0,
-                         list(getattr(policy, "simulations", [])[sims0:]), drifted, corrections)
-
-
-_WARMED: set = set()
 _SEARCH_POLICIES: dict = {}
-_MODELS: dict = {}
-
-
-def _model_key(name):
-    """A cache key for a model policy named by string (its file's mtime for a path), else None."""
-    if not isinstance(name, str):
-        return None
-    if name.startswith("pretrained:"):
-        return name
-    if name.endswith(".pt") or name.startswith("sb3:"):
-        import os
-
-        return (name, os.stat(name.removeprefix("sb3:")).st_mtime_ns)
-    return None
 
 
 def _policy(name, seed: int, rule: str, search: dict | None):
     """The episode's policy; a lookahead search wraps one base policy per process (its worker
     pool, if any, is kept), reset per episode. A model (stateless, greedy) is loaded once per
     process, not once per episode."""
-    if name == "bph-reorder":
-        from bpp3d.agents.heuristics import ReorderBPH
-
-        return ReorderBPH()
-    if not search:
-        key = _model_key(name)
-        if key is None:
-            return get_policy(name, seed=seed)
-        if key not in _MODELS:
-            _MODELS[key] = get_policy(name, seed=seed)
-        return _MODELS[key]
+    if name == "bph-reorder" or not search:
+        return _evaluation._policy(name, seed, rule, None)
     from bpp3d.search.lookahead import LookaheadPolicy, SearchConfig
 
     key = (name if isinstance(name, str) else id(name), rule, tuple(sorted(search.items())))
@@ -111,41 +33,14 @@ def _policy(name, seed: int, rule: str, search: dict | None):
     return _SEARCH_POLICIES[key]
 
 
-def warm_up(env: OnlineBPPEnv, policy, seq, vol) -> None:
-    """Compile (or load) the kernels before the first timed decision: the rule's on scratch
-    bins, every path (:func:`bpp3d.stability.rules.warm_up`), then the policy's on the first
-    items of ``seq`` (JIT dispatch, torch's first forward pass, caches). Changes no result:
-    every episode resets the env and the policy."""
-    from bpp3d.stability.rules import warm_up as warm_rule
+def _check_search(search: dict) -> None:
+    from bpp3d.search.lookahead import SearchConfig
 
-    warm_rule(env.rule)
-    n = max(3, env.k + 2)
-    run_episode(env, policy, seq[:n], vol[:n])
+    SearchConfig(**search)
 
 
 def _run_chunk(args) -> list[EpisodeResult]:
-    (policy_name, seqset, indices, bin_size, rule, seed, record, lookahead, search,
-     warm, drift) = args
-    env = OnlineBPPEnv(bin_size=bin_size, stability=rule, lookahead=lookahead, **drift)
-    from bpp3d.env.generator import sequence_with_volumes
-
-    key = (policy_name if isinstance(policy_name, str) else id(policy_name), bin_size, rule,
-           lookahead, str(search))
-    if warm and indices and key not in _WARMED:  # once per process, so that the first
-        _WARMED.add(key)                         # timed decision is not an outlier
-        seq, vol = sequence_with_volumes(seqset, indices[0])
-        warm_up(env, _policy(policy_name, seed, rule, search), seq, vol)
-    import sys
-
-    if "torch" in sys.modules:  # a model policy: one tiny forward pass a decision, so
-        sys.modules["torch"].set_num_threads(1)  # intra-op threads only contend
-    out = []
-    for i in indices:
-        policy = _policy(policy_name, seed + i, rule, search)
-        policy.reset(seed + i)
-        seq, vol = sequence_with_volumes(seqset, i)
-        out.append(run_episode(env, policy, seq, vol, record, seed=seed + i))
-    return out
+    return _evaluation.run_chunk(args, _policy, run_episode, warm_up)
 
 
 def _run_chunk_ray(policy, seqset, *rest) -> list[EpisodeResult]:
@@ -166,110 +61,8 @@ def evaluate(policy: str, seqset, *, rule: str = "stacking_tree", episodes: int 
     before its first timed decision (False only to show that it changes no result).
     ``drift_cm``, ``drift_prob``: the robot's placement drift, on the grid
     (:class:`~bpp3d.env.drift.DriftModel`, episode i's draws seeded by ``seed + i``)."""
-    from bpp3d.env.drift import DriftModel
-
-    dm = DriftModel(drift_cm, drift_prob)  # fail early on bad values
-    drift = {"drift_cm": dm.drift_cm, "drift_prob": dm.drift_prob} if dm.active else {}
-    if search:
-        from bpp3d.search.lookahead import SearchConfig
-
-        SearchConfig(**search)  # fail early on bad options
-    base = get_policy(policy, seed=seed)  # fail early on an unknown name
-    if search and hasattr(base, "plan"):  # its act() needs the real bin, not a virtual one
-        raise ValueError(f"{policy!r} is itself a one-item search (+critic); with --search "
-                         "give the plain model")
-    if hasattr(base, "factor"):  # and on a model whose grid does not divide the bin's
-        base.factor(seqset.bin_size)
-    if reorder:  # BPP-k with re-ordering: OnlineBPH's relaxed setting
-        if policy != "bph" or search:
-            raise ValueError("re-ordering is OnlineBPH's setting: use --policy bph --reorder "
-                             "(without --search)")
-        policy = "bph-reorder"
-    n = len(seqset) if episodes is None else min(int(episodes), len(seqset))
-    if n <= 0:
-        raise ValueError("nothing to evaluate: 0 episodes")
-    bin_size = tuple(int(v) for v in seqset.bin_size)
-    chunk = max(1, min(25, n // max(1, 4 * workers)))
-    # root-parallel search on Ray: the episodes run here, one at a time, and each decision's
-    # search workers are actors on the cluster (section 3.4)
-    ray_search = bool(ray_address and search and int(search.get("workers", 1)) > 1)
-    if ray_search:
-        search = dict(search, ray=True)
-    jobs = [(policy, seqset, list(range(s, min(n, s + chunk))), bin_size, rule, seed, record,
-             int(lookahead), search, bool(warm), drift) for s in range(0, n, chunk)]
-    results: list[EpisodeResult] = []
-    if ray_address:
-        from bpp3d.agents.vec import ray_init
-
-        ray = ray_init(ray_address)
-    if ray_address and not ray_search:
-        task = ray.remote(num_cpus=1)(_run_chunk_ray)
-        pol_ref, ss_ref = ray.put(policy), ray.put(seqset)
-        refs = [task.remote(pol_ref, ss_ref, *job[2:]) for job in jobs]
-        for ref in refs:  # in order: the same results as a serial run
-            res = ray.get(ref)
-            results.extend(res)
-            if progress:
-                progress(len(res))
-    elif workers <= 1 or ray_search:
-        for job in jobs:
-            results.extend(_run_chunk(job))
-            if progress:
-                progress(len(job[2]))
-    else:
-        import multiprocessing as mp
-        import sys
-
-        # fork is fast, but a process that has run torch (a model policy) deadlocks its forked
-        # children in the OpenMP pool: spawn fresh interpreters then
-        ctx = mp.get_context("spawn" if "torch" in sys.modules else "fork")
-        with ctx.Pool(workers) as pool:
-            for res in pool.imap(_run_chunk, jobs):
-                results.extend(res)
-                if progress:
-                    progress(len(res))
-    util = np.array([r.utilization for r in results])
-    items = np.array([r.items for r in results])
-    dms = np.concatenate([np.asarray(r.decision_ms) for r in results]) if results else np.zeros(1)
-    summary = {
-        "policy": policy if isinstance(policy, str) else getattr(policy, "name", "policy"),
-        "dataset": getattr(seqset, "kind", "file"),
-        "resolution": bin_size[0],
-        "bin": list(bin_size),
-        "stability": rule,
-        "lookahead": int(lookahead),
-        "search": search or None,
-        "episodes": n,
-        "seed": seed,
-        "drift_cm": dm.drift_cm,
-        "drift_prob": dm.drift_prob,
-        "utilization_mean": float(util.mean()),
-        "utilization_std": float(util.std()),
-        "items_mean": float(items.mean()),
-        "items_std": float(items.std()),
-        "decision_ms_median": float(np.median(dms)) if len(dms) else 0.0,
-        "decision_ms_p99": float(np.percentile(dms, 99)) if len(dms) else 0.0,
-        # per sequence, in order: paired comparisons of two runs on the same sequences
-        "utilization_per_episode": [round(float(u), 6) for u in util],
-        "items_per_episode": [int(v) for v in items],
-    }
-    if dm.active:
-        boxes = max(1, int(items.sum()))
-        summary["drifted_share"] = sum(r.drifted for r in results) / boxes
-        summary["corrections_per_episode"] = float(np.mean([r.corrections for r in results]))
-    if search:
-        summary["fallbacks"] = int(sum(r.fallbacks for r in results))
-        sims = [n for r in results for n in r.simulations]
-        summary["simulations_median"] = float(np.median(sims)) if sims else 0.0
-    return {"summary": summary, "episodes": results}
-
-
-def write_atomic(path: str, text: str) -> None:
-    """Write ``text`` to ``path`` atomically: never a partial file."""
-    write_text_atomic(path, text)
-
-
-def placements_jsonl(results: list[EpisodeResult], bin_size) -> str:
-    lines = [json.dumps({"bin": list(bin_size), "placements": r.placements,
-                         "utilization": r.utilization}) for r in results]
-    return "\n".join(lines) + "\n"
+    return _evaluation.run(_run_chunk, _run_chunk_ray, policy, seqset, rule=rule,
+                           episodes=episodes, seed=seed, workers=workers, record=record,
+                           progress=progress, ray_address=ray_address, lookahead=lookahead,
+                           search=search, check_search=_check_search, reorder=reorder,
+                           warm=warm, drift_cm=drift_cm, drift_prob=drift_prob)

@@ -101,10 +101,14 @@ def make_optimizer(cfg: TrainConfig, model):
     raise ValueError(f"unknown algorithm {cfg.algo!r}; choose acktr, a2c or ppo")
 
 
-def evaluate_model(model, cfg: TrainConfig, seqset, episodes: int) -> dict:
-    """Greedy policy on held-out sequences under the training rule."""
+def evaluate_model(model, cfg: TrainConfig, seqset, episodes: int, evaluate=None) -> dict:
+    """Greedy policy on held-out sequences under the training rule. ``evaluate``: the
+    evaluation to run it (default :func:`bpp3d.agents.evaluation.evaluate`; ``bpp3d train``
+    passes :func:`bpp3d.evaluate.evaluate`, the same with search on top)."""
     from bpp3d.agents.policy import NetPolicy
-    from bpp3d.evaluate import evaluate
+
+    if evaluate is None:
+        from bpp3d.agents.evaluation import evaluate
 
     pol = NetPolicy(model, cfg.resolution)
     if cfg.ray:  # a plain copy for the cluster (the training model carries K-FAC hooks)
@@ -116,7 +120,10 @@ def evaluate_model(model, cfg: TrainConfig, seqset, episodes: int) -> dict:
     return res["summary"]
 
 
-def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=print) -> dict:
+def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=print,
+          evaluate=None) -> dict:
+    """Train (or ``resume``) the run in ``out``; ``evaluate`` runs the held-out evaluations
+    (:func:`evaluate_model`)."""
     torch.set_num_threads(cfg.threads)
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.pt"
@@ -147,7 +154,7 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
         log(f"weights from {cfg.init} (step {init['state']['step']})")
     R = cfg.resolution
     if ck is None and cfg.bc:
-        _warm_start(cfg, model, optimizer, out, log)
+        _warm_start(cfg, model, optimizer, out, log, evaluate)
     envs = _load_envs(out / "envs.pkl", step) if resume else None
     if envs is None:
         envs = BatchEnv(cfg.envs, seed=cfg.seed + step, bin_size=(R, R, R),
@@ -160,13 +167,15 @@ def train(cfg: TrainConfig, out: Path, resume: bool = False, progress=None, log=
     elif cfg.rollout_workers > 0:
         envs = ProcessBatchEnv(envs, cfg.rollout_workers)
     try:
-        return _loop(cfg, out, model, optimizer, envs, step, best, history, progress, log)
+        return _loop(cfg, out, model, optimizer, envs, step, best, history, progress, log,
+                     evaluate)
     finally:
         if hasattr(envs, "close"):
             envs.close()
 
 
-def _loop(cfg, out, model, optimizer, envs, step, best, history, progress, log) -> dict:
+def _loop(cfg, out, model, optimizer, envs, step, best, history, progress, log,
+          evaluate=None) -> dict:
     from bpp3d.core import datasets
 
     R = cfg.resolution
@@ -234,7 +243,7 @@ def _loop(cfg, out, model, optimizer, envs, step, best, history, progress, log) 
             writer.add_scalar("train/skipped_updates", skipped, step)
         if step >= next_eval or step >= cfg.steps:
             next_eval += cfg.eval_every
-            ev = evaluate_model(model, cfg, val, cfg.eval_episodes)
+            ev = evaluate_model(model, cfg, val, cfg.eval_episodes, evaluate)
             rec = {"step": step, "eval_utilization": ev["utilization_mean"],
                    "eval_items": ev["items_mean"], "entropy": ent.item(),
                    "e_inf": e_inf.item(), "minutes": (time.time() - t_start) / 60}
@@ -255,7 +264,7 @@ def _loop(cfg, out, model, optimizer, envs, step, best, history, progress, log) 
     return {"step": step, "best_eval_utilization": best, "history": history}
 
 
-def _warm_start(cfg: TrainConfig, model, optimizer, out: Path, log) -> None:
+def _warm_start(cfg: TrainConfig, model, optimizer, out: Path, log, evaluate=None) -> None:
     """Imitation of ``cfg.bc`` (imitation.py) before the RL loop; the result is kept as
     ``bc.pt`` (a step-0 checkpoint) with its held-out utilization in its history."""
     from bpp3d.agents.actor_critic import imitation
@@ -274,7 +283,7 @@ def _warm_start(cfg: TrainConfig, model, optimizer, out: Path, log) -> None:
                         log=lambda d: log(json.dumps(d)))
     val = datasets.generate(cfg.dataset, cfg.eval_episodes, R, 10_000 + cfg.seed,
                             nonunit=cfg.nonunit)
-    ev = evaluate_model(model, cfg, val, cfg.eval_episodes)
+    ev = evaluate_model(model, cfg, val, cfg.eval_episodes, evaluate)
     rec = {"step": 0, "bc": cfg.bc, "eval_utilization": ev["utilization_mean"],
            "eval_items": ev["items_mean"], "teacher_agreement": fit["teacher_agreement"],
            "minutes": (time.time() - t0) / 60}
