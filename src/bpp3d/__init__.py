@@ -8,9 +8,8 @@ Importing the package registers its Gymnasium ids (``bpp3d/OnlineBPP-v0``,
 ``bpp3d.Packer`` (the library API, :mod:`bpp3d.packer`) is imported on first use.
 """
 
-__version__ = "0.1.0"
-
-from bpp3d.env.registration import register_envs as _register_envs  # noqa: E402
+from bpp3d._version import __version__  # noqa: F401
+from bpp3d.env.registration import register_envs as _register_envs
 
 _register_envs()
 

@@ -14,6 +14,7 @@ import json
 import math
 import sys
 
+from bpp3d._version import __version__
 from bpp3d.service.journal import Journal, JournalError
 from bpp3d.service.pallet import Pallet, PalletError, PalletSpec, _vec3
 from bpp3d.stability.rules import TREE_MARGIN
@@ -188,8 +189,6 @@ class PlanningService:
         return self.pallets[pid]
 
     def op_hello(self, req) -> dict:
-        from bpp3d import __version__
-
         return {"service": "bpp3d", "version": __version__, "policy": self.policy_name,
                 "stability": self.rule_name, "pallets": len(self.pallets),
                 "lookahead": self.search_cfg is not None, "support": self.support,
