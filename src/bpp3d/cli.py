@@ -8,9 +8,64 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from typer.core import TyperGroup
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="bpp3d — online 3D bin packing for palletizing robots.")
+
+class _Group(TyperGroup):
+    """The command list gives each command's first sentence whole (click cuts it at the
+    width, with "...")."""
+
+    def format_commands(self, ctx, formatter) -> None:
+        rows = []
+        for name in self.list_commands(ctx):
+            cmd = self.get_command(ctx, name)
+            if cmd is not None and not cmd.hidden:
+                rows.append((name, cmd.get_short_help_str(limit=1000)))
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
+
+
+def _example(command: str, needs: str = "") -> str:
+    """A command's epilog, the last lines of its --help: one example command line and what
+    it needs, kept as written (``\\b``: click does not re-wrap the paragraph)."""
+    return f"\b\nExample: {command}" + (f"\n  ({needs})" if needs else "")
+
+
+_PLACEMENTS = "p.jsonl from bpp3d evaluate --episodes 5 --save-placements p.jsonl"
+
+# Help is click's plain formatter, not rich's panels: it wraps to the terminal, at most 80
+# columns (80 in a pipe), where rich's option tables squeeze the help into a column a few
+# words wide and cut long option names and metavars with "…".
+app = typer.Typer(cls=_Group, add_completion=False, no_args_is_help=True,
+                  rich_markup_mode=None,
+                  help="bpp3d — online 3D bin packing for palletizing robots.",
+                  epilog=_example("bpp3d evaluate --policy br --episodes 10"))
+
+
+def _package_version() -> str:
+    """The installed distribution's version, else the source tree's ``bpp3d.__version__``."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("bpp3d")
+    except PackageNotFoundError:
+        from bpp3d import __version__
+
+        return __version__
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"bpp3d {_package_version()}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _options(version: bool = typer.Option(False, "--version", is_eager=True,
+                                          callback=_print_version,
+                                          help="Print the version and exit.")) -> None:
+    pass
 
 
 class UserError(Exception):
@@ -88,7 +143,7 @@ def _run(fn):
         _fail("interrupted")
 
 
-@app.command()
+@app.command(epilog=_example("bpp3d generate --kind rs --count 100 -o rs.npz"))
 def generate(
     kind: str = typer.Option(..., "--kind", help="rs | cut1 | cut2"),
     count: int = typer.Option(2000, "--count", min=1),
@@ -109,7 +164,7 @@ def generate(
     _run(go)
 
 
-@app.command()
+@app.command(epilog=_example("bpp3d evaluate --policy br --dataset rs --episodes 10"))
 def evaluate(
     policy: str = typer.Option("dblf", "--policy", help="heuristic name, pretrained:NAME, "
                                "PATH.pt or sb3:PATH.zip (a MaskablePPO model of the flat "
@@ -215,14 +270,16 @@ def evaluate(
     _run(go)
 
 
-@app.command()
+@app.command(epilog=_example("bpp3d bench --quick --rules heuristic,stacking_tree"))
 def bench(
     json_out: Optional[Path] = typer.Option(None, "--json"),
     quick: bool = typer.Option(False, "--quick", help="shorter env timing"),
     rules: str = typer.Option("none,heuristic,centroid,stacking_tree:lp=0,stacking_tree,"
                               "stacking_tree:drift=5cm", "--rules",
                               help="comma-separated rules (options allowed: "
-                              "stacking_tree:lp=0; drift=5cm is 5 cm on a 1 m bin)"),
+                              "stacking_tree:lp=0; drift=5cm is 5 cm on a 1 m bin)",
+                              show_default="none, heuristic, centroid, stacking_tree:lp=0, "
+                              "stacking_tree, stacking_tree:drift=5cm"),
 ):
     """Mask time per rule (10×10, 100×100, ~30 items) and env steps/s; medians, one core."""
     def go():
@@ -263,7 +320,8 @@ def bench(
     _run(go)
 
 
-@app.command("bench-service")
+@app.command("bench-service",
+             epilog=_example("bpp3d bench-service --policy bph --clients 4 --seconds 5"))
 def bench_service(
     policy: str = typer.Option("bph", "--policy"),
     resolution: int = typer.Option(10, "--resolution", help="grid of the 100 cm pallet"),
@@ -300,7 +358,8 @@ def bench_service(
     _run(go)
 
 
-@app.command()
+@app.command(epilog=_example(
+    "bpp3d train --algo a2c --steps 2000 --eval-episodes 10 --out run1"))
 def train(
     dataset: str = typer.Option("rs", "--dataset", help="rs | cut1 | cut2"),
     resolution: int = typer.Option(10, "--resolution"),
@@ -419,7 +478,8 @@ def train(
     _run(go)
 
 
-@app.command("physics-check")
+@app.command("physics-check",
+             epilog=_example("bpp3d physics-check p.jsonl --index 0", _PLACEMENTS))
 def physics_check(
     placements: Path = typer.Argument(..., help="a --save-placements JSONL file"),
     index: Optional[int] = typer.Option(None, "--index", min=0, help="only this bin (0-based)"),
@@ -472,7 +532,8 @@ def physics_check(
     _run(go)
 
 
-@app.command("audit-stability")
+@app.command("audit-stability",
+             epilog=_example("bpp3d audit-stability --episodes 5 --samples 100"))
 def audit_stability(
     rules: str = typer.Option("heuristic,centroid,stacking_tree,none", "--rules"),
     policy: str = typer.Option("dblf", "--policy"),
@@ -536,7 +597,8 @@ def audit_stability(
     _run(go)
 
 
-@app.command()
+@app.command(epilog=_example("bpp3d serve --policy bph --port 7755",
+                             "it serves until Ctrl-C; bpp3d cell is a client"))
 def serve(
     policy: str = typer.Option("bph", "--policy", help="heuristic name, pretrained:NAME or a .pt"),
     host: str = typer.Option("127.0.0.1", "--host"),
@@ -613,7 +675,8 @@ def serve(
     _run(go)
 
 
-@app.command()
+@app.command(epilog=_example("bpp3d cell --server 127.0.0.1:7755 --episodes 5",
+                             "needs bpp3d serve --policy bph --port 7755 running"))
 def cell(
     server: str = typer.Option("127.0.0.1:7755", "--server", help="HOST:PORT of bpp3d serve"),
     dataset: str = typer.Option("rs", "--dataset", help="rs | cut1 | cut2"),
@@ -687,7 +750,9 @@ def cell(
     _run(go)
 
 
-@app.command("app")
+@app.command("app",
+             epilog=_example("bpp3d app --port 8000 --db games.db",
+                             "needs the app extra: pip install 'bpp3d[app]'"))
 def web_app(
     host: str = typer.Option("127.0.0.1", "--host"),
     port: int = typer.Option(8000, "--port", min=1, max=65535),
@@ -708,7 +773,7 @@ def web_app(
     _run(go)
 
 
-@app.command()
+@app.command(epilog=_example("bpp3d render p.jsonl --index 0 -o bin.png", _PLACEMENTS))
 def render(
     placements: Path = typer.Argument(..., help="a --save-placements JSONL file"),
     index: int = typer.Option(0, "--index", min=0, help="which bin (0-based)"),
@@ -734,7 +799,7 @@ def render(
     _run(go)
 
 
-@app.command()
+@app.command(epilog=_example("bpp3d demo --episodes 10 --out out"))
 def demo(
     episodes: int = typer.Option(50, "--episodes", min=1),
     out: Path = typer.Option(Path("out"), "--out", help="folder for the picture"),
@@ -757,6 +822,9 @@ def main() -> None:
         typer.echo("error: aborted", err=True)
         sys.exit(2)
     except TyperException as e:
+        if type(e).__name__ == "NoArgsIsHelpError":  # plain `bpp3d`: the help, as click
+            typer.echo(e.format_message())         # shows it (typer's click is vendored)
+            sys.exit(2)
         msg = e.format_message().strip().splitlines()
         typer.echo(f"error: {msg[0] if msg else type(e).__name__} (see --help)", err=True)
         sys.exit(2)
