@@ -33,7 +33,7 @@ made one after another, each raising the visit counts of its path at once (a vir
 the next descent tends elsewhere); then the rollouts of all of them are built in lockstep,
 depth by depth, the base policy deciding each depth's new placements in one forward pass,
 and their end states are valued in one critic pass. A network decides 8 states in about
-twice the time of one, so a decision costs less than half (RESULTS, "Lookahead").
+twice the time of one, so a decision costs less than half (docs/results/lookahead.md).
 ``batch=1`` is plain serial UCT.
 """
 
