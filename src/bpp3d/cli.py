@@ -216,6 +216,77 @@ def evaluate(
 
 
 @app.command()
+def pallets(
+    policy: str = typer.Option("br", "--policy", help="the per-pallet policy: a heuristic, "
+                               "pretrained:NAME or PATH.pt"),
+    pallets_: str = typer.Option("2", "--pallets", help="open pallets N (≥ 1); several, "
+                                 "comma-separated (1,2,4), run in one process"),
+    choice: str = typer.Option("first_fit", "--pallet-choice",
+                               help="first_fit | best_fit | best_fit_height; several, "
+                               "comma-separated"),
+    stream: int = typer.Option(1000, "--stream", min=1, help="boxes per stream"),
+    streams: int = typer.Option(3, "--streams", min=1, help="streams (stream i: seed + i)"),
+    dataset: str = typer.Option("rs", "--dataset", help="rs | cut1 | cut2"),
+    resolution: int = typer.Option(10, "--resolution", help="pallet R×R×R"),
+    stability: str = typer.Option("stacking_tree", "--stability", help="feasibility rule"),
+    seed: int = typer.Option(0, "--seed"),
+    json_out: Optional[Path] = typer.Option(None, "--json"),
+):
+    """Several pallets at once: each box of a stream goes to one of N open pallets; report
+    pallets used against the volume lower bound ceil(Σ box volume / pallet volume), the
+    utilization of the closed pallets (all; "full": closed during the stream, not the last N
+    closed at its end), mean ± SE, and the decision time per box."""
+    def go():
+        from rich.console import Console
+        from rich.table import Table
+
+        from bpp3d.agents.registry import get_policy
+        from bpp3d.core import datasets
+        from bpp3d.evaluate import write_atomic
+        from bpp3d.search.pallets import check_choice, check_pallets, evaluate_pallets
+        from bpp3d.stability.rules import get_rule
+
+        ns = [check_pallets(v.strip()) for v in pallets_.split(",") if v.strip()]
+        choices = [check_choice(v.strip()) for v in choice.split(",") if v.strip()]
+        if not ns or not choices:
+            raise UserError("--pallets and --pallet-choice must name at least one value")
+        if dataset not in datasets.KINDS:
+            raise UserError(f"unknown dataset {dataset!r}; choose from "
+                            f"{', '.join(datasets.KINDS)}")
+        get_policy(policy)
+        get_rule(stability)
+        _out(json_out)
+        rows = []
+        for n in ns:
+            for ch in choices:
+                typer.echo(f"  {policy} · {n} pallet(s) · {ch} …", err=True)
+                rows.append(evaluate_pallets(policy, n, ch, streams=streams, length=stream,
+                                             kind=dataset, resolution=resolution, seed=seed,
+                                             rule=stability)["summary"])
+        t = Table(title=f"{policy} · {dataset} {resolution}×{resolution} · {stability} · "
+                  f"{streams} stream(s) of {stream} boxes")
+        for c in ("N", "choice", "used", "bound", "used/bound", "util.", "util. full",
+                  "ms median", "ms p99"):
+            t.add_column(c, justify="right")
+        for s in rows:
+            t.add_row(str(s["pallets"]), s["pallet_choice"], f"{s['pallets_used_mean']:.1f}",
+                      f"{s['lower_bound_mean']:.1f}",
+                      f"{s['ratio_mean']:.3f}±{s['ratio_se']:.3f}",
+                      f"{100 * s['utilization_mean']:.1f}±{100 * s['utilization_se']:.1f}",
+                      f"{100 * s['utilization_full_mean']:.1f}±"
+                      f"{100 * s['utilization_full_se']:.1f}",
+                      f"{s['decision_ms_median']:.3f}", f"{s['decision_ms_p99']:.3f}")
+        Console().print(t)
+        if any(s["unplaced"] for s in rows):
+            typer.echo(f"boxes not placed (fit no empty pallet): "
+                       f"{', '.join(str(s['unplaced']) for s in rows)}", err=True)
+        if json_out is not None:
+            out = rows[0] if len(rows) == 1 else {"runs": rows}
+            write_atomic(str(json_out), json.dumps(out, indent=2) + "\n")
+    _run(go)
+
+
+@app.command()
 def bench(
     json_out: Optional[Path] = typer.Option(None, "--json"),
     quick: bool = typer.Option(False, "--quick", help="shorter env timing"),

@@ -43,6 +43,19 @@ from bpp3d.stability.rules import get_rule
 ACTION_SPACES = ("multidiscrete", "flat")
 
 
+def item_mask(rule, bin: Bin, item, volume: float, out: np.ndarray | None = None,
+              z_out: np.ndarray | None = None) -> np.ndarray:
+    """The env's mask of ``item`` on ``bin`` under ``rule``: uniform density, so the item's
+    mass is its true ``volume`` (the env's and every bin-by-bin planner's one definition)."""
+    return rule.mask(bin, item, out, z_out, mass=float(volume))
+
+
+def observation(bin: Bin, boxes: np.ndarray, mask: np.ndarray) -> Observation:
+    """The env's observation of ``bin`` with the visible ``boxes`` (k×3, the current item
+    first) and the current item's ``mask``: copies, so a later placement does not change it."""
+    return Observation(heightmap=bin.heightmap.copy(), boxes=boxes, mask=mask.copy())
+
+
 class OnlineBPPEnv(gym.Env):
     """Online 3D-BPP with a feasibility mask (sections 3.1–3.3).
 
@@ -105,15 +118,13 @@ class OnlineBPPEnv(gym.Env):
             s.mask[:] = 0
             return 0
         t0 = time.perf_counter()
-        self.rule.mask(s.bin, s.sequence[s.index], s.mask, self._z,
-                       mass=float(s.volumes[s.index]))  # uniform density: mass = true volume
+        item_mask(self.rule, s.bin, s.sequence[s.index], s.volumes[s.index], s.mask, self._z)
         self.mask_ms = (time.perf_counter() - t0) * 1e3
         return int(s.mask.any())
 
     def _obs(self) -> Observation:
         s = self.state
-        return Observation(heightmap=s.bin.heightmap.copy(), boxes=s.visible(),
-                           mask=s.mask.copy())
+        return observation(s.bin, s.visible(), s.mask)
 
     def _decode(self, action) -> tuple[int, int, int] | None:
         """``(o, x, y)`` of an action of this env's space, None when it is not one."""

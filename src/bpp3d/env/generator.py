@@ -66,3 +66,25 @@ def sequence_with_volumes(seqset, i: int) -> tuple[np.ndarray, np.ndarray]:
     else:
         vol = np.prod(seq.astype(np.float64), axis=1)
     return seq, vol
+
+
+def draw_stream(kind: str, length: int, bin_size, seed: int, nonunit: bool = False,
+                item_set: str = "125") -> tuple[np.ndarray, np.ndarray]:
+    """A stream of ``length`` boxes for a cell that fills several pallets: the sequences of
+    ``datasets.generate(kind, count, bin_size, seed)`` one after another, cut at ``length``
+    (RS items are i.i.d. draws from the item set, so an RS stream is one too). Returns the
+    grid sizes (length, 3) int32 and the true volumes."""
+    from bpp3d.core import datasets
+
+    if int(length) < 1:
+        raise ValueError(f"stream length must be ≥ 1, got {length}")
+    length = int(length)
+    count = max(1, length // 8 + 1)  # a sequence fills a bin: ≥ 8 items of sides ≤ half
+    while True:
+        ss = datasets.generate(kind, count, bin_size, seed, nonunit=nonunit, item_set=item_set)
+        parts = [sequence_with_volumes(ss, i) for i in range(len(ss))]
+        seq = np.concatenate([p[0] for p in parts])
+        if len(seq) >= length:
+            vol = np.concatenate([p[1] for p in parts])
+            return seq[:length], vol[:length]
+        count *= 2  # sequence i does not depend on count: the stream only grows
