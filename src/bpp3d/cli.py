@@ -273,6 +273,7 @@ def pallets(
                       f"{s['lower_bound_mean']:.1f}",
                       f"{s['ratio_mean']:.3f}±{s['ratio_se']:.3f}",
                       f"{100 * s['utilization_mean']:.1f}±{100 * s['utilization_se']:.1f}",
+                      "-" if s["utilization_full_mean"] is None else
                       f"{100 * s['utilization_full_mean']:.1f}±"
                       f"{100 * s['utilization_full_se']:.1f}",
                       f"{s['decision_ms_median']:.3f}", f"{s['decision_ms_p99']:.3f}")
