@@ -192,6 +192,11 @@ class MultiPalletPlanner:
             p.value = float(val)
         return v[:len(cands)] - np.array([c.pallet.value for c in cands])
 
+    def _to_close(self) -> Pallet:
+        """The pallet to close when no open one takes the box: the fullest (first opened on
+        a tie)."""
+        return max(self.open, key=lambda q: (q.bin.packed_volume, -q.id))
+
     def _fits_fresh(self, item, volume: float) -> bool:
         key = (tuple(int(v) for v in item), float(volume))
         if key not in self._fits_empty:
@@ -213,7 +218,9 @@ class MultiPalletPlanner:
                     break
         else:
             cands = [c for c in (self._candidate(p, item, vol) for p in by_id) if c is not None]
-            if cands and self._judge is not None:
+            if len(cands) == 1:  # nothing to compare
+                chosen = cands[0]
+            elif cands and self._judge is not None:
                 gain = self._value_gain(cands, item, vol)
                 chosen = cands[int(np.argmax(gain))]  # ties: the first opened
             elif cands:
@@ -222,7 +229,7 @@ class MultiPalletPlanner:
         if chosen is None:
             if not self._fits_fresh(item, vol):
                 return Assignment(box, -1, None)
-            full = max(self.open, key=lambda q: (q.bin.packed_volume, -q.id))
+            full = self._to_close()
             closed = full.id
             self._close(full)
             fresh = self._new(full.slot)
