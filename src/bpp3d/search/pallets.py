@@ -167,7 +167,8 @@ class MultiPalletPlanner:
         if not m[o, x, y]:
             raise RuntimeError(f"policy {getattr(self.policy, 'name', '?')!r} chose an "
                                f"infeasible placement {(o, x, y)}")
-        return _Candidate(p, (o, x, y), int(self._z[o, x, y]))
+        a, b, _ = oriented(item, o)
+        return _Candidate(p, (o, x, y), p.bin.z_at(x, y, a, b))
 
     def _score(self, c: _Candidate, item) -> tuple:
         """best_fit/best_fit_height key of a candidate heuristic placement, smallest best."""
