@@ -7,12 +7,20 @@ raises the footprint to ``z + h``. Copy and undo cost one small array copy each.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 
 MIN_SIDE, MAX_SIDE = 5, 200
+
+
+def mass_unit_kg(cell_m: float = 0.1, density: float = 200.0) -> float:
+    """Kilograms per mass unit: one grid cell (``cell_m`` metres a side) of ``density``
+    kg/m³ — the physics reference's conversion (its defaults: 10 cm cells, 200 kg/m³, so
+    0.2 kg). ``max_load_kg / mass_unit_kg(...)`` is a ``max_load`` in the bin's units."""
+    return float(density) * float(cell_m) ** 3
 
 
 class InfeasiblePlacement(ValueError):
@@ -28,10 +36,14 @@ class Placement:
     pos: tuple[int, int, int]
     orientation: int
     mass: float
+    max_load: float = math.inf  # the most mass its top may carry (section 3.2's load flow)
 
     def to_dict(self) -> dict:
-        return {"item": list(self.item), "size": list(self.size), "pos": list(self.pos),
-                "orientation": self.orientation, "mass": self.mass}
+        d = {"item": list(self.item), "size": list(self.size), "pos": list(self.pos),
+             "orientation": self.orientation, "mass": self.mass}
+        if math.isfinite(self.max_load):
+            d["max_load"] = self.max_load
+        return d
 
 
 def oriented(item, o: int) -> tuple[int, int, int]:
@@ -54,10 +66,16 @@ def check_bin_size(size) -> tuple[int, int, int]:
 
 
 class Bin:
-    """Height map plus placed boxes. Boxes are rows ``[x, y, z, l, w, h]`` of placed sizes."""
+    """Height map plus placed boxes. Boxes are rows ``[x, y, z, l, w, h]`` of placed sizes.
+
+    Per box: ``mass`` (the project's mass unit: one grid cell of the reference density, so
+    uniform density makes it the volume in cells; :func:`mass_unit_kg` converts) and
+    ``max_load`` (the most mass its top face may carry, in the same unit; ``inf`` = no
+    limit). Rules read both; the bin itself enforces neither.
+    """
 
     __slots__ = ("L", "W", "H", "heightmap", "boxes", "orient", "items", "mass", "volume",
-                 "n", "packed_volume", "_undo", "tree")
+                 "max_load", "n", "packed_volume", "_undo", "tree")
 
     def __init__(self, L: int = 10, W: int = 10, H: int = 10):
         self.L, self.W, self.H = check_bin_size((L, W, H))
@@ -68,6 +86,7 @@ class Bin:
         self.items = np.zeros((cap, 3), dtype=np.int32)
         self.mass = np.zeros(cap, dtype=np.float64)
         self.volume = np.zeros(cap, dtype=np.float64)
+        self.max_load = np.full(cap, np.inf)
         self.n = 0
         self.packed_volume = 0.0
         self._undo: list[np.ndarray] = []
@@ -101,22 +120,28 @@ class Bin:
         bx = self.boxes[i]
         return Placement(tuple(int(v) for v in self.items[i]), (int(bx[3]), int(bx[4]), int(bx[5])),
                          (int(bx[0]), int(bx[1]), int(bx[2])), int(self.orient[i]),
-                         float(self.mass[i]))
+                         float(self.mass[i]), float(self.max_load[i]))
+
+    def limited(self) -> bool:
+        """Whether any packed box has a finite ``max_load``."""
+        return bool(np.isfinite(self.max_load[:self.n]).any())
 
     # -- updates -----------------------------------------------------------------------
     def _grow(self) -> None:
         cap = 2 * self.boxes.shape[0]
-        for name in ("boxes", "orient", "items", "mass", "volume"):
+        for name in ("boxes", "orient", "items", "mass", "volume", "max_load"):
             old = getattr(self, name)
-            new = np.zeros((cap,) + old.shape[1:], dtype=old.dtype)
+            new = np.full((cap,) + old.shape[1:], np.inf if name == "max_load" else 0,
+                          dtype=old.dtype)
             new[: old.shape[0]] = old
             setattr(self, name, new)
 
     def place(self, item, o: int, x: int, y: int, *, mass: float | None = None,
-              volume: float | None = None) -> Placement:
+              volume: float | None = None, max_load: float | None = None) -> Placement:
         """Place ``item`` with orientation ``o`` at LP ``(x, y)``; containment is checked.
 
-        Stability is the rules' business (:mod:`bpp3d.stability`), not the bin's.
+        ``mass`` defaults to the volume (uniform density), ``max_load`` to ``inf``.
+        Stability and load limits are the rules' business (:mod:`bpp3d.stability`).
         """
         l, w, h = int(item[0]), int(item[1]), int(item[2])
         o, x, y = int(o), int(x), int(y)
@@ -136,18 +161,22 @@ class Bin:
         i = self.n
         vol = float(a * b * h) if volume is None else float(volume)
         m = vol if mass is None else float(mass)
+        cap_load = math.inf if max_load is None else float(max_load)
+        if not cap_load >= 0:
+            raise ValueError(f"max_load must be ≥ 0 (inf: no limit), got {max_load}")
         self.boxes[i] = (x, y, z, a, b, h)
         self.orient[i] = o
         self.items[i] = (l, w, h)
         self.mass[i] = m
         self.volume[i] = vol
+        self.max_load[i] = cap_load
         self._undo.append(patch.copy())
         patch[...] = z + h
         self.n += 1
         self.packed_volume += vol
         if self.tree is not None:
             self.tree.add(self, i)
-        return Placement((l, w, h), (a, b, h), (x, y, z), o, m)
+        return Placement((l, w, h), (a, b, h), (x, y, z), o, m, cap_load)
 
     def undo(self) -> Placement:
         """Remove the last placed box and restore the height map under it."""
@@ -174,6 +203,7 @@ class Bin:
         c.items = self.items.copy()
         c.mass = self.mass.copy()
         c.volume = self.volume.copy()
+        c.max_load = self.max_load.copy()
         c.n = self.n
         c.packed_volume = self.packed_volume
         c._undo = list(self._undo)  # patches are never mutated, sharing them is safe
@@ -181,7 +211,8 @@ class Bin:
         return c
 
     def refined(self, k: int) -> "Bin":
-        """The same boxes on a ``k``× finer grid (masses and volumes × k³; no tree)."""
+        """The same boxes on a ``k``× finer grid (masses, load limits and volumes × k³; no
+        tree)."""
         k = int(k)
         c = Bin(self.L * k, self.W * k, self.H * k)
         n = self.n
@@ -193,11 +224,12 @@ class Bin:
         c.items[:n] = self.items[:n] * k
         c.mass[:n] = self.mass[:n] * k ** 3
         c.volume[:n] = self.volume[:n] * k ** 3
+        c.max_load[:n] = self.max_load[:n] * k ** 3
         c.n = n
         c.packed_volume = self.packed_volume * k ** 3
         return c
 
-    def reset(self) -> None:
+    def reset(self) -> None:  # (max_load rows past n are rewritten by place)
         self.heightmap[:] = 0
         self.n = 0
         self.packed_volume = 0.0

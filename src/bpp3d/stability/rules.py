@@ -132,11 +132,19 @@ class StackingTreeRule(KernelRule):
     offset (a shift can move the centroid towards one support edge while adding contact at
     another), so no finite set of offsets proves the continuum; the lattice step is what
     makes the residual small (at most half the drift, and one cell at 1 cm cells).
+
+    ``load_limits`` (default on): an LP is infeasible when the tree's load flow (section
+    3.2: each group's mass split among its supports and passed down) would put more on some
+    packed box than its ``Bin.max_load`` — a fragile carton below, directly or through the
+    boxes between. Such an LP gets no LP second chance (the equilibrium LP knows no limits).
+    Loads are in the bin's mass unit (:func:`bpp3d.core.bin.mass_unit_kg`). Costs nothing
+    while every packed box has ``max_load = inf`` (the default); with limits the robust-item
+    shortcut is off (a robust box cannot tip, but it can be crushed).
     """
 
     def __init__(self, mass_coef: float = 1.0, margin: float = TREE_MARGIN,
                  tilt_deg: float = 0.0, cop: bool = True, lp: int = 2, mu: float = 0.0,
-                 drift: float = 0.0):
+                 drift: float = 0.0, load_limits: bool = True):
         if margin < 0:
             raise ValueError(f"margin must be ≥ 0, got {margin}")
         if not 0 <= tilt_deg < 45:
@@ -161,6 +169,7 @@ class StackingTreeRule(KernelRule):
         self.lp = int(lp)
         self.mu = float(mu)
         self.drift = float(drift)
+        self.load_limits = bool(load_limits)
 
     def drift_lattice(self) -> tuple[int, int]:
         """``(k, J)``: offsets of ``j/k`` cell for integers ``|j| ≤ J`` (see the class)."""
@@ -177,7 +186,7 @@ class StackingTreeRule(KernelRule):
         else:
             fine = bin.refined(k)
             plain = StackingTreeRule(self.mass_coef, self.margin * k, self.tilt_deg, self.cop,
-                                     self.lp, self.mu)
+                                     self.lp, self.mu, load_limits=self.load_limits)
             Zk = np.empty((2, fine.L, fine.W), dtype=np.int32)
             Mk = plain.mask(fine, (l * k, w * k, h * k), z_out=Zk, mass=m * k ** 3 /
                             self.mass_coef)
@@ -217,17 +226,24 @@ class StackingTreeRule(KernelRule):
         m = float(l * w * h) if mass is None else float(mass)
         m *= self.mass_coef
         screen = out.copy() if self.lp else None
+        lim = self.load_limits and bin.limited()
+        lbad = np.zeros((2, bin.L, bin.W), dtype=np.uint8) if lim else _NO_LBAD
         for o in (0, 1):
             if o == 1 and l == w:
                 out[1] = out[0]
+                if lim:
+                    lbad[1] = lbad[0]
                 break
             a, b = (l, w) if o == 0 else (w, l)
             tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m, out[o], z_out[o],
                           t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
-                          t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop)
+                          t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop,
+                          bin.max_load, lim, lbad[o if lim else 0])
         if self.lp:
             from bpp3d.stability.equilibrium import equilibrium_exists, rescue
 
+            if lim:  # rejected for a load: no second chance
+                screen &= lbad == 0
             lps = np.argwhere(screen & (out == 0))
             if l == w:
                 lps = lps[lps[:, 0] == 0]
@@ -264,9 +280,14 @@ class StackingTreeRule(KernelRule):
         z[x, y] = bin.z_at(x, y, a, b)
         t = self.tree_of(bin)
         m = float(a * b * h) if mass is None else float(mass)
+        lim = self.load_limits and bin.limited()
+        lbad = np.zeros((bin.L, bin.W), dtype=np.uint8) if lim else _NO_LBAD[0]
         tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m * self.mass_coef, one,
                       z, t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
-                      t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop)
+                      t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop,
+                      bin.max_load, lim, lbad)
+        if lim and lbad[x, y]:
+            return False
         if not one[x, y] and self.lp == 2:
             from bpp3d.stability.equilibrium import rescue
 
@@ -278,6 +299,10 @@ class StackingTreeRule(KernelRule):
             return equilibrium_exists(bin, t, item, o, x, y, m * self.mass_coef, self.margin,
                                       tilt=self.tilt)
         return bool(one[x, y])
+
+
+# ``tree_mask_one``'s load-violation output when there are no limits (it is never written)
+_NO_LBAD = np.zeros((1, 1, 1), dtype=np.uint8)
 
 
 def _square(item) -> bool:

@@ -128,13 +128,17 @@ def _covers_footprint(x, y, a, b, rects, k) -> bool:
 @nb.njit(cache=True)
 def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect, e_F, e_Q,
               sup, F0, q0x, q0y, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb, qxb, qyb,
-              commit, log_items, log_edges, log_F, log_Q, margin, tilt, cop):
+              commit, log_items, log_edges, log_F, log_Q, margin, tilt, cop,
+              max_load, lim, over):
     """Push a new item's forces ``F0`` (to supports ``sup[:k]``, acting at ``q0``) down the
     active tree. ``e_Q`` holds each edge's moment ``F·q`` (see ``load_points``).
 
     Returns (stable, n_logged_items, n_logged_edges). With ``commit`` the loads and edge
     forces are written back (old values logged for undo); otherwise nothing is modified.
-    The walk continues after an instability only when committing.
+    The walk continues after an instability only when committing or with ``lim``.
+
+    ``lim``: load limits. ``over[0]`` is set to 1 when some item's new load exceeds its
+    ``max_load`` (without ``commit`` the walk then stops there: the LP is rejected anyway).
     """
     hi = -1
     for e in range(k):
@@ -161,6 +165,16 @@ def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
         dL[s] = 0.0
         dQ[s, 0] = 0.0
         dQ[s, 1] = 0.0
+        if lim and newL > max_load[s] * (1.0 + 1e-9) + 1e-12:
+            over[0] = 1
+            if not commit:
+                for t in range(s - 1, -1, -1):
+                    if dirty[t]:
+                        dirty[t] = False
+                        dL[t] = 0.0
+                        dQ[t, 0] = 0.0
+                        dQ[t, 1] = 0.0
+                return False, 0, 0
         if commit:
             log_items[nli, 0] = s
             log_items[nli, 1] = load[s]
@@ -184,7 +198,7 @@ def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
         ms = max(margin, tilt * (boxes[s, 2] + 0.5 * boxes[s, 5]))
         if not K.inside_contact(gx, gy, e_rect[e0:e0 + ks], ks, ms, pts):
             stable = False
-            if not commit:
+            if not commit and not lim:
                 # clear what is left before returning
                 for t in range(s - 1, -1, -1):
                     if dirty[t]:
@@ -227,8 +241,13 @@ def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
 
 @nb.njit(cache=True)
 def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, load, moment,
-                  e_start, e_cnt, e_dst, e_rect, e_F, e_Q, margin, tilt, cop):
-    """Refine a centroid-screened mask (one orientation) with the stacking tree, in place."""
+                  e_start, e_cnt, e_dst, e_rect, e_F, e_Q, margin, tilt, cop,
+                  max_load, lim, lbad):
+    """Refine a centroid-screened mask (one orientation) with the stacking tree, in place.
+
+    With ``lim`` (load limits) an LP is also rejected when the tree's load flow would put
+    more than ``max_load`` on some packed item; ``lbad[x, y]`` is set to 1 there (an LP
+    rejected for its load is not one the equilibrium LP may rescue)."""
     L, W = hm.shape
     if a > L or b > W or h > H:
         return 0
@@ -252,6 +271,7 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
     dummy_e = np.empty(1, dtype=np.int64)
     dummy_f = np.empty(1)
     dummy_q = np.empty((1, 2))
+    over = np.zeros(1, dtype=np.int64)
     count = 0
     for x in range(L - a + 1):
         for y in range(W - b + 1):
@@ -272,7 +292,7 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
             # robust items hold any load put on their top face: their own mass keeps the group
             # centroid strictly inside; exact for a vanishing margin only (loads may act at
             # an edge of the face)
-            all_robust = margin <= 1e-4 and tilt * z <= 1e-4
+            all_robust = margin <= 1e-4 and tilt * z <= 1e-4 and not lim
             for e in range(k):
                 if not robust[sup[e]]:
                     all_robust = False
@@ -285,14 +305,17 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
                 pyb[e] = 0.5 * (rects[e, 1] + rects[e, 3])
             distribute(cx, cy, m_new, pxb, pyb, k, F0)
             load_points(cx, cy, m_new, pxb, pyb, rects, 0, k, F0, q0x, q0y, cop)
+            over[0] = 0
             ok, _, _ = propagate(n, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
                                  e_F, e_Q, sup, F0, q0x, q0y, k, dL, dQ, dirty, pts, Fbuf,
                                  pxb, pyb, qxb, qyb, False, dummy_i, dummy_e, dummy_f, dummy_q,
-                                 margin, tilt, cop)
+                                 margin, tilt, cop, max_load, lim, over)
             if ok:
                 count += 1
             else:
                 mask[x, y] = 0
+                if over[0]:
+                    lbad[x, y] = 1
     return count
 
 
@@ -358,10 +381,11 @@ def add_item(i, boxes, mass, load, moment, robust, e_start, e_cnt, e_dst, e_rect
     dL = np.zeros(cap)
     dQ = np.zeros((cap, 2))
     dirty = np.zeros(cap, dtype=np.bool_)
+    over = np.zeros(1, dtype=np.int64)
     ok, nli, nle = propagate(i, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect, e_F,
                              e_Q, sup, F0, q0x, q0y, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb,
                              qxb, qyb, True, log_items, log_edges, log_F, log_Q, margin, tilt,
-                             cop)
+                             cop, mass, False, over)
     return n_edges + k, ok and self_ok, nli, nle
 
 
