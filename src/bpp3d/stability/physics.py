@@ -670,6 +670,32 @@ class Scene:
         self._state = p.saveState(physicsClientId=cid)
         ck._scene = self
 
+    def top_loads(self, steps: int = 240) -> np.ndarray:
+        """Each base item's load from Bullet: the normal forces of its contacts with the items
+        resting on it (contact normal within 60° of vertical), summed, averaged over ``steps``
+        steps from the pre-settled state, divided by ``g`` and by the kilograms per mass unit
+        — in the bin's mass unit, as ``StackingTree.load`` (section 3.2). The state is
+        restored afterwards."""
+        ck = self.checker
+        if ck._scene is not self:
+            raise RuntimeError("this scene was replaced by a newer one on the same checker")
+        p, cid = ck._client()
+        index = {b: i for i, b in enumerate(self.bodies)}
+        acc = np.zeros(self.n_base)
+        try:
+            for _ in range(int(steps)):
+                p.stepSimulation(physicsClientId=cid)
+                for i, b in enumerate(self.bodies):
+                    for c in p.getContactPoints(bodyA=b, physicsClientId=cid):
+                        # c[2]: the other body; c[7]: the normal on it, pointing at ours;
+                        # c[9]: the normal force. Downward: the other body rests on ours
+                        if c[2] in index and c[7][2] < -0.5:
+                            acc[i] += c[9]
+        finally:
+            p.restoreState(self._state, physicsClientId=cid)
+        unit = ck.density * ck.cell_size ** 3 * ck.gravity
+        return acc / max(1, int(steps)) / unit
+
     def candidate_box(self, cand) -> tuple[np.ndarray, float]:
         """``[x, y, z, a, b, c]`` and mass (NaN: by volume) of a candidate in any accepted form."""
         if isinstance(cand, dict) or (hasattr(cand, "pos") and hasattr(cand, "size")):

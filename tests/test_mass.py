@@ -1,0 +1,229 @@
+"""Per-box mass and load limits (issue 26): the stacking tree's load flow (section 3.2) with
+non-uniform masses and ``max_load``, checked on known scenes and against Bullet."""
+
+import math
+
+import numpy as np
+import pytest
+
+from bpp3d.core.bin import Bin, mass_unit_kg
+from bpp3d.stability.rules import get_rule
+
+RULE = get_rule("stacking_tree")            # the default: tree + whole-bin LP, limits on
+TREE = get_rule("stacking_tree:lp=0")
+NOLIM = get_rule("stacking_tree:load_limits=0")
+
+
+def random_bin(rng, n_items, limits: bool, rule=RULE):
+    """Random feasible packing with densities in [0.5, 2] and (``limits``) a few fragile boxes
+    (``max_load`` 5-60)."""
+    b = Bin()
+    for _ in range(n_items):
+        item = rng.integers(1, 6, 3)
+        m = float(np.prod(item)) * rng.uniform(0.5, 2.0)
+        mask = rule.mask(b, item, mass=m)
+        idx = np.flatnonzero(mask)
+        if not len(idx):
+            continue
+        o, x, y = np.unravel_index(idx[rng.integers(len(idx))], mask.shape)
+        cap = float(rng.uniform(5, 60)) if limits and rng.random() < 0.4 else None
+        b.place(item, o, x, y, mass=m, max_load=cap)
+    return b
+
+
+# -- the Bin ---------------------------------------------------------------------------------
+def test_bin_stores_max_load_and_keeps_it_through_copy_refine_grow():
+    b = Bin()
+    assert not b.limited()
+    p = b.place((2, 2, 2), 0, 0, 0, mass=3.0, max_load=12.0)
+    assert p.max_load == 12.0 and p.to_dict()["max_load"] == 12.0
+    q = b.place((2, 2, 2), 0, 4, 0)
+    assert q.max_load == math.inf and "max_load" not in q.to_dict()  # the default, unchanged
+    assert b.limited() and b.copy().max_load[0] == 12.0
+    assert b.refined(2).max_load[0] == 12.0 * 8 and b.refined(2).mass[0] == 3.0 * 8
+    for i in range(70):  # past the initial capacity of 64
+        b.place((1, 1, 1), 0, 5 + i % 5, (i // 5) % 10)
+    assert b.max_load[0] == 12.0 and np.isinf(b.max_load[1:b.n]).all()
+    with pytest.raises(ValueError, match="max_load"):
+        Bin().place((1, 1, 1), 0, 0, 0, max_load=-1)
+
+
+def test_mass_unit_is_one_cell_at_the_physics_density():
+    assert mass_unit_kg() == pytest.approx(0.2)            # 10 cm cells, 200 kg/m³
+    assert mass_unit_kg(0.01, 500.0) == pytest.approx(5e-4)
+
+
+# -- load limits in the mask -----------------------------------------------------------------
+def test_a_fragile_box_rejects_a_heavy_box_directly_and_through_another():
+    b = Bin()
+    b.place((4, 4, 2), 0, 0, 0, max_load=20)   # fragile carton: 20 units (4 kg at 0.2 kg)
+    assert RULE.feasible(b, (4, 4, 1), 0, 0, 0)            # 16 ≤ 20
+    assert not RULE.feasible(b, (4, 4, 2), 0, 0, 0)        # 32 > 20
+    assert RULE.feasible(b, (4, 4, 2), 0, 0, 0, mass=20)   # a light one (exactly the limit)
+    assert not RULE.mask(b, (4, 4, 2))[0, 0, 0] and RULE.mask(b, (4, 4, 2), mass=19)[0, 0, 0]
+    assert NOLIM.feasible(b, (4, 4, 2), 0, 0, 0)
+    b.place((4, 4, 1), 0, 0, 0)                 # 16 on it, a sturdy box in between
+    # transitively: 4 more reach the fragile box through the middle one (20: ok), 8 do not
+    assert RULE.feasible(b, (2, 2, 1), 0, 1, 1) and not RULE.feasible(b, (2, 2, 2), 0, 1, 1)
+    assert not TREE.feasible(b, (2, 2, 2), 0, 1, 1)
+    assert NOLIM.feasible(b, (2, 2, 2), 0, 1, 1)
+    b.max_load[0] = 24                           # a sturdier carton accepts it
+    assert RULE.feasible(b, (2, 2, 2), 0, 1, 1)
+
+
+def test_the_load_follows_the_lever_split_of_a_bridge():
+    """Plank across two posts, the left one fragile: a box over the left post puts more than
+    the limit on it, the same box over the right post does not (section 3.2, eq. 2-3)."""
+    b = Bin()
+    b.place((2, 4, 3), 0, 0, 0, max_load=20)
+    b.place((2, 4, 3), 0, 6, 0)
+    b.place((8, 4, 1), 0, 0, 0)                  # 32: 16 on each post
+    assert RULE.tree_of(b).load[:2] == pytest.approx([16, 16])
+    # (2, 4, 2), mass 16: at x=0 the group (48) sits at x=3, the left post takes 32
+    assert not RULE.feasible(b, (2, 4, 2), 0, 0, 0)
+    # at x=6 it sits at x=5: the left post takes 16
+    assert RULE.feasible(b, (2, 4, 2), 0, 6, 0)
+    m = RULE.mask(b, (2, 4, 2))
+    assert not m[0, 0, 0] and m[0, 6, 0]
+    assert NOLIM.mask(b, (2, 4, 2))[0, 0, 0]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_mask_accepts_exactly_the_placements_that_keep_every_load_under_its_limit(seed):
+    """Oracle: place the item at each LP the unlimited rule accepts; the limited rule accepts
+    it iff the tree's committed loads stay within every ``max_load``. Also mask = feasible."""
+    rng = np.random.default_rng(seed)
+    b = random_bin(rng, 25, limits=True)
+    assert (RULE.tree_of(b).load[:b.n] <= b.max_load[:b.n] * (1 + 1e-9) + 1e-12).all()
+    for _ in range(3):
+        item = rng.integers(1, 6, 3)
+        mass = float(np.prod(item)) * rng.uniform(0.5, 2.0)
+        m = RULE.mask(b, item, mass=mass)
+        m0 = NOLIM.mask(b, item, mass=mass)
+        assert not (m & ~m0).any()
+        for o, x, y in np.argwhere(m0):
+            if item[0] == item[1] and o == 1:
+                continue
+            c = b.copy()
+            c.place(item, o, x, y, mass=mass)
+            ok = bool((c.tree.load[:b.n] <= c.max_load[:b.n] * (1 + 1e-9) + 1e-12).all())
+            assert bool(m[o, x, y]) == ok, (o, x, y)
+            assert RULE.feasible(b, item, o, x, y, mass=mass) == ok
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_no_limits_no_change(seed):
+    """With every max_load = inf the option changes nothing (the default behaviour)."""
+    rng = np.random.default_rng(100 + seed)
+    b = random_bin(rng, 25, limits=False)
+    for _ in range(3):
+        item = rng.integers(1, 6, 3)
+        assert (RULE.mask(b, item) == NOLIM.mask(b, item)).all()
+
+
+def test_lp_rescue_does_not_override_a_load_limit():
+    """An LP the tree rejects for tipping and the whole-bin LP rescues is still rejected when
+    the tree's load flow overloads a fragile box: the equilibrium LP knows no limits."""
+    rng = np.random.default_rng(7)
+    found = 0
+    for _ in range(60):
+        b = random_bin(rng, 20, limits=False)
+        item = rng.integers(1, 6, 3)
+        rescued = RULE.mask(b, item) & ~TREE.mask(b, item)
+        for o, x, y in np.argwhere(rescued)[:3]:
+            c = b.copy()
+            c.place(item, o, x, y)
+            i = int(np.argmax(c.tree.load[:b.n] - b.tree.load[:b.n]))  # a box under it
+            lim = b.copy()
+            lim.max_load[i] = 0.99 * c.tree.load[i]   # just under what it would carry
+            assert not RULE.feasible(lim, item, o, x, y) and not RULE.mask(lim, item)[o, x, y]
+            lim.max_load[i] = 1.01 * c.tree.load[i]
+            assert RULE.feasible(lim, item, o, x, y)
+            found += 1
+        if found >= 3:
+            break
+    assert found >= 1
+
+
+def test_non_uniform_masses_drive_the_tree():
+    """The tree weighs each box by its stored mass: a heavy top on a light overhanging plank
+    tips it, a heavy plank holds a top that tips a light one."""
+    def scene(plank_mass):
+        b = Bin()
+        b.place((4, 4, 2), 0, 0, 0)                      # post, x in [0, 4]
+        b.place((5, 4, 1), 0, 1, 0, mass=plank_mass)     # plank x in [1, 6], centroid 3.5
+        return b
+
+    for rule in (TREE, RULE):
+        assert rule.feasible(scene(20), (1, 4, 1), 0, 5, 0)              # uniform: stands
+        assert not rule.feasible(scene(20), (1, 4, 1), 0, 5, 0, mass=40)  # heavy top: tips
+        assert not rule.feasible(scene(8), (1, 4, 1), 0, 5, 0)           # light plank: tips
+        assert not rule.feasible(scene(20), (1, 4, 3), 0, 5, 0)           # uniform: tips
+        assert rule.feasible(scene(100), (1, 4, 3), 0, 5, 0)              # dense plank: stands
+
+
+# -- against Bullet --------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def ck():
+    pytest.importorskip("pybullet")
+    from bpp3d.stability.physics import PhysicsChecker
+
+    with PhysicsChecker() as c:
+        yield c
+
+
+# (top item, its mass, the plank's mass, stable?): see test_non_uniform_masses_drive_the_tree
+VERDICTS = [((1, 4, 1), 4, 20, True), ((1, 4, 1), 40, 20, False), ((1, 4, 1), 8, 20, False),
+            ((1, 4, 1), 4, 8, False), ((1, 4, 3), 12, 20, False), ((1, 4, 3), 12, 100, True)]
+
+
+@pytest.mark.parametrize("top,m_top,m_plank,stable", VERDICTS)
+def test_mass_changes_the_verdict_and_bullet_agrees(ck, top, m_top, m_plank, stable):
+    b = Bin()
+    b.place((4, 4, 2), 0, 0, 0)
+    b.place((5, 4, 1), 0, 1, 0, mass=m_plank)
+    assert TREE.feasible(b, top, 0, 5, 0, mass=m_top) == stable
+    assert RULE.feasible(b, top, 0, 5, 0, mass=m_top) == stable
+    sc = ck.scene(b)
+    assert sc.base_label.stable
+    assert sc.label((np.array(top), 0, 5, 0), mass=m_top).stable == stable
+    # the same placement as a whole sequence from the Bin: its stored masses reach Bullet
+    c = b.copy()
+    c.place(top, 0, 5, 0, mass=m_top)
+    assert ck.check(c).stable == stable
+
+
+def _loads(ck, places):
+    b = Bin()
+    for item, x, y, kw in places:
+        b.place(item, 0, x, y, **kw)
+    sc = ck.scene(b)
+    assert sc.base_label.stable
+    return RULE.tree_of(b).load[:b.n].copy(), sc.top_loads()
+
+
+def test_tree_loads_match_bullet_contact_forces_on_determinate_stacks(ck):
+    # two boxes of different densities side by side on a bridge box
+    tree, bullet = _loads(ck, [((6, 4, 1), 0, 0, {}), ((3, 4, 2), 0, 0, {"mass": 30}),
+                               ((3, 4, 2), 3, 0, {"mass": 6})])
+    assert tree == pytest.approx([36, 0, 0]) and bullet == pytest.approx(tree, abs=0.36)
+    # a tower: the bottom box carries both above it
+    tree, bullet = _loads(ck, [((4, 4, 2), 0, 0, {}), ((4, 4, 1), 0, 0, {"mass": 5}),
+                               ((2, 2, 2), 1, 1, {"mass": 30})])
+    assert tree == pytest.approx([35, 30, 0]) and bullet == pytest.approx(tree, abs=0.35)
+
+
+@pytest.mark.parametrize("m_top,x_top", [(60, 5), (5, 1)])
+def test_tree_loads_match_bullet_on_a_bridge_within_its_indeterminacy(ck, m_top, x_top):
+    """Plank on two posts with a box on it: the posts' total load is determinate and matches
+    to 1%; the split between them is statically indeterminate (any pressure over the two
+    contact patches balances), the tree takes the lever rule at the patch centres and Bullet
+    its solver's choice, which moves by up to 8% of the load with the order the posts were
+    added in (docs/results/physics.md): within 10% of the plank's group mass."""
+    tree, bullet = _loads(ck, [((2, 4, 3), 0, 0, {}), ((2, 4, 3), 0 + 6, 0, {}),
+                               ((8, 4, 1), 0, 0, {}), ((2, 4, 2), x_top, 0, {"mass": m_top})])
+    G = 32 + m_top
+    assert tree[0] + tree[1] == pytest.approx(G)
+    assert bullet[0] + bullet[1] == pytest.approx(G, rel=0.01)
+    assert bullet[2] == pytest.approx(m_top, rel=0.01)
+    assert bullet[:2] == pytest.approx(tree[:2], abs=0.1 * G)
