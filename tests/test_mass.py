@@ -227,3 +227,38 @@ def test_tree_loads_match_bullet_on_a_bridge_within_its_indeterminacy(ck, m_top,
     assert bullet[0] + bullet[1] == pytest.approx(G, rel=0.01)
     assert bullet[2] == pytest.approx(m_top, rel=0.01)
     assert bullet[:2] == pytest.approx(tree[:2], abs=0.1 * G)
+
+
+# -- item densities ----------------------------------------------------------------------------
+def test_density_draws_and_the_env_weighs_with_them():
+    from bpp3d.core.items import Density
+    from bpp3d.env.env import OnlineBPPEnv
+
+    rng = np.random.default_rng(0)
+    m = Density(0.5, 2.0).masses([10.0, 20.0, 30.0], rng)
+    assert ((m >= [5, 10, 15]) & (m <= [20, 40, 60])).all()
+    state = np.random.default_rng(0).bit_generator.state
+    r2 = np.random.default_rng(0)
+    assert Density.of(2.0).masses([3.0], r2).tolist() == [6.0]
+    assert r2.bit_generator.state == state  # a constant density draws nothing
+    with pytest.raises(ValueError):
+        Density(2.0, 1.0)
+    env = OnlineBPPEnv(density=(0.5, 2.0))
+    obs, _ = env.reset(seed=3)
+    s = env.state
+    ratio = s.masses / s.volumes
+    assert ((ratio >= 0.5) & (ratio <= 2.0)).all() and ratio.std() > 0.1
+    for i in range(4):
+        o, x, y = np.argwhere(obs["mask"])[0]
+        assert (obs["mask"] == RULE.mask(s.bin, s.sequence[i], mass=s.masses[i])).all()
+        obs, *_ = env.step((o, x, y))
+    assert s.bin.mass[:4] == pytest.approx(s.masses[:4])
+    assert s.bin.volume[:4] == pytest.approx(s.volumes[:4])  # the reward stays by volume
+    # no density: the same sequences as before (no extra draws), masses = volumes
+    plain, uni = OnlineBPPEnv(), OnlineBPPEnv(density=1.0)
+    plain.reset(seed=5)
+    uni.reset(seed=5)
+    assert plain.state.masses is None and (plain.state.sequence == uni.state.sequence).all()
+    assert plain.state.mass(0) == uni.state.mass(0) == plain.state.volumes[0]
+    env.reset(options={"sequence": [[2, 2, 2], [1, 1, 1]], "masses": [80.0, 1.0]})
+    assert env.state.mass(0) == 80.0

@@ -243,7 +243,7 @@ class ReorderBPH(Policy):
                 mask = obs["mask"]
             else:  # the env's own rule and mass, so the env agrees after reorder(j)
                 st = env.state
-                mask = env.rule.mask(st.bin, items[j], mass=float(st.volumes[st.index + j]))
+                mask = env.rule.mask(st.bin, items[j], mass=st.mass(st.index + j))
             if not mask.any():
                 continue
             o = {"heightmap": obs["heightmap"], "boxes": items[j:j + 1], "mask": mask}

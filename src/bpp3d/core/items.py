@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "Density",
     "ITEM_SETS",
     "NONUNIT_SIDES_FRAC",
     "ItemSetSpec",
@@ -61,6 +62,39 @@ NONUNIT_SIDES_FRAC: np.ndarray = np.arange(2, 11, dtype=np.float64) / 20.0
 
 #: Relative tolerance of :func:`to_grid` (absorbs float error on exact multiples).
 _GRID_RTOL = 1e-9
+
+
+@dataclass(frozen=True)
+class Density:
+    """Item densities drawn uniformly from ``[lo, hi]``, relative to the reference density
+    (1.0: mass = true volume in cells, the project's uniform default; the mass unit is one
+    cell of the reference density, :func:`bpp3d.core.bin.mass_unit_kg`). Per-box masses feed
+    the stacking tree's load flow (section 3.2) and the physics reference."""
+
+    lo: float = 1.0
+    hi: float = 1.0
+
+    def __post_init__(self):
+        if not 0 < self.lo <= self.hi < float("inf"):
+            raise ValueError(f"density range must be 0 < lo ≤ hi, got [{self.lo}, {self.hi}]")
+
+    @classmethod
+    def of(cls, spec) -> "Density | None":
+        """``None`` (uniform, no draws), a number (constant) or a pair ``(lo, hi)``."""
+        if spec is None or isinstance(spec, Density):
+            return spec
+        if isinstance(spec, (int, float)):
+            return cls(float(spec), float(spec))
+        lo, hi = (float(v) for v in spec)
+        return cls(lo, hi)
+
+    def masses(self, volumes, rng: np.random.Generator) -> np.ndarray:
+        """Masses of items of these true ``volumes``: one density draw per item (none when
+        ``lo == hi``, so a constant density leaves ``rng`` untouched)."""
+        v = np.asarray(volumes, dtype=np.float64)
+        if self.lo == self.hi:
+            return v * self.lo
+        return v * rng.uniform(self.lo, self.hi, v.shape)
 
 
 def get_spec(name: str) -> ItemSetSpec:

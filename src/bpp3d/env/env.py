@@ -50,7 +50,11 @@ class OnlineBPPEnv(gym.Env):
     ``cut2``, a file, or a :class:`~bpp3d.core.datasets.SequenceSet`), ``item_set`` ("125",
     "64"), ``nonunit`` sizes, ``lookahead`` k, ``stability`` rule, ``reward_alpha`` and
     ``reward_beta`` (the collision-free term, arm entering from side ``entrance``),
-    ``action_space`` ("multidiscrete" or "flat", see the module docstring).
+    ``action_space`` ("multidiscrete" or "flat", see the module docstring), ``density``
+    (``None``: uniform, mass = true volume; a number or a range ``(lo, hi)`` each item's
+    density is drawn from, relative to the reference: its mass weighs in the stacking tree,
+    section 3.2; :class:`~bpp3d.core.items.Density`). ``reset(options={"masses": ...})``
+    gives the masses of a given sequence.
 
     Drift: with probability ``drift_prob`` a box lands up to ``±drift_cm`` (cm on the bin's
     x side taken as 1 m, so ``drift_cm · L / 100`` cells) off its LP in x and y, rounded to
@@ -70,7 +74,8 @@ class OnlineBPPEnv(gym.Env):
                  entrance: str = "+x", safe_lps: str = "feasible", nonunit: bool = False,
                  render_mode: str | None = None, resolution: int | None = None,
                  item_set: str = "125", action_space: str = "multidiscrete",
-                 drift_cm: float = 0.0, drift_prob: float = 0.0, corrections: int = 3):
+                 drift_cm: float = 0.0, drift_prob: float = 0.0, corrections: int = 3,
+                 density=None):
         if resolution is not None:
             bin_size = (resolution, resolution, resolution)
         self.L, self.W, self.H = check_bin_size(bin_size)
@@ -84,7 +89,8 @@ class OnlineBPPEnv(gym.Env):
         self.drift = DriftModel(drift_cm, drift_prob, corrections)
         self.rule = get_rule(stability)
         self.reward_fn = PackingReward(reward_alpha, reward_beta, entrance, safe_lps)
-        self.generator = SequenceGenerator(sequences, (self.L, self.W, self.H), nonunit, item_set)
+        self.generator = SequenceGenerator(sequences, (self.L, self.W, self.H), nonunit, item_set,
+                                           density=density)
         self.render_mode = render_mode
         side = max(self.L, self.W, self.H)
         self.observation_space = spaces.Dict({
@@ -106,7 +112,7 @@ class OnlineBPPEnv(gym.Env):
             return 0
         t0 = time.perf_counter()
         self.rule.mask(s.bin, s.sequence[s.index], s.mask, self._z,
-                       mass=float(s.volumes[s.index]))  # uniform density: mass = true volume
+                       mass=s.mass(s.index))  # uniform density: mass = true volume
         self.mask_ms = (time.perf_counter() - t0) * 1e3
         return int(s.mask.any())
 
@@ -155,8 +161,14 @@ class OnlineBPPEnv(gym.Env):
             seq, vol = sequence_with_volumes(options["seqset"], int(options.get("index", 0)))
         else:
             seq, vol = self.generator(self.np_random)
+        if "masses" in options:
+            mass = np.asarray(options["masses"], dtype=np.float64).reshape(-1).copy()
+            if len(mass) != len(seq) or not (mass > 0).all():
+                raise ValueError("options['masses'] needs one positive mass per item")
+        else:  # drawn after the sequence: without a density the env draws as before
+            mass = self.generator.masses(self.np_random, vol)
         self.state = State(Bin(self.L, self.W, self.H), seq, vol, 0,
-                           np.zeros((2, self.L, self.W), dtype=np.uint8), self.k)
+                           np.zeros((2, self.L, self.W), dtype=np.uint8), self.k, mass)
         self._update_mask()
         return self._obs(), self._info()
 
@@ -173,7 +185,8 @@ class OnlineBPPEnv(gym.Env):
         fa, fb, _ = oriented(item, o)
         # where the box lands: the current mask (this item, this bin) says which landings stand
         land = self.drift.land(self.np_random, s.mask[o], x, y, fa, fb)
-        s.bin.place(item, o, land.x, land.y, volume=vol)
+        s.bin.place(item, o, land.x, land.y, volume=vol,
+                    mass=None if s.masses is None else s.mass(s.index))
         s.index += 1
         terminated = not self._update_mask()
         reward = self.reward_fn(vol, s.bin.heightmap, self.H, s.mask)
@@ -193,6 +206,8 @@ class OnlineBPPEnv(gym.Env):
             a, b = s.index, s.index + j
             s.sequence[[a, b]] = s.sequence[[b, a]]
             s.volumes[[a, b]] = s.volumes[[b, a]]
+            if s.masses is not None:
+                s.masses[[a, b]] = s.masses[[b, a]]
             self._update_mask()
         return self._obs()
 

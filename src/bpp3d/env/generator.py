@@ -20,9 +20,13 @@ class SequenceGenerator:
     nonunit: bool = False
     item_set: str = "125"
     sample: bool = True  # for a fixed set: sample a sequence (True) or go through in order
+    density: object = None  # None (uniform), a number or (lo, hi): see core.items.Density
 
     def __post_init__(self):
         from bpp3d.core import datasets
+        from bpp3d.core.items import Density
+
+        self.density = Density.of(self.density)
 
         self._set = None
         self._next = 0
@@ -56,6 +60,11 @@ class SequenceGenerator:
                 i = self._next % len(s)
                 self._next += 1
         return sequence_with_volumes(s, i)
+
+
+    def masses(self, rng: np.random.Generator, volumes: np.ndarray) -> np.ndarray | None:
+        """Per-item masses for a drawn sequence (``None``: uniform density, no draws)."""
+        return None if self.density is None else self.density.masses(volumes, rng)
 
 
 def sequence_with_volumes(seqset, i: int) -> tuple[np.ndarray, np.ndarray]:

@@ -21,6 +21,11 @@ class State:
     index: int                    # index of the current item
     mask: np.ndarray              # (2, L, W) uint8 mask of the current item
     lookahead: int
+    masses: np.ndarray | None = None  # (n,) mass per item; None: uniform density (= volumes)
+
+    def mass(self, i: int) -> float:
+        """Item ``i``'s mass: its drawn mass, or its true volume (uniform density)."""
+        return float((self.volumes if self.masses is None else self.masses)[i])
 
     @property
     def done(self) -> bool:
