@@ -262,3 +262,37 @@ def test_density_draws_and_the_env_weighs_with_them():
     assert plain.state.mass(0) == uni.state.mass(0) == plain.state.volumes[0]
     env.reset(options={"sequence": [[2, 2, 2], [1, 1, 1]], "masses": [80.0, 1.0]})
     assert env.state.mass(0) == 80.0
+
+
+# -- pallet limits ---------------------------------------------------------------------------
+def test_pallet_max_weight_and_height():
+    b = Bin()
+    b.place((5, 5, 2), 0, 0, 0, mass=50)
+    r = get_rule("stacking_tree:max_weight=70")
+    assert r.mask(b, (2, 2, 2), mass=20).any() and not r.mask(b, (2, 2, 2), mass=21).any()
+    assert r.feasible(b, (2, 2, 2), 0, 6, 6, mass=20)
+    assert not r.feasible(b, (2, 2, 2), 0, 6, 6, mass=21)
+    h = get_rule("stacking_tree:max_height=4")
+    m = h.mask(b, (2, 2, 2))
+    assert m[0, 0, 0] and m[0, 6, 6]                   # tops at 4 and 2
+    assert not h.mask(b, (2, 2, 3))[0, 0, 0] and h.mask(b, (2, 2, 3))[0, 6, 6]
+    assert not h.feasible(b, (2, 2, 3), 0, 0, 0) and h.feasible(b, (2, 2, 3), 0, 6, 6)
+    assert (get_rule("stacking_tree:max_height=10").mask(b, (2, 2, 3))
+            == RULE.mask(b, (2, 2, 3))).all()
+
+
+def test_pallet_centre_of_mass_rectangle():
+    b = Bin()
+    b.place((4, 5, 2), 0, 0, 0, mass=40)                # centre x = 2; floor free at y ≥ 5
+    r = get_rule("stacking_tree:com_x0=3,com_x1=7")
+    m = r.mask(b, (2, 2, 2), mass=40)
+    # the pallet's centre x = (40·2 + 40·(x + 1)) / 80 ∈ [3, 7]  ⇔  x ≥ 3
+    assert m[0, 3, 5] and not m[0, 2, 5] and m[0, 8, 5]
+    assert (m == (RULE.mask(b, (2, 2, 2), mass=40) * (np.arange(10) >= 3)[None, :, None])).all()
+    assert r.feasible(b, (2, 2, 2), 0, 3, 5, mass=40)
+    assert not r.feasible(b, (2, 2, 2), 0, 2, 5, mass=40)
+    # a light item cannot pull the centre across: nowhere feasible
+    assert not r.mask(b, (1, 1, 1), mass=1).any()
+    assert not r.mask(b, (1, 1, 1), mass=1.0)[0, 9, 9]
+    with pytest.raises(ValueError, match="pallet"):
+        get_rule("stacking_tree:com_x0=5,com_x1=4")

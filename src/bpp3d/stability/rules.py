@@ -140,11 +140,19 @@ class StackingTreeRule(KernelRule):
     Loads are in the bin's mass unit (:func:`bpp3d.core.bin.mass_unit_kg`). Costs nothing
     while every packed box has ``max_load = inf`` (the default); with limits the robust-item
     shortcut is off (a robust box cannot tip, but it can be crushed).
+
+    Pallet limits (:class:`PalletLimits`, off by default): ``max_weight`` (the bin's total
+    mass with the new item, mass units), ``max_height`` (cells: the new item's top at most
+    this, a stack height below ``H``) and ``com_x0``/``com_x1``/``com_y0``/``com_y1`` (cells:
+    the whole pallet's XY centre of mass, the new item included, inside that rectangle).
     """
 
     def __init__(self, mass_coef: float = 1.0, margin: float = TREE_MARGIN,
                  tilt_deg: float = 0.0, cop: bool = True, lp: int = 2, mu: float = 0.0,
-                 drift: float = 0.0, load_limits: bool = True):
+                 drift: float = 0.0, load_limits: bool = True,
+                 max_weight: float = math.inf, max_height: float = math.inf,
+                 com_x0: float = -math.inf, com_x1: float = math.inf,
+                 com_y0: float = -math.inf, com_y1: float = math.inf):
         if margin < 0:
             raise ValueError(f"margin must be ≥ 0, got {margin}")
         if not 0 <= tilt_deg < 45:
@@ -170,6 +178,8 @@ class StackingTreeRule(KernelRule):
         self.mu = float(mu)
         self.drift = float(drift)
         self.load_limits = bool(load_limits)
+        self.pallet = PalletLimits(float(max_weight), float(max_height),
+                                   (float(com_x0), float(com_y0), float(com_x1), float(com_y1)))
 
     def drift_lattice(self) -> tuple[int, int]:
         """``(k, J)``: offsets of ``j/k`` cell for integers ``|j| ≤ J`` (see the class)."""
@@ -259,6 +269,8 @@ class StackingTreeRule(KernelRule):
                 out[1] = out[0]
         if self.drift > 0:
             self._drift_filter(bin, item, out, z_out, m)
+        if self.pallet.active:
+            self.pallet.filter(bin, item, out, z_out, m)
         if only is not None:  # (a square item's orientations share one pass)
             out &= only.astype(out.dtype)
         return out
@@ -271,6 +283,15 @@ class StackingTreeRule(KernelRule):
 
         if not super().feasible(bin, item, o, x, y):
             return False
+        if self.pallet.active:
+            a, b, _ = oriented(item, o)
+            one = np.zeros((2, bin.L, bin.W), dtype=np.uint8)
+            one[o, x, y] = 1
+            z1 = np.full((2, bin.L, bin.W), bin.z_at(x, y, a, b), dtype=np.int32)
+            m1 = float(np.prod(oriented(item, o))) if mass is None else float(mass)
+            self.pallet.filter(bin, item, one, z1, m1 * self.mass_coef, orientations=(o,))
+            if not one[o, x, y]:
+                return False
         if self.drift > 0:
             return bool(self.mask(bin, item, mass=mass)[o, x, y])
         a, b, h = oriented(item, o)
@@ -299,6 +320,53 @@ class StackingTreeRule(KernelRule):
             return equilibrium_exists(bin, t, item, o, x, y, m * self.mass_coef, self.margin,
                                       tilt=self.tilt)
         return bool(one[x, y])
+
+
+@dataclass(frozen=True)
+class PalletLimits:
+    """Whole-pallet limits of the ``stacking_tree`` rule (its class docstring): total mass,
+    stack height and the pallet's XY centre of mass (rectangle ``(x0, y0, x1, y1)``, cells).
+    Each placement is checked with the new item on the pallet; ``inf`` bounds are off."""
+
+    max_weight: float = math.inf
+    max_height: float = math.inf
+    com: tuple[float, float, float, float] = (-math.inf, -math.inf, math.inf, math.inf)
+
+    def __post_init__(self):
+        x0, y0, x1, y1 = self.com
+        if not (self.max_weight > 0 and self.max_height > 0 and x0 <= x1 and y0 <= y1):
+            raise ValueError(f"bad pallet limits: max_weight {self.max_weight}, max_height "
+                             f"{self.max_height}, centre-of-mass box {self.com}")
+
+    @property
+    def active(self) -> bool:
+        return (math.isfinite(self.max_weight) or math.isfinite(self.max_height)
+                or any(math.isfinite(v) for v in self.com))
+
+    def filter(self, bin: Bin, item, out: np.ndarray, z_out: np.ndarray, mass: float,
+               orientations=(0, 1)) -> None:
+        """Clear, in place, the LPs of ``out`` (with resting heights ``z_out``) that break a
+        limit when the item (mass ``mass``) goes there."""
+        n = bin.n
+        M = float(bin.mass[:n].sum()) + mass
+        if M > self.max_weight * (1 + 1e-12):
+            out[...] = 0
+            return
+        l, w, h = int(item[0]), int(item[1]), int(item[2])
+        bx = bin.boxes[:n]
+        sx = float(bin.mass[:n] @ (bx[:, 0] + 0.5 * bx[:, 3]))
+        sy = float(bin.mass[:n] @ (bx[:, 1] + 0.5 * bx[:, 4]))
+        x0, y0, x1, y1 = self.com
+        for o in orientations:
+            a, b = (l, w) if o == 0 else (w, l)
+            if math.isfinite(self.max_height):
+                out[o] &= (z_out[o] + h <= self.max_height + 1e-9).astype(out.dtype)
+            if any(math.isfinite(v) for v in self.com):
+                gx = (sx + mass * (np.arange(bin.L) + 0.5 * a)) / M
+                gy = (sy + mass * (np.arange(bin.W) + 0.5 * b)) / M
+                okx = (gx >= x0 - 1e-9) & (gx <= x1 + 1e-9)
+                oky = (gy >= y0 - 1e-9) & (gy <= y1 + 1e-9)
+                out[o] &= (okx[:, None] & oky[None, :]).astype(out.dtype)
 
 
 # ``tree_mask_one``'s load-violation output when there are no limits (it is never written)
