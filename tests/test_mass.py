@@ -44,6 +44,16 @@ def test_bin_stores_max_load_and_keeps_it_through_copy_refine_grow():
     for i in range(70):  # past the initial capacity of 64
         b.place((1, 1, 1), 0, 5 + i % 5, (i // 5) % 10)
     assert b.max_load[0] == 12.0 and np.isinf(b.max_load[1:b.n]).all()
+    assert b.n_limited == 1 and b.copy().limited() and b.refined(2).limited()
+    b.set_max_load(1, 5.0)
+    assert b.n_limited == 2
+    b.set_max_load(0, math.inf)
+    b.set_max_load(1, math.inf)
+    assert not b.limited()
+    c = Bin()
+    c.place((1, 1, 1), 0, 0, 0, max_load=1.0)
+    c.undo()
+    assert not c.limited()
     with pytest.raises(ValueError, match="max_load"):
         Bin().place((1, 1, 1), 0, 0, 0, max_load=-1)
 
@@ -67,7 +77,7 @@ def test_a_fragile_box_rejects_a_heavy_box_directly_and_through_another():
     assert RULE.feasible(b, (2, 2, 1), 0, 1, 1) and not RULE.feasible(b, (2, 2, 2), 0, 1, 1)
     assert not TREE.feasible(b, (2, 2, 2), 0, 1, 1)
     assert NOLIM.feasible(b, (2, 2, 2), 0, 1, 1)
-    b.max_load[0] = 24                           # a sturdier carton accepts it
+    b.set_max_load(0, 24)                        # a sturdier carton accepts it
     assert RULE.feasible(b, (2, 2, 2), 0, 1, 1)
 
 
@@ -135,9 +145,9 @@ def test_lp_rescue_does_not_override_a_load_limit():
             c.place(item, o, x, y)
             i = int(np.argmax(c.tree.load[:b.n] - b.tree.load[:b.n]))  # a box under it
             lim = b.copy()
-            lim.max_load[i] = 0.99 * c.tree.load[i]   # just under what it would carry
+            lim.set_max_load(i, 0.99 * c.tree.load[i])   # just under what it would carry
             assert not RULE.feasible(lim, item, o, x, y) and not RULE.mask(lim, item)[o, x, y]
-            lim.max_load[i] = 1.01 * c.tree.load[i]
+            lim.set_max_load(i, 1.01 * c.tree.load[i])
             assert RULE.feasible(lim, item, o, x, y)
             found += 1
         if found >= 3:

@@ -75,7 +75,7 @@ class Bin:
     """
 
     __slots__ = ("L", "W", "H", "heightmap", "boxes", "orient", "items", "mass", "volume",
-                 "max_load", "n", "packed_volume", "_undo", "tree")
+                 "max_load", "n_limited", "n", "packed_volume", "_undo", "tree")
 
     def __init__(self, L: int = 10, W: int = 10, H: int = 10):
         self.L, self.W, self.H = check_bin_size((L, W, H))
@@ -87,6 +87,7 @@ class Bin:
         self.mass = np.zeros(cap, dtype=np.float64)
         self.volume = np.zeros(cap, dtype=np.float64)
         self.max_load = np.full(cap, np.inf)
+        self.n_limited = 0  # packed boxes with a finite max_load (rules skip limits at 0)
         self.n = 0
         self.packed_volume = 0.0
         self._undo: list[np.ndarray] = []
@@ -123,8 +124,16 @@ class Bin:
                          float(self.mass[i]), float(self.max_load[i]))
 
     def limited(self) -> bool:
-        """Whether any packed box has a finite ``max_load``."""
-        return bool(np.isfinite(self.max_load[:self.n]).any())
+        """Whether any packed box has a finite ``max_load`` (set it by ``place`` or
+        :meth:`set_max_load`, which keep this count)."""
+        return self.n_limited > 0
+
+    def set_max_load(self, i: int, max_load: float) -> None:
+        """Change packed box ``i``'s load limit (``inf``: none)."""
+        if not 0 <= i < self.n or not max_load >= 0:
+            raise ValueError(f"no box {i}, or max_load {max_load} < 0")
+        self.n_limited += math.isfinite(max_load) - bool(np.isfinite(self.max_load[i]))
+        self.max_load[i] = float(max_load)
 
     # -- updates -----------------------------------------------------------------------
     def _grow(self) -> None:
@@ -170,6 +179,7 @@ class Bin:
         self.mass[i] = m
         self.volume[i] = vol
         self.max_load[i] = cap_load
+        self.n_limited += math.isfinite(cap_load)
         self._undo.append(patch.copy())
         patch[...] = z + h
         self.n += 1
@@ -188,6 +198,8 @@ class Bin:
         x, y, _, a, b, _ = (int(v) for v in self.boxes[i])
         self.heightmap[x:x + a, y:y + b] = self._undo.pop()
         self.packed_volume -= float(self.volume[i])
+        if self.max_load[i] != math.inf:
+            self.n_limited -= 1
         if self.tree is not None:
             self.tree.undo()
         if self.n == 0:
@@ -204,6 +216,7 @@ class Bin:
         c.mass = self.mass.copy()
         c.volume = self.volume.copy()
         c.max_load = self.max_load.copy()
+        c.n_limited = self.n_limited
         c.n = self.n
         c.packed_volume = self.packed_volume
         c._undo = list(self._undo)  # patches are never mutated, sharing them is safe
@@ -225,6 +238,7 @@ class Bin:
         c.mass[:n] = self.mass[:n] * k ** 3
         c.volume[:n] = self.volume[:n] * k ** 3
         c.max_load[:n] = self.max_load[:n] * k ** 3
+        c.n_limited = self.n_limited
         c.n = n
         c.packed_volume = self.packed_volume * k ** 3
         return c
@@ -232,6 +246,7 @@ class Bin:
     def reset(self) -> None:  # (max_load rows past n are rewritten by place)
         self.heightmap[:] = 0
         self.n = 0
+        self.n_limited = 0
         self.packed_volume = 0.0
         self._undo.clear()
         self.tree = None

@@ -180,6 +180,7 @@ class StackingTreeRule(KernelRule):
         self.load_limits = bool(load_limits)
         self.pallet = PalletLimits(float(max_weight), float(max_height),
                                    (float(com_x0), float(com_y0), float(com_x1), float(com_y1)))
+        self._pallet_on = self.pallet.active
 
     def drift_lattice(self) -> tuple[int, int]:
         """``(k, J)``: offsets of ``j/k`` cell for integers ``|j| ≤ J`` (see the class)."""
@@ -269,7 +270,7 @@ class StackingTreeRule(KernelRule):
                 out[1] = out[0]
         if self.drift > 0:
             self._drift_filter(bin, item, out, z_out, m)
-        if self.pallet.active:
+        if self._pallet_on:
             self.pallet.filter(bin, item, out, z_out, m)
         if only is not None:  # (a square item's orientations share one pass)
             out &= only.astype(out.dtype)
@@ -283,7 +284,7 @@ class StackingTreeRule(KernelRule):
 
         if not super().feasible(bin, item, o, x, y):
             return False
-        if self.pallet.active:
+        if self._pallet_on:
             a, b, _ = oriented(item, o)
             one = np.zeros((2, bin.L, bin.W), dtype=np.uint8)
             one[o, x, y] = 1
