@@ -19,6 +19,12 @@ first item whose loaded centroid leaves its hull. Items not under ``n`` are not 
 An item is *robust* when the hull of its contact covers its whole footprint and its supports
 are robust (or it is on the floor): no load put on it can tip it or anything beneath it, so
 the mask skips the tree for LPs resting only on robust items.
+
+Masses are the bin's per-box ``Bin.mass`` (uniform density by default). ``L_i`` is the load
+box ``i`` carries on its top; with load limits (``lim``, the rule's ``load_limits``) an LP is
+also rejected when the flow would raise some ``L_i`` past ``Bin.max_load[i]`` — the walk then
+goes on past a tipping item, so that a tipped LP the equilibrium LP may rescue has had its
+loads checked too. Robust items are not skipped then: a box that cannot tip can be crushed.
 """
 
 from __future__ import annotations
