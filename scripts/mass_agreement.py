@@ -31,7 +31,7 @@ def run(density, samples: int, seed: int, per_state: int = 6) -> dict:
     none = get_rule("none")
     rng = np.random.default_rng(seed)
     labels, verdicts = [], {n: [] for n in RULES}
-    load_err, load_G = [], []
+    load_err, load_G, load_det = [], [], []
     t0 = time.time()
     i = 0
     with PhysicsChecker() as ck:
@@ -59,12 +59,15 @@ def run(density, samples: int, seed: int, per_state: int = 6) -> dict:
             sc = ck.scene(b)
             if not sc.base_label.stable:
                 continue
-            tree = rules["stacking_tree"].tree_of(b).load[:b.n]
+            t = rules["stacking_tree"].tree_of(b)
+            tree = t.load[:b.n]
             bullet = sc.top_loads()
+            det = _determinate(t, b.n)
             for j in range(b.n):
                 if tree[j] > 0 or bullet[j] > 0:
                     load_err.append(abs(bullet[j] - tree[j]))
                     load_G.append(max(tree[j], bullet[j]))
+                    load_det.append(det[j])
             masks = {n: r.mask(b.copy(), item, mass=mass) for n, r in rules.items()}
             for k in rng.permutation(len(cand))[:per_state]:
                 o, x, y = cand[k]
@@ -82,11 +85,29 @@ def run(density, samples: int, seed: int, per_state: int = 6) -> dict:
                            "false_stable": int((v & ~lab).sum()),
                            "false_unstable": int((~v & lab).sum())}
     rel = np.array(load_err) / np.maximum(np.array(load_G), 1e-9)
-    out["loads"] = {"boxes": int(len(rel)), "rel_err_median": float(np.median(rel)),
-                    "rel_err_p90": float(np.percentile(rel, 90)),
-                    "within_10pct": float((rel <= 0.10).mean()),
-                    "abs_err_median": float(np.median(load_err))}
+    det = np.array(load_det, dtype=bool)
+    out["loads"] = {}
+    for key, sel in (("all", np.ones(len(rel), bool)), ("determinate", det),
+                     ("indeterminate", ~det)):
+        r = rel[sel]
+        out["loads"][key] = {"boxes": int(len(r))} if not len(r) else {
+            "boxes": int(len(r)), "rel_err_median": float(np.median(r)),
+            "rel_err_p90": float(np.percentile(r, 90)),
+            "within_1pct": float((r <= 0.01).mean()),
+            "within_10pct": float((r <= 0.10).mean())}
     return out
+
+
+def _determinate(tree, n: int) -> np.ndarray:
+    """Per box: whether every box whose weight reaches it (transitively) has one support, so
+    that its load does not depend on how an indeterminate split is resolved."""
+    single = tree.e_cnt[:n] == 1
+    above = [set() for _ in range(n)]
+    for u in range(n - 1, -1, -1):  # supports come before what they support
+        for e in range(int(tree.e_start[u]), int(tree.e_start[u] + tree.e_cnt[u])):
+            d = int(tree.e_dst[e])
+            above[d] |= above[u] | {u}
+    return np.array([all(single[u] for u in above[j]) for j in range(n)], dtype=bool)
 
 
 def main() -> None:
