@@ -1,14 +1,16 @@
 """Physics reference: does a packing stand up in a rigid-body simulator (PyBullet)?
 
 The paper (section 5.3) labels placements with the Bullet simulator. Here every item is a
-dynamic box (mass ∝ volume by default), added in placement order onto a static floor (and
+dynamic box (its own mass — a Bin's ``mass``, a placement's ``"mass"`` — and ∝ volume
+where it has none), added in placement order onto a static floor (and
 optionally four walls); after each addition the scene is stepped for up to ``settle_steps``
 and an item that moved more than ``pos_tol`` cells or tilted more than ``tilt_tol_deg``
 degrees marks that placement as the first unstable one.
 
 - :class:`PhysicsChecker` — ``check(placements)`` for a whole sequence; ``scene(bin)`` builds a
   base state once (pre-settled, snapshot with ``saveState``) and labels many candidate
-  placements on it; ``check_state(bin, extra)`` is the one-candidate shortcut.
+  placements on it; ``check_state(bin, extra)`` is the one-candidate shortcut;
+  ``Scene.top_loads()`` reads each item's load from the contact forces on its top.
 - :func:`validate_placements` / :func:`load_placements_jsonl` — sanity checks for
   ``bpp3d evaluate --save-placements`` files before any physics.
 - :class:`PhysicsRule` — the mask rule ``physics`` (slow: one simulation per feasible LP).
