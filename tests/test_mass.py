@@ -306,3 +306,15 @@ def test_pallet_centre_of_mass_rectangle():
     assert not r.mask(b, (1, 1, 1), mass=1.0)[0, 9, 9]
     with pytest.raises(ValueError, match="pallet"):
         get_rule("stacking_tree:com_x0=5,com_x1=4")
+
+
+def test_load_limits_reach_the_drift_lattice():
+    """With ``drift`` the rule checks the bin refined k×: limits scale with the masses."""
+    b = Bin()
+    b.place((4, 4, 2), 0, 0, 0, max_load=20)
+    drift = get_rule("stacking_tree:drift=0.5")
+    assert drift.drift_lattice()[0] > 1                     # a refined bin is checked
+    assert drift.feasible(b, (2, 2, 1), 0, 1, 1, mass=20)
+    assert not drift.feasible(b, (2, 2, 1), 0, 1, 1, mass=21)
+    assert get_rule("stacking_tree:drift=0.5,load_limits=0").feasible(b, (2, 2, 1), 0, 1, 1,
+                                                                      mass=21)
