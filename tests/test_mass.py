@@ -318,3 +318,18 @@ def test_load_limits_reach_the_drift_lattice():
     assert not drift.feasible(b, (2, 2, 1), 0, 1, 1, mass=21)
     assert get_rule("stacking_tree:drift=0.5,load_limits=0").feasible(b, (2, 2, 1), 0, 1, 1,
                                                                       mass=21)
+
+
+def test_recorded_placements_carry_drawn_masses_only():
+    from bpp3d.agents.registry import get_policy
+    from bpp3d.env.env import OnlineBPPEnv
+    from bpp3d.evaluate import run_episode
+
+    seq = np.array([[2, 2, 2], [3, 2, 1], [1, 1, 4]], dtype=np.int32)
+    vol = np.prod(seq.astype(float), axis=1)
+    plain = run_episode(OnlineBPPEnv(), get_policy("dblf"), seq, vol, record=True)
+    assert plain.placements and all("mass" not in p for p in plain.placements)
+    env = OnlineBPPEnv(density=(0.5, 2.0))
+    dense = run_episode(env, get_policy("dblf"), seq, vol, record=True, seed=1)
+    assert [p["mass"] for p in dense.placements] == pytest.approx(
+        env.state.masses[:len(dense.placements)].tolist())

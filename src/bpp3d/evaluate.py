@@ -62,8 +62,9 @@ def run_episode(env: OnlineBPPEnv, policy, seq, vol, record: bool = False,
         corrections += info.get("corrections", 0)
         terminated = (env.state.done if reorders else terminated) or truncated
     placements = [p.to_dict() for p in env.state.bin.placements()] if record else []
-    for p in placements:
-        p.pop("mass", None)
+    if env.state.masses is None:  # uniform density: the mass is the volume, left out
+        for p in placements:
+            p.pop("mass", None)
     return EpisodeResult(env.state.bin.utilization, env.state.bin.n, times, placements,
                          getattr(policy, "fallbacks", 0) - fb0,
                          list(getattr(policy, "simulations", [])[sims0:]), drifted, corrections)
