@@ -1,14 +1,16 @@
 """Physics reference: does a packing stand up in a rigid-body simulator (PyBullet)?
 
 The paper (section 5.3) labels placements with the Bullet simulator. Here every item is a
-dynamic box (mass ∝ volume by default), added in placement order onto a static floor (and
+dynamic box (its own mass — a Bin's ``mass``, a placement's ``"mass"`` — and ∝ volume
+where it has none), added in placement order onto a static floor (and
 optionally four walls); after each addition the scene is stepped for up to ``settle_steps``
 and an item that moved more than ``pos_tol`` cells or tilted more than ``tilt_tol_deg``
 degrees marks that placement as the first unstable one.
 
 - :class:`PhysicsChecker` — ``check(placements)`` for a whole sequence; ``scene(bin)`` builds a
   base state once (pre-settled, snapshot with ``saveState``) and labels many candidate
-  placements on it; ``check_state(bin, extra)`` is the one-candidate shortcut.
+  placements on it; ``check_state(bin, extra)`` is the one-candidate shortcut;
+  ``Scene.top_loads()`` reads each item's load from the contact forces on its top.
 - :func:`validate_placements` / :func:`load_placements_jsonl` — sanity checks for
   ``bpp3d evaluate --save-placements`` files before any physics.
 - :class:`PhysicsRule` — the mask rule ``physics`` (slow: one simulation per feasible LP).
@@ -669,6 +671,32 @@ class Scene:
         self.ref_pos, self.ref_z = ck._poses(self.bodies)
         self._state = p.saveState(physicsClientId=cid)
         ck._scene = self
+
+    def top_loads(self, steps: int = 240) -> np.ndarray:
+        """Each base item's load from Bullet: the normal forces of its contacts with the items
+        resting on it (contact normal within 60° of vertical), summed, averaged over ``steps``
+        steps from the pre-settled state, divided by ``g`` and by the kilograms per mass unit
+        — in the bin's mass unit, as ``StackingTree.load`` (section 3.2). The state is
+        restored afterwards."""
+        ck = self.checker
+        if ck._scene is not self:
+            raise RuntimeError("this scene was replaced by a newer one on the same checker")
+        p, cid = ck._client()
+        index = {b: i for i, b in enumerate(self.bodies)}
+        acc = np.zeros(self.n_base)
+        try:
+            for _ in range(int(steps)):
+                p.stepSimulation(physicsClientId=cid)
+                for i, b in enumerate(self.bodies):
+                    for c in p.getContactPoints(bodyA=b, physicsClientId=cid):
+                        # c[2]: the other body; c[7]: the normal on it, pointing at ours;
+                        # c[9]: the normal force. Downward: the other body rests on ours
+                        if c[2] in index and c[7][2] < -0.5:
+                            acc[i] += c[9]
+        finally:
+            p.restoreState(self._state, physicsClientId=cid)
+        unit = ck.density * ck.cell_size ** 3 * ck.gravity
+        return acc / max(1, int(steps)) / unit
 
     def candidate_box(self, cand) -> tuple[np.ndarray, float]:
         """``[x, y, z, a, b, c]`` and mass (NaN: by volume) of a candidate in any accepted form."""

@@ -132,11 +132,27 @@ class StackingTreeRule(KernelRule):
     offset (a shift can move the centroid towards one support edge while adding contact at
     another), so no finite set of offsets proves the continuum; the lattice step is what
     makes the residual small (at most half the drift, and one cell at 1 cm cells).
+
+    ``load_limits`` (default on): an LP is infeasible when the tree's load flow (section
+    3.2: each group's mass split among its supports and passed down) would put more on some
+    packed box than its ``Bin.max_load`` — a fragile carton below, directly or through the
+    boxes between. Such an LP gets no LP second chance (the equilibrium LP knows no limits).
+    Loads are in the bin's mass unit (:func:`bpp3d.core.bin.mass_unit_kg`). Costs nothing
+    while every packed box has ``max_load = inf`` (the default); with limits the robust-item
+    shortcut is off (a robust box cannot tip, but it can be crushed).
+
+    Pallet limits (:class:`PalletLimits`, off by default): ``max_weight`` (the bin's total
+    mass with the new item, mass units), ``max_height`` (cells: the new item's top at most
+    this, a stack height below ``H``) and ``com_x0``/``com_x1``/``com_y0``/``com_y1`` (cells:
+    the whole pallet's XY centre of mass, the new item included, inside that rectangle).
     """
 
     def __init__(self, mass_coef: float = 1.0, margin: float = TREE_MARGIN,
                  tilt_deg: float = 0.0, cop: bool = True, lp: int = 2, mu: float = 0.0,
-                 drift: float = 0.0):
+                 drift: float = 0.0, load_limits: bool = True,
+                 max_weight: float = math.inf, max_height: float = math.inf,
+                 com_x0: float = -math.inf, com_x1: float = math.inf,
+                 com_y0: float = -math.inf, com_y1: float = math.inf):
         if margin < 0:
             raise ValueError(f"margin must be ≥ 0, got {margin}")
         if not 0 <= tilt_deg < 45:
@@ -161,6 +177,10 @@ class StackingTreeRule(KernelRule):
         self.lp = int(lp)
         self.mu = float(mu)
         self.drift = float(drift)
+        self.load_limits = bool(load_limits)
+        self.pallet = PalletLimits(float(max_weight), float(max_height),
+                                   (float(com_x0), float(com_y0), float(com_x1), float(com_y1)))
+        self._pallet_on = self.pallet.active
 
     def drift_lattice(self) -> tuple[int, int]:
         """``(k, J)``: offsets of ``j/k`` cell for integers ``|j| ≤ J`` (see the class)."""
@@ -177,7 +197,7 @@ class StackingTreeRule(KernelRule):
         else:
             fine = bin.refined(k)
             plain = StackingTreeRule(self.mass_coef, self.margin * k, self.tilt_deg, self.cop,
-                                     self.lp, self.mu)
+                                     self.lp, self.mu, load_limits=self.load_limits)
             Zk = np.empty((2, fine.L, fine.W), dtype=np.int32)
             Mk = plain.mask(fine, (l * k, w * k, h * k), z_out=Zk, mass=m * k ** 3 /
                             self.mass_coef)
@@ -217,17 +237,24 @@ class StackingTreeRule(KernelRule):
         m = float(l * w * h) if mass is None else float(mass)
         m *= self.mass_coef
         screen = out.copy() if self.lp else None
+        lim = self.load_limits and bin.limited()
+        lbad = np.zeros((2, bin.L, bin.W), dtype=np.uint8) if lim else _NO_LBAD
         for o in (0, 1):
             if o == 1 and l == w:
                 out[1] = out[0]
+                if lim:
+                    lbad[1] = lbad[0]
                 break
             a, b = (l, w) if o == 0 else (w, l)
             tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m, out[o], z_out[o],
                           t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
-                          t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop)
+                          t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop,
+                          bin.max_load, lim, lbad[o if lim else 0])
         if self.lp:
             from bpp3d.stability.equilibrium import equilibrium_exists, rescue
 
+            if lim:  # rejected for a load: no second chance
+                screen &= lbad == 0
             lps = np.argwhere(screen & (out == 0))
             if l == w:
                 lps = lps[lps[:, 0] == 0]
@@ -243,6 +270,8 @@ class StackingTreeRule(KernelRule):
                 out[1] = out[0]
         if self.drift > 0:
             self._drift_filter(bin, item, out, z_out, m)
+        if self._pallet_on:
+            self.pallet.filter(bin, item, out, z_out, m)
         if only is not None:  # (a square item's orientations share one pass)
             out &= only.astype(out.dtype)
         return out
@@ -255,6 +284,15 @@ class StackingTreeRule(KernelRule):
 
         if not super().feasible(bin, item, o, x, y):
             return False
+        if self._pallet_on:
+            a, b, _ = oriented(item, o)
+            one = np.zeros((2, bin.L, bin.W), dtype=np.uint8)
+            one[o, x, y] = 1
+            z1 = np.full((2, bin.L, bin.W), bin.z_at(x, y, a, b), dtype=np.int32)
+            m1 = float(np.prod(oriented(item, o))) if mass is None else float(mass)
+            self.pallet.filter(bin, item, one, z1, m1 * self.mass_coef, orientations=(o,))
+            if not one[o, x, y]:
+                return False
         if self.drift > 0:
             return bool(self.mask(bin, item, mass=mass)[o, x, y])
         a, b, h = oriented(item, o)
@@ -264,9 +302,14 @@ class StackingTreeRule(KernelRule):
         z[x, y] = bin.z_at(x, y, a, b)
         t = self.tree_of(bin)
         m = float(a * b * h) if mass is None else float(mass)
+        lim = self.load_limits and bin.limited()
+        lbad = np.zeros((bin.L, bin.W), dtype=np.uint8) if lim else _NO_LBAD[0]
         tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m * self.mass_coef, one,
                       z, t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
-                      t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop)
+                      t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop,
+                      bin.max_load, lim, lbad)
+        if lim and lbad[x, y]:
+            return False
         if not one[x, y] and self.lp == 2:
             from bpp3d.stability.equilibrium import rescue
 
@@ -278,6 +321,57 @@ class StackingTreeRule(KernelRule):
             return equilibrium_exists(bin, t, item, o, x, y, m * self.mass_coef, self.margin,
                                       tilt=self.tilt)
         return bool(one[x, y])
+
+
+@dataclass(frozen=True)
+class PalletLimits:
+    """Whole-pallet limits of the ``stacking_tree`` rule (its class docstring): total mass,
+    stack height and the pallet's XY centre of mass (rectangle ``(x0, y0, x1, y1)``, cells).
+    Each placement is checked with the new item on the pallet; ``inf`` bounds are off."""
+
+    max_weight: float = math.inf
+    max_height: float = math.inf
+    com: tuple[float, float, float, float] = (-math.inf, -math.inf, math.inf, math.inf)
+
+    def __post_init__(self):
+        x0, y0, x1, y1 = self.com
+        if not (self.max_weight > 0 and self.max_height > 0 and x0 <= x1 and y0 <= y1):
+            raise ValueError(f"bad pallet limits: max_weight {self.max_weight}, max_height "
+                             f"{self.max_height}, centre-of-mass box {self.com}")
+
+    @property
+    def active(self) -> bool:
+        return (math.isfinite(self.max_weight) or math.isfinite(self.max_height)
+                or any(math.isfinite(v) for v in self.com))
+
+    def filter(self, bin: Bin, item, out: np.ndarray, z_out: np.ndarray, mass: float,
+               orientations=(0, 1)) -> None:
+        """Clear, in place, the LPs of ``out`` (with resting heights ``z_out``) that break a
+        limit when the item (mass ``mass``) goes there."""
+        n = bin.n
+        M = float(bin.mass[:n].sum()) + mass
+        if M > self.max_weight * (1 + 1e-12):
+            out[...] = 0
+            return
+        l, w, h = int(item[0]), int(item[1]), int(item[2])
+        bx = bin.boxes[:n]
+        sx = float(bin.mass[:n] @ (bx[:, 0] + 0.5 * bx[:, 3]))
+        sy = float(bin.mass[:n] @ (bx[:, 1] + 0.5 * bx[:, 4]))
+        x0, y0, x1, y1 = self.com
+        for o in orientations:
+            a, b = (l, w) if o == 0 else (w, l)
+            if math.isfinite(self.max_height):
+                out[o] &= (z_out[o] + h <= self.max_height + 1e-9).astype(out.dtype)
+            if any(math.isfinite(v) for v in self.com):
+                gx = (sx + mass * (np.arange(bin.L) + 0.5 * a)) / M
+                gy = (sy + mass * (np.arange(bin.W) + 0.5 * b)) / M
+                okx = (gx >= x0 - 1e-9) & (gx <= x1 + 1e-9)
+                oky = (gy >= y0 - 1e-9) & (gy <= y1 + 1e-9)
+                out[o] &= (okx[:, None] & oky[None, :]).astype(out.dtype)
+
+
+# ``tree_mask_one``'s load-violation output when there are no limits (it is never written)
+_NO_LBAD = np.zeros((1, 1, 1), dtype=np.uint8)
 
 
 def _square(item) -> bool:
