@@ -193,26 +193,34 @@ class Packer:
                 r.get("correction")))
         return r
 
-    def plan(self, boxes_cm, *, time_budget_ms: float | None = None) -> Placement:
+    def plan(self, boxes_cm, *, time_budget_ms: float | None = None,
+             kg: float | None = None) -> Placement:
         """Where the first of the visible boxes goes: ``boxes_cm`` is one box ``[l, w, h]``
-        or the boxes in arrival order (the planner sees the first ``lookahead`` of them).
-        Changes nothing: the pallet changes with :meth:`place`. ``PackerError("no_fit")``
-        when the box has no stable place left."""
+        or the boxes in arrival order (the planner sees the first ``lookahead`` of them);
+        ``kg``: the first box's weight (None: its volume at the reference density, 200
+        kg/m³). Changes nothing: the pallet changes with :meth:`place`.
+        ``PackerError("no_fit")`` when the box has no stable place left (packed boxes'
+        load limits included)."""
         boxes = _plain(boxes_cm)
         if isinstance(boxes, list) and boxes and not isinstance(boxes[0], list):
             boxes = [boxes]
         if isinstance(boxes, list):
             boxes = boxes[:self.lookahead]
         req = {} if time_budget_ms is None else {"time_budget_ms": _plain(time_budget_ms)}
+        if kg is not None:
+            req["items_kg"] = [_plain(kg)] + [None] * (len(boxes) - 1) \
+                if isinstance(boxes, list) else [_plain(kg)]
         r = self._call("plan", items_cm=boxes, **req)
         return Placement.from_reply(r, boxes[0], len(self.service.pallets[PALLET].boxes))
 
-    def place(self, box_cm, pose, *, replace: bool | None = None) -> PlaceResult:
+    def place(self, box_cm, pose, *, replace: bool | None = None, kg: float | None = None,
+              max_load_kg: float | None = None) -> PlaceResult:
         """Report box ``box_cm`` (its measured size) at ``pose``: a :class:`Placement`, a
         :class:`Correction`, ``{"pos_cm": [x, y, z], "orientation": o}`` or ``(pos_cm, o)``
         — the pose the robot reached. The reply's ``correction``, if any, is where to put it
         again; report that with ``replace=True`` (the default for a :class:`Correction` of
-        an unstable box, ``attempt`` ≥ 1). A refused pose raises :class:`PackerError` with
+        an unstable box, ``attempt`` ≥ 1). ``kg``: its weight; ``max_load_kg``: the most it
+        may carry on its top (a fragile carton; None: no limit). A refused pose raises :class:`PackerError` with
         the code and, where one is left, a ``correction``."""
         if isinstance(pose, (Placement, Correction)):
             pos, o = pose.pos_cm, pose.orientation
@@ -227,6 +235,10 @@ class Packer:
         if replace is None:
             replace = isinstance(pose, Correction) and pose.attempt >= 1
         req = {"item_cm": _plain(box_cm), "pos_cm": _plain(pos), "orientation": _plain(o)}
+        if kg is not None:
+            req["kg"] = _plain(kg)
+        if max_load_kg is not None:
+            req["max_load_kg"] = _plain(max_load_kg)
         if replace:
             pending = self.service.pallets[PALLET].pending
             req.update(replace=True, seq=pending["seq"] if pending else

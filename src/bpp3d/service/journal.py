@@ -114,8 +114,7 @@ class Journal:
             for (b,) in self.db.execute("SELECT box FROM placements WHERE pallet = ? "
                                         "ORDER BY seq", (pid,)):
                 d = json.loads(b)
-                boxes.append(Box(tuple(d["item_cm"]), int(d["orientation"]),
-                                 tuple(d["size_cm"]), tuple(d["pos_cm"])))
+                boxes.append(Box.from_dict(d))
                 tries, pending = int(d.get("tries", 0)), d.get("pending")
             out.append((PalletSpec.from_dict(json.loads(spec)), boxes, tries, pending))
         return out

@@ -16,9 +16,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from bpp3d.core.bin import MAX_SIDE, Bin, check_bin_size, oriented
+from bpp3d.core.bin import MAX_SIDE, Bin, check_bin_size, mass_unit_kg, oriented
 
 
+REF_DENSITY_KG_M3 = 200.0  # a box reported without ``kg`` weighs its volume at this density
 MAX_VISIBLE = 20  # boxes a plan request may show (the search is exponential in them)
 MAX_VETOES = 8    # picks the fine twin may veto in one plan (then the last pick stands)
 CLEAR_CM = 0.5    # overlap a plan may have with a reported box: the cartons' give and the
@@ -92,10 +93,22 @@ class Box:
     orientation: int
     size_cm: tuple[float, float, float]
     pos_cm: tuple[float, float, float]
+    kg: float | None = None           # its weight (None: uniform density, REF_DENSITY_KG_M3)
+    max_load_kg: float | None = None  # the most it may carry on its top (None: no limit)
 
     def to_dict(self) -> dict:
-        return {"item_cm": list(self.item_cm), "orientation": self.orientation,
-                "size_cm": list(self.size_cm), "pos_cm": list(self.pos_cm)}
+        d = {"item_cm": list(self.item_cm), "orientation": self.orientation,
+             "size_cm": list(self.size_cm), "pos_cm": list(self.pos_cm)}
+        if self.kg is not None:
+            d["kg"] = self.kg
+        if self.max_load_kg is not None:
+            d["max_load_kg"] = self.max_load_kg
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Box":
+        return cls(tuple(d["item_cm"]), int(d["orientation"]), tuple(d["size_cm"]),
+                   tuple(d["pos_cm"]), d.get("kg"), d.get("max_load_kg"))
 
 
 @dataclass
@@ -147,9 +160,10 @@ class Pallet:
                               f"{list(self.spec.bin_cm)} cm pallet in any orientation")
         return vals
 
-    def _mass(self, item_cm) -> float:
-        """A box's mass in the grid's units: its true volume in cells (uniform density)."""
-        return float(np.prod(item_cm)) / self.c ** 3
+    def _mass(self, item_cm, kg: float | None = None) -> float:
+        """A box's mass in the grid's units (:func:`bpp3d.core.bin.mass_unit_kg` of a cell at
+        :data:`REF_DENSITY_KG_M3`): its true volume in cells when no ``kg`` is given."""
+        return _mass_units(item_cm, kg, self.c)
 
     @property
     def utilization(self) -> float:
@@ -171,8 +185,9 @@ class Pallet:
 
     # -- planning ---------------------------------------------------------------------------
     def plan(self, items_cm, policy, rule, search=None, seed: int = 0, fine_rule=None,
-             veto=(), fine_mask: bool = False) -> dict:
-        """Where to put the first of the visible items (arrival order). ``search``: a
+             veto=(), fine_mask: bool = False, kg: float | None = None) -> dict:
+        """Where to put the first of the visible items (arrival order), weighing ``kg`` (None:
+        uniform density). ``search``: a
         ``(Planner, SearchConfig)`` pair for BPP-k with k > 1 (section 3.4). ``fine_rule``:
         the rule on the fine twin's cells; a pick it finds unstable where the box would
         really rest (the grid's raster of drifted or non-unit boxes is only conservative in
@@ -192,16 +207,17 @@ class Pallet:
         first = grid[0]
         veto = set(tuple(int(v) for v in a) for a in veto)
         vetoed = 0
-        fmask = self.fine_mask(items[0], fine_rule) if fine_mask else None
+        kg = check_kg(kg, "kg")
+        fmask = self.fine_mask(items[0], fine_rule, kg) if fine_mask else None
         while True:
             action, info = self._decide(items[0], grid, policy, rule, search, seed, veto,
-                                        None if fmask is None else fmask.copy())
+                                        None if fmask is None else fmask.copy(), kg)
             o, x, y = action
             if fine_mask:
                 if vetoed >= MAX_VETOES or self.clear(self._box_at(items[0], o, x, y)):
                     break
             elif fine_rule is None or vetoed >= MAX_VETOES or \
-                    self.fine_ok(items[0], o, x, y, fine_rule):
+                    self.fine_ok(items[0], o, x, y, fine_rule, kg):
                 break
             veto.add(action)
             vetoed += 1
@@ -224,11 +240,11 @@ class Pallet:
                         "size_cm": list(size), "seq": len(self.boxes)}
         return out
 
-    def fine_ok(self, item_cm, o: int, x: int, y: int, fine_rule) -> bool:
+    def fine_ok(self, item_cm, o: int, x: int, y: int, fine_rule, kg=None) -> bool:
         """Whether the box placed at grid LP ``(x, y)`` really rests where the grid puts it
         (no higher: a drifted neighbour the grid's tolerance lets through is in the way) and
         is stable there, on the fine twin."""
-        box = self._box_at(item_cm, o, x, y)
+        box = self._box_at(item_cm, o, x, y, kg)
         a, b, _ = oriented(self.item_cells(item_cm), o)
         if box.pos_cm[2] > self.bin.z_at(x, y, a, b) * self.c + self.spec.tol_cm:
             return False
@@ -246,13 +262,13 @@ class Pallet:
                        and _overlap(y, b, q.pos_cm[1], q.size_cm[1]) > t
                        and q.pos_cm[2] + q.size_cm[2] > z + t for q in self.boxes)
 
-    def _box_at(self, item_cm, o: int, x: int, y: int) -> Box:
+    def _box_at(self, item_cm, o: int, x: int, y: int, kg=None) -> Box:
         """The box as it would really rest at grid LP ``(x, y)``: its real size, on the fine
         twin's height map there."""
         size = oriented_f(item_cm, o)
         x0, x1, y0, y1 = self._fine_span(x * self.c, y * self.c, size[0], size[1])
         z = self.fine.z_at(x0, y0, max(1, x1 - x0), max(1, y1 - y0)) * self.fine_cm
-        return Box(tuple(item_cm), o, size, (x * self.c, y * self.c, z))
+        return Box(tuple(item_cm), o, size, (x * self.c, y * self.c, z), kg)
 
     def _fine_span(self, x, y, a, b) -> tuple[int, int, int, int]:
         """Fine cells ``[x0, x1) × [y0, y1)`` of a footprint, each side shrunk by
@@ -263,7 +279,7 @@ class Pallet:
         return (max(0, r((x + s) / fc)), min(L, r((x + a - s) / fc)),
                 max(0, r((y + s) / fc)), min(W, r((y + b - s) / fc)))
 
-    def fine_mask(self, item_cm, rule) -> np.ndarray:
+    def fine_mask(self, item_cm, rule, kg=None) -> np.ndarray:
         """``M[o, x, y]`` on the planning grid, taken on the fine twin: the box, at its real
         size (shrunk as every box there), at the fine LP of grid LP ``(x, y)``, where it
         really comes down, under ``rule`` (the rule for the fine cells)."""
@@ -277,20 +293,21 @@ class Pallet:
         only = np.zeros((2, self.fine.L, self.fine.W), dtype=bool)
         for o, (ox, oy) in enumerate(((x0, y0), (y0, x0))):
             only[o, ox::k, oy::k] = True
-        m = rule.mask(self.fine, (x1 - x0, y1 - y0, h), mass=self._fine_mass(item_cm),
+        m = rule.mask(self.fine, (x1 - x0, y1 - y0, h), mass=self._fine_mass(item_cm, kg),
                       only=only)
         for o, (ox, oy) in enumerate(((x0, y0), (y0, x0))):
             sub = m[o, ox::k, oy::k][:L, :W]
             out[o, :sub.shape[0], :sub.shape[1]] = sub
         return out
 
-    def _decide(self, item_cm, grid, policy, rule, search, seed, veto, fmask=None) -> tuple:
+    def _decide(self, item_cm, grid, policy, rule, search, seed, veto, fmask=None,
+                kg=None) -> tuple:
         """The policy's pick ``(o, x, y)`` for ``grid[0]`` on the grid, and what it reports
         (``fmask``: the mask to pick on, from :meth:`fine_mask`)."""
         from bpp3d.stability.rules import StackingTreeRule, lazy_act
 
         first = grid[0]
-        mass = self._mass(item_cm)
+        mass = self._mass(item_cm, kg)
         no_fit = PalletError("no_fit", f"item {list(item_cm)} cm has no stable placement "
                              f"left on pallet {self.spec.pallet!r}")
         obs = {"heightmap": self.bin.heightmap.copy(), "boxes": grid}
@@ -338,13 +355,14 @@ class Pallet:
         resting on the floor or on a box (within 2 × ``tol_cm``)."""
         return self.check_place(self.parse_box(item_cm, pos_cm, orientation))
 
-    def parse_box(self, item_cm, pos_cm, orientation) -> Box:
+    def parse_box(self, item_cm, pos_cm, orientation, kg=None, max_load_kg=None) -> Box:
         """The reported box, its fields checked but not its place on the pallet."""
         item = self.check_item(item_cm)
         if orientation not in (0, 1) or isinstance(orientation, bool):
             raise PalletError("bad_request", f"orientation must be 0 or 1, got {orientation!r}")
         pos = _vec3(pos_cm, "pos_cm")
-        return Box(item, int(orientation), oriented_f(item, orientation), pos)
+        return Box(item, int(orientation), oriented_f(item, orientation), pos,
+                   check_kg(kg, "kg"), check_kg(max_load_kg, "max_load_kg", zero_ok=True))
 
     def check_place(self, box: Box) -> Box:
         """``box`` if it is inside the pallet, overlaps no packed box and rests on the floor or
@@ -390,10 +408,10 @@ class Pallet:
         if zr > 0 and z < zr - 1:  # reported resting on something the fine twin lacks there
             return False
         return bool(rule.feasible(self.fine, (a, b, h), 0, x, y,
-                                  mass=self._fine_mass(box.item_cm)))
+                                  mass=self._fine_mass(box.item_cm, box.kg)))
 
-    def _fine_mass(self, item_cm) -> float:
-        return float(np.prod(item_cm)) / self.fine_cm ** 3
+    def _fine_mass(self, item_cm, kg: float | None = None) -> float:
+        return _mass_units(item_cm, kg, self.fine_cm)
 
     def _fine_raster(self, box: Box):
         """``(x, y, a, b, h, z)`` of a reported box on the fine twin — each side shrunk by
@@ -424,12 +442,14 @@ class Pallet:
         self.before = (self.bin.copy(), self.fine.copy())
         f = self._fine_raster(box)
         if f is not None:
-            m = self._fine_mass(box.item_cm)
-            self.fine.place((f[2], f[3], f[4]), 0, f[0], f[1], mass=m, volume=m)
+            m = self._fine_mass(box.item_cm, box.kg)
+            self.fine.place((f[2], f[3], f[4]), 0, f[0], f[1], mass=m, volume=m,
+                            max_load=_load_units(box.max_load_kg, self.fine_cm))
         hm = self.bin.heightmap
         if r.h > 0:
-            mass = self._mass(box.item_cm)
-            self.bin.place((r.a, r.b, r.h), 0, r.x, r.y, mass=mass, volume=mass)
+            mass = self._mass(box.item_cm, box.kg)
+            self.bin.place((r.a, r.b, r.h), 0, r.x, r.y, mass=mass, volume=mass,
+                           max_load=_load_units(box.max_load_kg, self.c))
         # else: no room for it on the grid's levels (the grid is rounded up beneath it, or
         # its top lies within one level of its bottom): it only raises the height map
         ring = hm[r.ox0:r.ox1, r.oy0:r.oy1]
@@ -460,7 +480,7 @@ class Pallet:
         veto = {(box.orientation, round(box.pos_cm[0] / self.c), round(box.pos_cm[1] / self.c))}
         try:
             q = self.plan([list(box.item_cm)], policy, rule, fine_rule=fine_rule, veto=veto,
-                          fine_mask=fine_mask)
+                          fine_mask=fine_mask, kg=box.kg)
         except PalletError:
             return None
         return {"pos_cm": q["pos_cm"], "orientation": q["orientation"], "size_cm": q["size_cm"]}
@@ -521,6 +541,31 @@ def _inner(x: float, a: float, c: float, tol: float, lo: int, hi: int) -> tuple[
     cover = [min(x + a, (k + 1) * c) - max(x, k * c) for k in range(lo, hi)]
     k = lo + int(np.argmax(cover))
     return k, k + 1
+
+
+def check_kg(v, what: str, zero_ok: bool = False) -> float | None:
+    """A weight in kg from a request: None, or a finite number > 0 (≥ 0 if ``zero_ok``)."""
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+            or v < 0 or (v == 0 and not zero_ok):
+        raise PalletError("bad_request", f"{what} must be a number {'≥' if zero_ok else '>'} 0 "
+                          f"(kg), got {v!r}")
+    return float(v)
+
+
+def _mass_units(item_cm, kg: float | None, cell_cm: float) -> float:
+    """A box's mass in the units of a bin of ``cell_cm`` cells: one cell at
+    :data:`REF_DENSITY_KG_M3` weighs one unit, so a box without ``kg`` weighs its volume."""
+    if kg is None:
+        return float(np.prod(item_cm)) / cell_cm ** 3
+    return kg / mass_unit_kg(cell_cm / 100.0, REF_DENSITY_KG_M3)
+
+
+def _load_units(max_load_kg: float | None, cell_cm: float) -> float | None:
+    """A load limit in the same units (None: no limit)."""
+    return None if max_load_kg is None else \
+        max_load_kg / mass_unit_kg(cell_cm / 100.0, REF_DENSITY_KG_M3)
 
 
 def _round_half_up(v: float) -> int:

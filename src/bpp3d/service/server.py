@@ -251,10 +251,15 @@ class PlanningService:
                 import dataclasses
 
                 search = (search[0], dataclasses.replace(search[1], time_budget=budget / 1e3))
+        kgs = req.get("items_kg")
+        if kgs is not None and (not isinstance(kgs, list) or not isinstance(
+                req.get("items_cm"), list) or len(kgs) != len(req["items_cm"])):
+            raise PalletError("bad_request", "items_kg must be a list of weights (kg or null), "
+                              "one for each of items_cm")
         fine_rule, fine = self._fine(p)
         return {"pallet": p.spec.pallet,
                 **p.plan(req.get("items_cm"), self.policy, rule, search, seed, fine_rule,
-                         fine_mask=fine)}
+                         fine_mask=fine, kg=kgs[0] if kgs else None)}
 
     def op_place(self, req) -> dict:
         """The robot's report. An unstable pose (the rule's verdict on it, the whole stack
@@ -268,7 +273,8 @@ class PlanningService:
         replace = req.get("replace", False)
         if not isinstance(replace, bool):
             raise PalletError("bad_request", f"replace must be true or false, got {replace!r}")
-        box = p.parse_box(req.get("item_cm"), req.get("pos_cm"), req.get("orientation"))
+        box = p.parse_box(req.get("item_cm"), req.get("pos_cm"), req.get("orientation"),
+                          req.get("kg"), req.get("max_load_kg"))
         n = len(p.boxes)
         if seq is not None and 0 <= seq < n and p.boxes[seq] == box:  # a retried request
             out = {"pallet": p.spec.pallet, "seq": seq, "duplicate": True,
