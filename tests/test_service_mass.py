@@ -114,3 +114,94 @@ def test_the_packer_passes_weights_and_limits():
     assert packer.plan(CUBE, kg=0.5).pos_cm[2] == 10.0
     with pytest.raises(PackerError, match="kg must be a number"):
         packer.plan([CUBE, SLAB], kg=-3)
+
+
+# ------------------------------------------------------------------- pallet limits
+BOX = [50, 50, 20]  # 10 kg at the reference density
+
+
+def _fill(svc, pid, kg=None, limit=50):
+    """Plan and place BOX until the pallet says no_fit; the placed poses."""
+    poses = []
+    for _ in range(limit):
+        r = svc.handle({"op": "plan", "pallet": pid, "items_cm": [BOX],
+                        **({} if kg is None else {"items_kg": [kg]})})
+        if not r["ok"]:
+            assert r["code"] == "no_fit", r
+            return poses
+        assert svc.handle({"op": "place", "pallet": pid, "item_cm": BOX, "pos_cm": r["pos_cm"],
+                           "orientation": r["orientation"],
+                           **({} if kg is None else {"kg": kg})})["ok"]
+        poses.append(r["pos_cm"])
+    raise AssertionError("the pallet never filled")
+
+
+def _open(svc, pid, limits=None, journal_ok=True):
+    r = svc.handle({"op": "open", "pallet": pid, "bin_cm": [100, 100, 100], "cell_cm": 10,
+                    **({} if limits is None else {"limits": limits})})
+    assert r["ok"], r
+    return r
+
+
+def test_height_and_weight_limits_close_the_pallet_where_they_say():
+    svc = PlanningService("bph")
+    assert _open(svc, "h", {"max_height_cm": 30})["limits"] == {"max_height_cm": 30.0}
+    poses = _fill(svc, "h")
+    assert len(poses) == 4 and all(z + BOX[2] <= 30 for _, _, z in poses)
+    _open(svc, "free")
+    assert len(_fill(svc, "free")) == 20  # without limits: five layers of four
+    _open(svc, "w", {"max_kg": 60})
+    assert len(_fill(svc, "w", kg=25)) == 2  # a third would make 75 kg
+    _open(svc, "w10", {"max_kg": 60})
+    assert len(_fill(svc, "w10")) == 6  # no kg: 10 kg each at 200 kg/m³
+
+
+def test_the_centre_of_mass_stays_in_its_window():
+    svc = PlanningService("bph")
+    _open(svc, "c", {"com_cm": [35, 65, 35, 65]})
+    poses = _fill(svc, "c")
+    assert poses
+    for n in range(1, len(poses) + 1):  # after every placement, every box of equal weight
+        cx = sum(x + BOX[0] / 2 for x, _, _ in poses[:n]) / n
+        cy = sum(y + BOX[1] / 2 for _, y, _ in poses[:n]) / n
+        assert 35 - 1e-6 <= cx <= 65 + 1e-6 and 35 - 1e-6 <= cy <= 65 + 1e-6, (n, cx, cy)
+    _open(svc, "free")
+    assert len(_fill(svc, "free")) > len(poses)  # the window costs placements
+
+
+def test_limits_survive_a_restart_and_reach_the_packer(tmp_path):
+    j = str(tmp_path / "j.db")
+    svc = PlanningService("bph", journal=j)
+    _open(svc, "h", {"max_height_cm": 30})
+    again = PlanningService("bph", journal=j)
+    assert again.pallets["h"].spec.max_height_cm == 30.0
+    assert len(_fill(again, "h")) == 4
+    packer = Packer(policy="bph", warm_up=False, limits={"max_height_cm": 30})
+    for _ in range(4):
+        packer.place(BOX, packer.plan(BOX))
+    with pytest.raises(PackerError) as e:
+        packer.plan(BOX)
+    assert e.value.code == "no_fit"
+
+
+@pytest.mark.parametrize("limits, words", [
+    ({"max_kg": -1}, "limits.max_kg must be a number > 0"),
+    ({"max_height_cm": 0}, "limits.max_height_cm must be a number > 0"),
+    ({"com_cm": [60, 40, 0, 100]}, "x0 ≤ x1"),
+    ({"com_cm": [0, 1]}, "limits.com_cm must be"),
+    ({"height": 3}, "limits must be an object with"),
+    ([1, 2], "limits must be an object with"),
+])
+def test_bad_limits_are_one_line_bad_requests(limits, words):
+    svc = PlanningService("bph")
+    r = svc.handle({"op": "open", "pallet": "x", "bin_cm": [100, 100, 100], "cell_cm": 10,
+                    "limits": limits})
+    assert not r["ok"] and r["code"] == "bad_request" and words in r["error"], r
+    assert "x" not in svc.pallets
+
+
+def test_limits_need_the_stacking_tree_rule():
+    svc = PlanningService("bph", stability="centroid")
+    r = svc.handle({"op": "open", "pallet": "x", "bin_cm": [100, 100, 100], "cell_cm": 10,
+                    "limits": {"max_kg": 10}})
+    assert not r["ok"] and "need a stacking_tree rule" in r["error"]

@@ -147,7 +147,8 @@ class Packer:
     planner sees (k > 1: it searches their orders, ``search`` ``mcts`` or ``brute`` with
     ``simulations``); ``corrections``: per box, for poses reported unstable; ``origin_cm``,
     ``yaw_deg``: the pallet's pose in the robot's frame; ``warm_up``: compile the kernels now,
-    so that no plan pays for it. Bad options raise :class:`PackerError` (``bad_request``); a
+    so that no plan pays for it; ``limits``: the pallet's ``max_kg``, ``max_height_cm`` and
+    ``com_cm`` window ``[x0, x1, y0, y1]`` (docs/protocol.md, ``open``). Bad options raise :class:`PackerError` (``bad_request``); a
     missing optional dependency :class:`~bpp3d.extras.MissingExtra`."""
 
     def __init__(self, bin_cm=(100, 100, 100), cell_cm: float = 10,
@@ -155,7 +156,8 @@ class Packer:
                  lookahead: int = 1, *, search: str = "mcts",
                  simulations: int = 100, tol_cm: float = 1.0, corrections: int = 3,
                  plan_on: str = "auto", drift_tolerance_cm: float = 0.0,
-                 origin_cm=(0.0, 0.0, 0.0), yaw_deg: float = 0.0, warm_up: bool = True):
+                 origin_cm=(0.0, 0.0, 0.0), yaw_deg: float = 0.0, warm_up: bool = True,
+                 limits: Mapping | None = None):
         from bpp3d.service.pallet import MAX_VISIBLE
         from bpp3d.service.server import PlanningService
 
@@ -181,6 +183,8 @@ class Packer:
             raise PackerError("bad_request", _line(e)) from None
         self._open = {"bin_cm": _plain(bin_cm), "cell_cm": _plain(cell_cm),
                       "pose": {"origin_cm": _plain(origin_cm), "yaw_deg": _plain(yaw_deg)}}
+        if limits is not None:
+            self._open["limits"] = {k: _plain(v) for k, v in dict(limits).items()}
         self._call("open", **self._open)
         if warm_up:
             self.service.warm_up()

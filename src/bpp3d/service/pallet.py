@@ -53,18 +53,34 @@ class PalletSpec:
     yaw_deg: float = 0.0
     support: str = "levels"  # levels: a top between grid levels carries nothing (safe);
     #                          rounded: it carries at its rounded-up level (the paper's grid)
+    max_kg: float | None = None         # pallet limits (None: none): total weight,
+    max_height_cm: float | None = None  # the stack's height,
+    com_cm: tuple[float, float, float, float] | None = None  # the centre of mass's window
+    #                                     (x0, x1, y0, y1) on the pallet, boxes' weights in
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["bin_cm"], d["origin_cm"] = list(self.bin_cm), list(self.origin_cm)
+        for k in ("max_kg", "max_height_cm", "com_cm"):
+            if d[k] is None:
+                del d[k]
+        if self.com_cm is not None:
+            d["com_cm"] = list(self.com_cm)
         return d
+
+    @property
+    def limits(self) -> tuple:
+        """The pallet limits as a hashable key (all None: none)."""
+        return (self.max_kg, self.max_height_cm, self.com_cm)
 
     @classmethod
     def from_dict(cls, d: dict) -> "PalletSpec":
         return cls(str(d["pallet"]), tuple(float(v) for v in d["bin_cm"]), float(d["cell_cm"]),
                    float(d.get("tol_cm", 1.0)), tuple(float(v) for v in d.get("origin_cm",
                                                                               (0, 0, 0))),
-                   float(d.get("yaw_deg", 0.0)), str(d.get("support", "levels")))
+                   float(d.get("yaw_deg", 0.0)), str(d.get("support", "levels")),
+                   d.get("max_kg"), d.get("max_height_cm"),
+                   None if d.get("com_cm") is None else tuple(float(v) for v in d["com_cm"]))
 
     def grid(self) -> tuple[int, int, int]:
         """Bin size in cells; every side must be a whole number of cells."""
@@ -552,6 +568,46 @@ def check_kg(v, what: str, zero_ok: bool = False) -> float | None:
         raise PalletError("bad_request", f"{what} must be a number {'≥' if zero_ok else '>'} 0 "
                           f"(kg), got {v!r}")
     return float(v)
+
+
+def parse_limits(v) -> dict:
+    """``open``'s optional ``limits``: ``max_kg`` (> 0), ``max_height_cm`` (> 0) and
+    ``com_cm`` ``[x0, x1, y0, y1]`` (x0 ≤ x1, y0 ≤ y1), each optional."""
+    if v is None:
+        return {}
+    if not isinstance(v, dict) or set(v) - {"max_kg", "max_height_cm", "com_cm"}:
+        raise PalletError("bad_request", "limits must be an object with max_kg, max_height_cm "
+                          "and/or com_cm [x0, x1, y0, y1]")
+    out = {"max_kg": check_kg(v.get("max_kg"), "limits.max_kg")}
+    h = v.get("max_height_cm")
+    if h is not None and (isinstance(h, bool) or not isinstance(h, (int, float))
+                          or not math.isfinite(h) or h <= 0):
+        raise PalletError("bad_request", f"limits.max_height_cm must be a number > 0, got {h!r}")
+    out["max_height_cm"] = None if h is None else float(h)
+    c = v.get("com_cm")
+    if c is not None:
+        if not isinstance(c, list) or len(c) != 4 or any(
+                isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x)
+                for x in c) or c[0] > c[1] or c[2] > c[3]:
+            raise PalletError("bad_request", "limits.com_cm must be [x0, x1, y0, y1] in cm "
+                              f"with x0 ≤ x1 and y0 ≤ y1, got {c!r}")
+        c = tuple(float(x) for x in c)
+    out["com_cm"] = c
+    return out
+
+
+def limit_options(spec: PalletSpec, cell_cm: float) -> list[str]:
+    """The ``stacking_tree`` options (:class:`~bpp3d.stability.rules.PalletLimits`, in the
+    units of a bin of ``cell_cm`` cells) for ``spec``'s pallet limits."""
+    opts = []
+    if spec.max_kg is not None:
+        opts.append(f"max_weight={spec.max_kg / mass_unit_kg(cell_cm / 100.0, REF_DENSITY_KG_M3):.9g}")
+    if spec.max_height_cm is not None:
+        opts.append(f"max_height={spec.max_height_cm / cell_cm:.9g}")
+    if spec.com_cm is not None:
+        x0, x1, y0, y1 = (v / cell_cm for v in spec.com_cm)
+        opts += [f"com_x0={x0:.9g}", f"com_x1={x1:.9g}", f"com_y0={y0:.9g}", f"com_y1={y1:.9g}"]
+    return opts
 
 
 def _mass_units(item_cm, kg: float | None, cell_cm: float) -> float:

@@ -16,8 +16,9 @@ import sys
 
 from bpp3d._version import __version__
 from bpp3d.service.journal import Journal, JournalError
-from bpp3d.service.pallet import Pallet, PalletError, PalletSpec, _vec3
-from bpp3d.stability.rules import TREE_MARGIN
+from bpp3d.service.pallet import (Pallet, PalletError, PalletSpec, _vec3, limit_options,
+                                  parse_limits)
+from bpp3d.stability.rules import TREE_MARGIN, StackingTreeRule
 
 MAX_LINE = 64 * 1024          # bytes per request line, newline excluded
 MAX_ID = 128                  # characters of a pallet id
@@ -83,7 +84,7 @@ class PlanningService:
         if plan_on not in ("auto", "grid", "fine"):
             raise ValueError(f"plan_on must be auto, grid or fine, got {plan_on!r}")
         self.plan_on = plan_on
-        self._per_cell: dict[tuple[float, bool], tuple] = {}  # (cell_cm, drift) -> rules
+        self._per_cell: dict[tuple, tuple] = {}  # (cell_cm, drift, pallet limits) -> rules
         self.pallets: dict[str, Pallet] = {}
         self.journal = Journal(journal) if journal else None
         self.resumed = 0
@@ -112,19 +113,21 @@ class PlanningService:
         except ValueError:
             return False
 
-    def rules_for(self, cell_cm: float, drift: bool = True) -> tuple:
+    def rules_for(self, cell_cm: float, drift: bool = True, spec=None) -> tuple:
         """(rule, search) for a grid of ``cell_cm`` cells. The stacking tree's hull margin is
         a length, ``edge_cm`` (default 6 mm: a carton's 5 mm rounded edge and 1 mm for the
         drop, 0.06 cell at 10 cm), so unless the rule name sets it, it is scaled to the grid:
         0.6 cell at 1 cm. So is ``drift_cm``, the drift-robust feasibility of the planning
-        rule (``drift=False``: the rule without it, for verdicts on poses already reached)."""
-        from bpp3d.stability.rules import StackingTreeRule, get_rule
+        rule (``drift=False``: the rule without it, for verdicts on poses already reached).
+        ``spec``: a pallet whose limits (``open``'s ``limits``) become the rule's options."""
+        from bpp3d.stability.rules import get_rule
 
-        key = (float(cell_cm), bool(drift))
+        limits = None if spec is None else spec.limits
+        key = (float(cell_cm), bool(drift), limits)
         if key not in self._per_cell:
             rule = self.rule
             if isinstance(rule, StackingTreeRule):
-                opts = []
+                opts = [] if spec is None else limit_options(spec, key[0])
                 if "margin=" not in self.rule_name:
                     opts.append(f"margin={self.edge_cm / key[0]:.6g}")
                 if drift and self.drift_cm > 0 and "drift=" not in self.rule_name:
@@ -218,8 +221,13 @@ class PlanningService:
         yaw = pose.get("yaw_deg", 0.0)
         if isinstance(yaw, bool) or not isinstance(yaw, (int, float)) or not math.isfinite(yaw):
             raise PalletError("bad_request", f"pose.yaw_deg must be a number, got {yaw!r}")
+        limits = parse_limits(req.get("limits"))
+        if any(v is not None for v in limits.values()) and \
+                not isinstance(self.rule, StackingTreeRule):
+            raise PalletError("bad_request", f"pallet limits need a stacking_tree rule, not "
+                              f"{self.rule_name!r}")
         spec = PalletSpec(pid, bin_cm, float(cell), self.tol_cm, origin, float(yaw),
-                          self.support)
+                          self.support, **limits)
         grid = spec.grid()
         if not self._plays(grid):
             raise PalletError("bad_request", f"policy {self.policy_name!r} plans "
@@ -230,7 +238,11 @@ class PlanningService:
         if self.journal is not None:
             self.journal.open(spec)
         self.pallets[pid] = p
-        return {"pallet": pid, "grid": list(grid), "cell_cm": spec.cell_cm}
+        out = {"pallet": pid, "grid": list(grid), "cell_cm": spec.cell_cm}
+        if any(v is not None for v in spec.limits):
+            out["limits"] = {k: v for k, v in spec.to_dict().items()
+                             if k in ("max_kg", "max_height_cm", "com_cm")}
+        return out
 
     def op_plan(self, req) -> dict:
         p = self._pallet(req)
@@ -240,7 +252,7 @@ class PlanningService:
                               f"multiples of them; pallet "
                               f"{p.spec.pallet!r} is {'×'.join(map(str, p.bin.size))} cells")
         seed = len(p.boxes)  # the search's seed: the same requests get the same plans
-        rule, search = self.rules_for(p.c)
+        rule, search = self.rules_for(p.c, spec=p.spec)
         budget = req.get("time_budget_ms")
         if budget is not None:
             if (isinstance(budget, bool) or not isinstance(budget, (int, float))
@@ -290,7 +302,7 @@ class PlanningService:
         if seq is not None and seq != n:
             raise PalletError("seq_mismatch", f"seq {seq} but pallet {p.spec.pallet!r} "
                               f"holds {n} boxes")
-        rule = self.rules_for(p.c)[0]
+        rule = self.rules_for(p.c, spec=p.spec)[0]
         try:
             p.check_place(box)
         except PalletError as e:  # the box is not where the twin can take it: put it back
@@ -299,7 +311,7 @@ class PlanningService:
             if target is not None:
                 e.extra["correction"] = {"seq": n, "try": 0, **target, "reason": e.code}
             raise
-        stable = p.stable(box, self.rules_for(p.fine_cm, drift=False)[0])
+        stable = p.stable(box, self.rules_for(p.fine_cm, drift=False, spec=p.spec)[0])
         correction = self._correction(p, box, rule, n, stable, 1)
         if self.journal is not None:  # before the state and the reply
             self.journal.place(p.spec.pallet, n, box, 1 if correction else 0, correction)
@@ -312,7 +324,7 @@ class PlanningService:
         ``plan_on="fine"`` the planning rule itself there, drift tolerance included; else the
         plain rule that vetoes the grid's picks."""
         fine = self.plan_on == "fine" or (self.plan_on == "auto" and p.fine_cm < p.c)
-        return self.rules_for(p.fine_cm, drift=fine)[0], fine
+        return self.rules_for(p.fine_cm, drift=fine, spec=p.spec)[0], fine
 
     def _correction(self, p: Pallet, box, rule, seq: int, stable: bool, k: int):
         """The ``k``-th correction for an unstable box ``seq`` (None: stable, or no more)."""
@@ -326,10 +338,10 @@ class PlanningService:
         """Box ``seq`` re-placed after a correction: it replaces the reported pose."""
         old, tries, pending = p.boxes[-1], p.tries, p.pending
         p.withdraw_last()
-        rule = self.rules_for(p.c)[0]
+        rule = self.rules_for(p.c, spec=p.spec)[0]
         try:
             p.check_place(box)
-            stable = p.stable(box, self.rules_for(p.fine_cm, drift=False)[0])
+            stable = p.stable(box, self.rules_for(p.fine_cm, drift=False, spec=p.spec)[0])
             correction = self._correction(p, box, rule, seq, stable, tries + 1)
             if self.journal is not None:
                 self.journal.place(p.spec.pallet, seq, box, tries + bool(correction),
