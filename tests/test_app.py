@@ -147,6 +147,13 @@ def test_live_pallet_from_the_planning_service(tmp_path):
         c = TestClient(create_app(str(tmp_path / "g.db"), service=f"127.0.0.1:{port}"))
         b = c.get("/api/live/L1").json()["bins"][0]
         assert b["bin"] == [100, 100, 100] and len(b["placements"]) == 1
+        with ServiceClient(port=port) as s:  # a weighed box: its kg reaches the viewer
+            p = s.call("plan", pallet="L1", items_cm=[[30, 20, 10]], items_kg=[4.5])
+            s.call("place", pallet="L1", item_cm=[30, 20, 10], pos_cm=p["pos_cm"],
+                   orientation=p["orientation"], kg=4.5, max_load_kg=2)
+        b = c.get("/api/live/L1").json()["bins"][0]
+        assert "kg" not in b["placements"][0]
+        assert (b["placements"][1]["kg"], b["placements"][1]["max_load_kg"]) == (4.5, 2)
         assert c.get("/api/live/none").status_code == 404
     finally:
         proc.terminate()
@@ -235,6 +242,32 @@ def test_browser_viewer(page, live_app, tmp_path):
     page.set_input_files("#file", str(bad))
     page.wait_for_selector("#message.error")
     assert "floats" in page.inner_text("#message")
+
+
+def test_browser_viewer_colours_by_weight_and_shows_the_load(page, live_app, tmp_path):
+    """Colour by weight: a light and a heavy box get different colours, the heavy one the
+    darker; the panel gives the total weight and the centre of mass, and a fragile box's
+    limit."""
+    f = tmp_path / "w.jsonl"
+    f.write_text(json.dumps({"bin": [10, 10, 10], "placements": [
+        {"pos": [0, 0, 0], "size": [2, 2, 2], "mass": 1},
+        {"pos": [2, 0, 0], "size": [2, 2, 2], "mass": 3, "max_load": 1.5}]}) + "\n")
+    page.goto(f"{live_app}/viewer")
+    page.set_input_files("#file", str(f))
+    page.wait_for_function("document.getElementById('step').textContent === '2 / 2'")
+    # centre of mass: x = (1·1 + 3·3) / 4 = 2.5, y = z = 1
+    assert page.inner_text("#load") == "4, centre of mass (2.5, 1.0, 1.0)"
+    assert "carries at most" in page.inner_text("#details")  # box 1 is fragile
+    light, heavy = page.evaluate("() => [weightColor(1, 3), weightColor(3, 3)]")
+    assert light != heavy and heavy == "rgb(165, 15, 21)"
+    first = "() => document.getElementById('plot').data[0].facecolor[0]"  # box 0's colour
+    assert page.evaluate(first) != light  # by order: the palette
+    page.select_option("#colour", "weight")
+    assert page.evaluate(first) == light  # by weight (box 1 is the highlighted last box)
+    trace = page.evaluate("""() => binTraces([10, 10, 10], [
+        {pos: [0, 0, 0], size: [2, 2, 2], mass: 1},
+        {pos: [2, 0, 0], size: [2, 2, 2], mass: 3}], 2, -1, 'weight')[0].facecolor""")
+    assert trace[0] == light and trace[12] == heavy  # 12 triangles a box
 
 
 def test_browser_game_by_clicking_then_stats(page, live_app, tmp_path):

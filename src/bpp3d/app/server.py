@@ -114,7 +114,8 @@ def create_app(db: str, service: str | None = None) -> FastAPI:
             raise HTTPException(502, str(e)) from None
         return {"bins": [{"bin": st["bin_cm"], "utilization": st["utilization"],
                           "placements": [{"pos": b["pos_cm"], "size": b["size_cm"],
-                                          "item": b["item_cm"], "orientation": b["orientation"]}
+                                          "item": b["item_cm"], "orientation": b["orientation"],
+                                          **{k: b[k] for k in ("kg", "max_load_kg") if k in b}}
                                          for b in st["boxes"]]}]}
 
     # -- game ----------------------------------------------------------------------------

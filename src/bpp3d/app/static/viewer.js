@@ -15,6 +15,10 @@ function show() {
   document.getElementById("util").textContent = pct(vol / (L * W * H));
   document.getElementById("util_all").textContent = pct(b.utilization);
   document.getElementById("binsize").textContent = `${L}×${W}×${H}`;
+  const load = loadOf(b.placements, step);
+  const unit = b.placements.some((p) => p.kg !== undefined && p.kg !== null) ? " kg" : "";
+  document.getElementById("load").textContent = load.com === null ? "–" :
+    `${+load.mass.toFixed(2)}${unit}, centre of mass (${load.com.map((v) => v.toFixed(1)).join(", ")})`;
   const det = document.getElementById("details");
   det.innerHTML = "";
   if (step > 0) {
@@ -22,11 +26,15 @@ function show() {
     const rows = [["#", step - 1], ["position", p.pos.join(", ")], ["size", p.size.join(" × ")]];
     if (p.item) rows.push(["item", p.item.join(" × ")]);
     if (p.orientation !== undefined) rows.push(["orientation", p.orientation]);
+    rows.push(["weight", +weightOf(p).toFixed(3) + (p.kg !== undefined && p.kg !== null ? " kg" : "")]);
+    if (fragile(p)) rows.push(["carries at most", p.max_load_kg !== undefined && p.max_load_kg !== null
+      ? `${p.max_load_kg} kg` : +p.max_load.toFixed(3)]);
     for (const [k, v] of rows) {
       const tr = det.insertRow(); tr.insertCell().textContent = k; tr.insertCell().textContent = v;
     }
   }
-  drawBin("plot", b.bin, b.placements, step, step - 1);
+  drawBin("plot", b.bin, b.placements, step, step - 1, "",
+          document.getElementById("colour").value);
 }
 
 function load(data) {
@@ -76,6 +84,7 @@ document.getElementById("file").addEventListener("click", () => {
   if (timer) { clearInterval(timer); timer = null; } });
 document.getElementById("bin").addEventListener("change", (ev) => {
   cur = +ev.target.value; step = bins[cur].placements.length; show(); });
+document.getElementById("colour").addEventListener("change", () => show());
 document.getElementById("first").onclick = () => { step = 0; show(); };
 document.getElementById("prev").onclick = () => { step -= 1; show(); };
 document.getElementById("next").onclick = () => { step += 1; show(); };
