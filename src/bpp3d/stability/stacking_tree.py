@@ -132,6 +132,18 @@ def _covers_footprint(x, y, a, b, rects, k) -> bool:
 
 
 @nb.njit(cache=True)
+def _clear_below(s, dirty, dL, dQ) -> None:
+    """Drop the pending load changes of boxes ``s - 1`` down to 0 (an early return of
+    :func:`propagate` leaves its scratch arrays clean)."""
+    for t in range(s - 1, -1, -1):
+        if dirty[t]:
+            dirty[t] = False
+            dL[t] = 0.0
+            dQ[t, 0] = 0.0
+            dQ[t, 1] = 0.0
+
+
+@nb.njit(cache=True)
 def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect, e_F, e_Q,
               sup, F0, q0x, q0y, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb, qxb, qyb,
               commit, log_items, log_edges, log_F, log_Q, margin, tilt, cop,
@@ -174,12 +186,7 @@ def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
         if lim and newL > max_load[s] * (1.0 + 1e-9) + 1e-12:
             over[0] = 1
             if not commit:
-                for t in range(s - 1, -1, -1):
-                    if dirty[t]:
-                        dirty[t] = False
-                        dL[t] = 0.0
-                        dQ[t, 0] = 0.0
-                        dQ[t, 1] = 0.0
+                _clear_below(s, dirty, dL, dQ)
                 return False, 0, 0
         if commit:
             log_items[nli, 0] = s
@@ -206,12 +213,7 @@ def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
             stable = False
             if not commit and not lim:
                 # clear what is left before returning
-                for t in range(s - 1, -1, -1):
-                    if dirty[t]:
-                        dirty[t] = False
-                        dL[t] = 0.0
-                        dQ[t, 0] = 0.0
-                        dQ[t, 1] = 0.0
+                _clear_below(s, dirty, dL, dQ)
                 return False, 0, 0
         for e in range(ks):
             pxb[e] = 0.5 * (e_rect[e0 + e, 0] + e_rect[e0 + e, 2])
