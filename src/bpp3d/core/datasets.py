@@ -14,6 +14,12 @@ size: the 100^3 test sets are the 10^3 ones scaled by 10. Sequence ``i`` uses
 its own stream ``SeedSequence(seed).spawn(count)[i]`` and does not depend on
 ``count``. With the same seed, CUT-1 and CUT-2 cut identical pieces and differ
 only in order.
+
+Transfer kinds (:data:`TRANSFER_KINDS`, distributions no shipped model was trained on):
+**rs64** is RS on the 64-type set (sides 2..5 units), **rs-skew** RS whose type ``t`` is
+drawn with probability proportional to ``volume(t) ** -1`` (small boxes much more likely),
+and **guillotine** cuts the bin to a target piece count by splitting the largest piece at a
+random position (sides up to the whole bin), in CUT-2 (stacking-dependency) order.
 """
 
 from __future__ import annotations
@@ -35,6 +41,8 @@ __all__ = [
     "DatasetError",
     "GENERATOR_VERSION",
     "KINDS",
+    "ALL_KINDS",
+    "TRANSFER_KINDS",
     "SequenceSet",
     "TEST_SET_COUNT",
     "TEST_SET_SEEDS",
@@ -43,6 +51,7 @@ __all__ = [
     "generate",
     "generate_cut",
     "generate_rs",
+    "rs_skew_weights",
     "load",
     "save",
     "save_pt",
@@ -51,10 +60,18 @@ __all__ = [
 ]
 
 KINDS = ("rs", "cut1", "cut2")
+#: Distributions no shipped model was trained on (``bpp3d evaluate --suite transfer``).
+TRANSFER_KINDS = ("rs64", "rs-skew", "guillotine")
+ALL_KINDS = KINDS + TRANSFER_KINDS
+#: rs-skew: P(type) proportional to volume ** -RS_SKEW_ALPHA.
+RS_SKEW_ALPHA = 1.0
+#: guillotine: the piece count of a sequence is uniform in this range (inclusive).
+GUILLOTINE_PIECES = (10, 40)
 #: Bump when a generator's output changes; it is part of cache file names.
 GENERATOR_VERSION = 1
 #: Test-set seeds (section 4.2 test sets); non-unit sets use seed + 100.
-TEST_SET_SEEDS = {"rs": 2026, "cut1": 2027, "cut2": 2028}
+TEST_SET_SEEDS = {"rs": 2026, "cut1": 2027, "cut2": 2028,
+                  "rs64": 2029, "rs-skew": 2030, "guillotine": 2031}
 NONUNIT_SEED_OFFSET = 100
 TEST_SET_COUNT = 2000
 BIN_SIDE_MIN, BIN_SIDE_MAX = 5, 200
@@ -201,16 +218,27 @@ def _finish(units: list[np.ndarray], name: str, bin_size, kind: str, seed) -> Se
     return SequenceSet(tuple(bin_size), seqs, trues, kind, seed)
 
 
+def rs_skew_weights(item_set: str = "125", alpha: float = RS_SKEW_ALPHA) -> np.ndarray:
+    """Type probabilities of rs-skew: proportional to ``volume ** -alpha`` over the set's
+    types in :func:`~bpp3d.core.items.item_set_units` order (alpha 0: uniform RS)."""
+    vols = np.prod(item_set_units(item_set).astype(np.float64), axis=1)
+    w = vols ** -float(alpha)
+    return w / w.sum()
+
+
 def generate_rs(
     count: int,
     bin_size,
     seed: int | None,
     item_set: str = "125",
     nonunit: bool = False,
+    weights=None,
 ) -> SequenceSet:
     """RS sequences (section 4.2): items drawn uniformly from the set until the
     total (true) volume is >= the bin volume. ``nonunit=True`` uses the
-    non-unit set (section 5.4)."""
+    non-unit set (section 5.4). ``weights`` (one probability per type, in
+    :func:`~bpp3d.core.items.item_set_units` order) draws types with those
+    probabilities instead of uniformly (rs-skew, :func:`rs_skew_weights`)."""
     name = "nonunit" if nonunit else item_set
     b = _check_bin(bin_size)
     spec = get_spec(name)
@@ -218,13 +246,27 @@ def generate_rs(
     types = item_set_units(name)
     vols = np.prod(types.astype(np.int64), axis=1)
     target = spec.divisions**3  # bin volume in lattice units
-    chunk = max(8, int(np.ceil(1.5 * target / vols.mean())))
+    if weights is None:
+        mean_vol = vols.mean()
+
+        def draw(rng, k):
+            return rng.integers(0, len(types), size=k)
+    else:
+        p = np.asarray(weights, dtype=np.float64)
+        if p.shape != (len(types),) or np.any(p < 0) or not np.isfinite(p).all() or p.sum() <= 0:
+            raise ValueError(f"weights must be {len(types)} non-negative numbers, one per type")
+        p = p / p.sum()
+        mean_vol = float(p @ vols)
+
+        def draw(rng, k):
+            return rng.choice(len(types), size=k, p=p)
+    chunk = max(8, int(np.ceil(1.5 * target / mean_vol)))
     out = []
     for rng in _streams(seed, count):
-        idx = rng.integers(0, len(types), size=chunk)
+        idx = draw(rng, chunk)
         cum = np.cumsum(vols[idx])
         while cum[-1] < target:
-            more = rng.integers(0, len(types), size=chunk)
+            more = draw(rng, chunk)
             idx = np.concatenate([idx, more])
             cum = np.cumsum(vols[idx])
         n = int(np.searchsorted(cum, target)) + 1  # first prefix with volume >= target
@@ -276,6 +318,37 @@ def _cut_pieces(u: _Uniforms, n: int, lo: int, hi: int) -> np.ndarray:
     return np.array(done, dtype=np.int32)
 
 
+def _guillotine_pieces(u: _Uniforms, n: int, pieces: tuple[int, int]) -> np.ndarray:
+    """Guillotine-cut an n^3 lattice box into a target number of pieces.
+
+    The target is uniform in ``pieces`` (inclusive, capped at n^3). Each step
+    splits the largest piece (by volume; the first such in cutting order) along
+    an axis chosen uniformly among its sides >= 2, at a uniform lattice position
+    (both parts >= 1). Returns (k, 6) int32 rows ``x, y, z, l, w, h`` that tile
+    the box exactly; sides range over 1..n (not the item set's range).
+    """
+    lo, hi = (int(v) for v in pieces)
+    if not 1 <= lo <= hi:
+        raise ValueError(f"pieces must be a range 1 <= lo <= hi, got {pieces!r}")
+    target = min(lo + u.randint(hi - lo + 1), n**3)
+    done = [(0, 0, 0, n, n, n)]
+    while len(done) < target:
+        vols = [p[3] * p[4] * p[5] for p in done]
+        i = int(np.argmax(vols))
+        p = done[i]
+        axes = [a for a in range(3) if p[3 + a] >= 2]
+        a = axes[u.randint(len(axes))] if len(axes) > 1 else axes[0]
+        side = p[3 + a]
+        k = 1 + u.randint(side - 1)
+        q1, q2 = list(p), list(p)
+        q1[3 + a] = k
+        q2[a] += k
+        q2[3 + a] = side - k
+        done[i] = tuple(q1)
+        done.append(tuple(q2))
+    return np.array(done, dtype=np.int32)
+
+
 def _support_matrix(pcs: np.ndarray) -> np.ndarray:
     """below[i, j] = piece j lies directly beneath piece i (top face touches
     bottom face with positive xy-overlap area)."""
@@ -317,11 +390,14 @@ def generate_cut(
     item_set: str = "125",
     return_positions: bool = False,
     nonunit: bool = False,
+    pieces: tuple[int, int] | None = None,
 ):
     """CUT-1 / CUT-2 sequences by cutting stock (section 4.2).
 
-    The bin is cut into pieces of the item set (see :func:`_cut_pieces`); the
-    pieces tile the bin exactly. ``order="cut1"``: by FLB z, bottom to top,
+    The bin is cut into pieces of the item set (see :func:`_cut_pieces`), or,
+    with ``pieces=(lo, hi)``, into lo..hi pieces by guillotine cuts of the
+    largest piece (:func:`_guillotine_pieces`; the item set only gives the
+    lattice); the pieces tile the bin exactly. ``order="cut1"``: by FLB z, bottom to top,
     ties in random order. ``order="cut2"``: random order respecting stacking
     dependency (a piece comes after every piece directly beneath it).
     With ``return_positions=True`` also returns each sequence's FLB positions in
@@ -337,7 +413,10 @@ def generate_cut(
     sizes, poss = [], []
     for rng in _streams(seed, count):
         u = _Uniforms(rng)
-        pcs = _cut_pieces(u, spec.divisions, spec.lo, spec.hi)
+        if pieces is None:
+            pcs = _cut_pieces(u, spec.divisions, spec.lo, spec.hi)
+        else:
+            pcs = _guillotine_pieces(u, spec.divisions, pieces)
         if order == "cut1":
             perm = rng.permutation(len(pcs))
             idx = perm[np.argsort(pcs[perm, 2], kind="stable")]
@@ -365,14 +444,28 @@ def generate(
     nonunit: bool = False,
     item_set: str = "125",
 ) -> SequenceSet:
-    """Dispatch to RS/CUT-1/CUT-2. ``size`` is a resolution R (bin R x R x R)
-    or a bin size (L, W, H)."""
+    """Dispatch to RS/CUT-1/CUT-2 and the transfer kinds (rs64: RS on the 64-type
+    set; rs-skew: RS with :func:`rs_skew_weights`; guillotine: CUT-2 order of
+    :data:`GUILLOTINE_PIECES` guillotine pieces). ``size`` is a resolution R
+    (bin R x R x R) or a bin size (L, W, H). The transfer kinds fix their item
+    set and take no ``nonunit``."""
     b = (int(size),) * 3 if np.isscalar(size) else tuple(size)
+    if kind in TRANSFER_KINDS and (nonunit or item_set != "125"):
+        raise ValueError(f"data kind {kind!r} fixes its item set (no nonunit or item_set)")
     if kind == "rs":
         return generate_rs(count, b, seed, item_set=item_set, nonunit=nonunit)
     if kind in ("cut1", "cut2"):
         return generate_cut(count, b, seed, order=kind, item_set=item_set, nonunit=nonunit)
-    raise ValueError(f"unknown data kind {kind!r} (expected one of: {', '.join(KINDS)})")
+    if kind == "rs64":
+        ss = generate_rs(count, b, seed, item_set="64")
+    elif kind == "rs-skew":
+        ss = generate_rs(count, b, seed, weights=rs_skew_weights("125"))
+    elif kind == "guillotine":
+        ss = generate_cut(count, b, seed, order="cut2", pieces=GUILLOTINE_PIECES)
+    else:
+        raise ValueError(f"unknown data kind {kind!r} (expected one of: {', '.join(ALL_KINDS)})")
+    ss.kind = kind
+    return ss
 
 
 # --------------------------------------------------------------------------- IO
@@ -666,7 +759,9 @@ def cache_dir() -> Path:
 
 def _test_set_params(kind: str, resolution: int, nonunit: bool) -> tuple[int, str]:
     if kind not in TEST_SET_SEEDS:
-        raise ValueError(f"unknown data kind {kind!r} (expected one of: {', '.join(KINDS)})")
+        raise ValueError(f"unknown data kind {kind!r} (expected one of: {', '.join(ALL_KINDS)})")
+    if nonunit and kind in TRANSFER_KINDS:
+        raise ValueError(f"data kind {kind!r} has no non-unit test set")
     seed = TEST_SET_SEEDS[kind] + (NONUNIT_SEED_OFFSET if nonunit else 0)
     tag = "_nonunit" if nonunit else ""
     return seed, f"test_{kind}{tag}_r{int(resolution)}_s{seed}_v{GENERATOR_VERSION}.npz"
@@ -680,7 +775,8 @@ def test_set(kind: str, resolution: int, nonunit: bool = False) -> SequenceSet:
     """The fixed 2000-sequence test set (section 4.2) for ``kind`` at bin R^3.
 
     Seeds: rs 2026, cut1 2027, cut2 2028 (+100 for non-unit items), the same
-    at every resolution. Looked up in the package's ``data/`` folder, then the
+    at every resolution; the transfer kinds rs64 2029, rs-skew 2030,
+    guillotine 2031 (never shipped: generated and cached). Looked up in the package's ``data/`` folder, then the
     cache (:func:`cache_dir`), else generated (bit-identically) and cached.
     """
     seed, fname = _test_set_params(kind, resolution, nonunit)
