@@ -101,13 +101,13 @@ def _rule_list(rules: str) -> list[str]:
 
 
 def _dataset(name: str, resolution: Optional[int], nonunit: bool = False):
-    """A named test set (rs/cut1/cut2, 2000 sequences) or a sequence file.
+    """A named test set (rs/cut1/cut2 or a transfer kind, 2000 sequences) or a sequence file.
 
     A file keeps its own bin size unless ``--resolution`` is given (then they must agree).
     """
     from bpp3d.core import datasets
 
-    if name in datasets.KINDS:
+    if name in datasets.ALL_KINDS:
         resolution = 10 if resolution is None else resolution
         if resolution in (10, 100):
             return datasets.test_set(name, resolution, nonunit=nonunit)
@@ -115,7 +115,7 @@ def _dataset(name: str, resolution: Optional[int], nonunit: bool = False):
                                  datasets.TEST_SET_SEEDS[name], nonunit=nonunit)
     p = Path(name)
     if not p.exists():
-        raise UserError(f"unknown dataset {name!r}: not one of {', '.join(datasets.KINDS)} "
+        raise UserError(f"unknown dataset {name!r}: not one of {', '.join(datasets.ALL_KINDS)} "
                         f"and no such file")
     return datasets.load(p, bin_size=None if resolution is None else (resolution,) * 3)
 
@@ -145,7 +145,8 @@ def _run(fn):
 
 @app.command(epilog=_example("bpp3d generate --kind rs --count 100 -o rs.npz"))
 def generate(
-    kind: str = typer.Option(..., "--kind", help="rs | cut1 | cut2"),
+    kind: str = typer.Option(..., "--kind", help="rs | cut1 | cut2 | rs64 | rs-skew | "
+                             "guillotine"),
     count: int = typer.Option(2000, "--count", min=1),
     resolution: int = typer.Option(10, "--resolution", help="bin R×R×R"),
     seed: int = typer.Option(0, "--seed"),
@@ -171,7 +172,16 @@ def evaluate(
                                "env); "
                                "MODEL+critic[:top=N,samples=K] picks among the model's N best "
                                "placements by its critic (one-step lookahead)"),
-    dataset: str = typer.Option("rs", "--dataset", help="rs | cut1 | cut2 | FILE"),
+    dataset: Optional[str] = typer.Option(
+        None, "--dataset", help="rs | cut1 | cut2 | rs64 | rs-skew | guillotine | FILE "
+        "(default rs)"),
+    suite: Optional[str] = typer.Option(
+        None, "--suite", help="transfer: every --policies policy on each set no model was "
+        "trained on (rs64, rs-skew, guillotine), paired against br; --episodes a set "
+        "(default 200)"),
+    policies: Optional[str] = typer.Option(
+        None, "--policies", help="with --suite: comma-separated policies (default br and "
+        "every shipped model of the grid)"),
     resolution: Optional[int] = typer.Option(
         None, "--resolution", help="bin R×R×R (default 10; a file's own bin size)"),
     stability: str = typer.Option("stacking_tree", "--stability", help="feasibility rule"),
@@ -224,6 +234,11 @@ def evaluate(
 
         from bpp3d.env.drift import DriftModel
 
+        if suite is not None:
+            return _suite(suite, policies, dataset, episodes, resolution, stability, seed,
+                          workers, json_out)
+        if policies is not None:
+            raise UserError("--policies needs --suite (one policy: --policy)")
         get_policy(policy)
         get_rule(stability)
         DriftModel(drift_cm, drift_prob)  # bad values: one line
@@ -242,21 +257,21 @@ def evaluate(
             SearchConfig(**spec)  # bad options: one line
         _out(save_placements)
         _out(json_out)
-        ss = _dataset(dataset, resolution, nonunit)
+        ss = _dataset(dataset or "rs", resolution, nonunit)
         n = len(ss) if episodes is None else min(episodes, len(ss))
         with Progress(transient=True, console=Console(stderr=True)) as prog:
-            task = prog.add_task(f"{policy} on {dataset}", total=n)
+            task = prog.add_task(f"{policy} on {dataset or 'rs'}", total=n)
             res = run_eval(policy, ss, rule=stability, episodes=n, seed=seed, workers=workers,
                            record=save_placements is not None, ray_address=ray,
                            lookahead=lookahead, search=spec, reorder=reorder,
                            drift_cm=drift_cm, drift_prob=drift_prob,
                            progress=lambda k: prog.advance(task, k))
         s = res["summary"]
-        s["dataset"] = dataset
+        s["dataset"] = dataset or "rs"
         la = f" · k={lookahead} {spec['method']}" if spec else ""
         if drift_cm > 0 and drift_prob > 0:
             la += f" · drift ±{drift_cm:g} cm p={drift_prob:g}"
-        t = Table(title=f"{policy} · {dataset} · {s['bin']} · {stability}{la} · {n} episodes")
+        t = Table(title=f"{policy} · {s['dataset']} · {s['bin']} · {stability}{la} · {n} episodes")
         for c in ("utilization", "items", "decision ms (median)", "decision ms (p99)"):
             t.add_column(c, justify="right")
         t.add_row(f"{100 * s['utilization_mean']:.1f}% ± {100 * s['utilization_std']:.1f}",
@@ -268,6 +283,51 @@ def evaluate(
         if json_out is not None:
             write_atomic(str(json_out), json.dumps(s, indent=2) + "\n")
     _run(go)
+
+
+def _suite(suite, policies, dataset, episodes, resolution, stability, seed, workers,
+           json_out) -> None:
+    """``evaluate --suite``: a table of set × policy, paired against br."""
+    from rich.console import Console
+    from rich.progress import Progress
+    from rich.table import Table
+
+    from bpp3d.evaluate import SUITES, evaluate_suite, suite_policies, write_atomic
+    from bpp3d.stability.rules import get_rule
+
+    if suite not in SUITES:
+        raise UserError(f"unknown suite {suite!r}; choose from {', '.join(SUITES)}")
+    if dataset is not None:
+        raise UserError("--suite picks its own data sets; leave out --dataset")
+    get_rule(stability)
+    _out(json_out)
+    res = 10 if resolution is None else resolution
+    names = ([p.strip() for p in policies.split(",") if p.strip()] if policies is not None
+             else suite_policies(res))
+    if not names:
+        raise UserError("--policies names no policy")
+    n = 200 if episodes is None else episodes
+    total = len(SUITES[suite]) * len(dict.fromkeys(["br", *names])) * n
+    with Progress(transient=True, console=Console(stderr=True)) as prog:
+        task = prog.add_task(f"{suite} suite", total=total)
+        out = evaluate_suite(suite, names, episodes=n, resolution=res, rule=stability,
+                             seed=seed, workers=workers,
+                             progress=lambda k: prog.advance(task, k))
+    r0 = out["rows"][0]
+    t = Table(title=f"{suite} · {res}×{res}×{res} · {stability} · "
+              f"{r0['episodes']} sequences a set")
+    for c in ("set", "policy", "utilization ± SE", f"Δ vs {out['baseline']} ± SE", ""):
+        t.add_column(c, justify="left" if c in ("set", "policy", "") else "right")
+    for r in out["rows"]:
+        base = r["policy"] == out["baseline"]
+        t.add_row(r["dataset"], r["policy"],
+                  f"{100 * r['utilization_mean']:.1f}% ± {100 * r['utilization_se']:.1f}",
+                  "—" if base else f"{100 * r['diff_vs_baseline']:+.1f} ± "
+                  f"{100 * r['diff_se']:.1f}",
+                  f"below {out['baseline']}" if r["below"] else "")
+    Console().print(t)
+    if json_out is not None:
+        write_atomic(str(json_out), json.dumps(out, indent=2) + "\n")
 
 
 @app.command(epilog=_example("bpp3d pallets --policy br --pallets 1,4 --streams 1 --stream 300"))

@@ -66,3 +66,73 @@ def evaluate(policy: str, seqset, *, rule: str = "stacking_tree", episodes: int 
                            progress=progress, ray_address=ray_address, lookahead=lookahead,
                            search=search, check_search=_check_search, reorder=reorder,
                            warm=warm, drift_cm=drift_cm, drift_prob=drift_prob)
+
+
+#: Named suites of data kinds (:mod:`bpp3d.core.datasets`): ``transfer`` holds distributions
+#: no shipped model was trained on.
+SUITES = {"transfer": ("rs64", "rs-skew", "guillotine")}
+
+
+def suite_policies(resolution: int = 10) -> list[str]:
+    """The default policies of a suite: ``br`` (the strongest heuristic) and every shipped
+    network of the R×R×R grid."""
+    from bpp3d.agents.registry import pretrained_for
+
+    return ["br", *pretrained_for((resolution,) * 3)]
+
+
+def _paired(u, base) -> tuple[float, float]:
+    """Mean of the paired differences ``u - base`` and its standard error (0 for one pair)."""
+    import numpy as np
+
+    d = np.asarray(u, dtype=np.float64) - np.asarray(base, dtype=np.float64)
+    se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else 0.0
+    return float(d.mean()), se
+
+
+def evaluate_suite(suite: str, policies=None, *, episodes: int = 200, resolution: int = 10,
+                   rule: str = "stacking_tree", seed: int = 0, workers: int = 1,
+                   baseline: str = "br", progress=None) -> dict:
+    """Evaluate each policy on the first ``episodes`` sequences of every data set of
+    ``suite`` (its fixed test sets, :func:`bpp3d.core.datasets.test_set`) with
+    :func:`evaluate`. Each row is one set × policy: utilization mean and standard error, and
+    the paired difference against ``baseline`` on the same sequences with its standard error;
+    ``below`` flags a policy under the baseline by more than one SE."""
+    import numpy as np
+
+    from bpp3d.agents.registry import get_policy
+    from bpp3d.core import datasets
+
+    if suite not in SUITES:
+        raise ValueError(f"unknown suite {suite!r}; choose from {', '.join(SUITES)}")
+    policies = list(suite_policies(resolution) if policies is None else policies)
+    if not policies:
+        raise ValueError("no policies to evaluate")
+    for p in dict.fromkeys([baseline, *policies]):
+        get_policy(p)  # unknown names: one line before any work
+    order = list(dict.fromkeys([baseline, *policies]))
+    rows = []
+    for kind in SUITES[suite]:
+        ss = datasets.test_set(kind, resolution)
+        n = min(int(episodes), len(ss))
+        per = {}
+        for p in order:
+            s = evaluate(p, ss, rule=rule, episodes=n, seed=seed, workers=workers,
+                         progress=progress)["summary"]
+            per[p] = s
+        base = per[baseline]["utilization_per_episode"]
+        for p in order:
+            s = per[p]
+            u = np.asarray(s["utilization_per_episode"], dtype=np.float64)
+            se = float(u.std(ddof=1) / np.sqrt(len(u))) if len(u) > 1 else 0.0
+            diff, dse = _paired(u, base)
+            rows.append({"dataset": kind, "policy": p, "episodes": n,
+                         "utilization_mean": float(u.mean()), "utilization_se": se,
+                         "diff_vs_baseline": diff, "diff_se": dse,
+                         "below": bool(p != baseline and diff < -dse),
+                         "items_mean": s["items_mean"],
+                         "decision_ms_median": s["decision_ms_median"]})
+    return {"suite": suite, "sets": list(SUITES[suite]), "policies": order,
+            "baseline": baseline, "resolution": int(resolution), "stability": rule,
+            "episodes": int(episodes), "seed": seed, "rows": rows,
+            "below": [f"{r['policy']} on {r['dataset']}" for r in rows if r["below"]]}

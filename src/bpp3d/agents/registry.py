@@ -45,6 +45,24 @@ def pretrained_names() -> list[str]:
     return sorted(f"pretrained:{n}" for n in {*files, *_aliases()})
 
 
+def pretrained_for(bin_size) -> list[str]:
+    """``pretrained:NAME`` for every shipped network (aliases left out: one name a network)
+    whose own grid is ``bin_size`` (L, W, H), e.g. the 10×10 models for (10, 10, 10)."""
+    b = tuple(int(v) for v in bin_size)
+    out = []
+    with requires("the shipped models"):
+        import torch
+
+        for f in sorted(_models_dir().iterdir(), key=lambda f: f.name):
+            if not f.name.endswith(".pt"):
+                continue
+            with f.open("rb") as fh:
+                net = torch.load(fh, map_location="cpu", weights_only=True)["net"]
+            if tuple(int(net.get(k, 10)) for k in ("L", "W", "H")) == b:
+                out.append(f"pretrained:{f.name[:-3]}")
+    return out
+
+
 def get_policy(name: str | Policy, seed: int | None = 0) -> Policy:
     """A policy instance by name. Unknown names raise ``ValueError`` with the choices; a
     model without torch installed :class:`~bpp3d.extras.MissingExtra`."""
