@@ -315,9 +315,12 @@ def _suite(suite, policies, dataset, episodes, resolution, stability, seed, work
                              progress=lambda k: prog.advance(task, k))
     r0 = out["rows"][0]
     t = Table(title=f"{suite} · {res}×{res}×{res} · {stability} · "
-              f"{r0['episodes']} sequences a set")
-    for c in ("set", "policy", "utilization ± SE", f"Δ vs {out['baseline']} ± SE", ""):
-        t.add_column(c, justify="left" if c in ("set", "policy", "") else "right")
+              f"{r0['episodes']} sequences a set",
+              caption=f"± standard error; Δ: paired difference against {out['baseline']} "
+              "on the same sequences")
+    for c in ("set", "policy", "utilization", f"Δ vs {out['baseline']}", "flag"):
+        t.add_column(c, justify="left" if c in ("set", "policy", "flag") else "right",
+                     no_wrap=c == "policy")
     for r in out["rows"]:
         base = r["policy"] == out["baseline"]
         t.add_row(r["dataset"], r["policy"],
