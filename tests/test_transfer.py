@@ -150,3 +150,13 @@ def test_transfer_kind_as_dataset(tmp_path, monkeypatch):
     r = runner.invoke(app, ["generate", "--kind", "guillotine", "--count", "3",
                             "-o", str(tmp_path / "g.npz")])
     assert r.exit_code == 0 and D.load(tmp_path / "g.npz").kind == "guillotine"
+
+
+def test_default_suite_policies_are_br_and_the_shipped_grid_models():
+    from bpp3d.agents.registry import pretrained_for
+    from bpp3d.evaluate import suite_policies
+
+    ten = pretrained_for((10, 10, 10))
+    assert ten == ["pretrained:cut1-10", "pretrained:rs-10", "pretrained:rs-10-acktr"]
+    assert suite_policies(10) == ["br", *ten]
+    assert pretrained_for((100, 100, 100)) == ["pretrained:rs-100"]
