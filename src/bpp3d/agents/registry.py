@@ -53,9 +53,8 @@ def pretrained_for(bin_size) -> list[str]:
     with requires("the shipped models"):
         import torch
 
-        for f in sorted(_models_dir().iterdir(), key=lambda f: f.name):
-            if not f.name.endswith(".pt"):
-                continue
+        files = [f for f in _models_dir().iterdir() if f.name.endswith(".pt")]
+        for f in sorted(files, key=lambda f: f.name[:-3]):
             with f.open("rb") as fh:
                 net = torch.load(fh, map_location="cpu", weights_only=True)["net"]
             if tuple(int(net.get(k, 10)) for k in ("L", "W", "H")) == b:
