@@ -131,6 +131,7 @@ def test_paired_difference():
     (["--suite", "transfer", "--policies", "br,zzz"], "unknown policy 'zzz'"),
     (["--suite", "transfer", "--dataset", "rs"], "leave out --dataset"),
     (["--policies", "br,bph"], "--policies needs --suite"),
+    (["--suite", "transfer", "--lookahead", "3"], "--suite takes only"),
     (["--dataset", "nope-kind", "--episodes", "1"], "unknown dataset 'nope-kind'"),
 ])
 def test_suite_bad_input(args, msg):

@@ -235,6 +235,10 @@ def evaluate(
         from bpp3d.env.drift import DriftModel
 
         if suite is not None:
+            if (save_placements is not None or nonunit or lookahead > 1 or search is not None
+                    or reorder or drift_cm or drift_prob or ray is not None):
+                raise UserError("--suite takes only --policies, --episodes, --resolution, "
+                                "--stability, --seed, --workers and --json")
             return _suite(suite, policies, dataset, episodes, resolution, stability, seed,
                           workers, json_out)
         if policies is not None:
