@@ -162,7 +162,8 @@ def _run_chunk_ray(policy, seqset, *rest) -> list[EpisodeResult]:
 def evaluate(policy: str, seqset, *, rule: str = "stacking_tree", episodes: int | None = None,
              seed: int = 0, workers: int = 1, record: bool = False, progress=None,
              ray_address: str | None = None, lookahead: int = 1, reorder: bool = False,
-             warm: bool = True, drift_cm: float = 0.0, drift_prob: float = 0.0) -> dict:
+             warm: bool = True, drift_cm: float = 0.0, drift_prob: float = 0.0,
+             density=None, fragile=None) -> dict:
     """Evaluate ``policy`` (a name or a policy) on the first ``episodes`` sequences of
     ``seqset``: in this process, in ``workers`` local processes, or as tasks on the Ray cluster
     at ``ray_address``. ``lookahead`` k > 1 shows the policy the next k items; ``reorder`` lets
@@ -170,18 +171,23 @@ def evaluate(policy: str, seqset, *, rule: str = "stacking_tree", episodes: int 
     process before its first timed decision (False only to show that it changes no result).
     ``drift_cm``, ``drift_prob``: the robot's placement drift, on the grid
     (:class:`~bpp3d.env.drift.DriftModel`, episode i's draws seeded by ``seed + i``).
+    ``density`` ((lo, hi)) and ``fragile`` ((p, lo, hi)): per-box masses and load limits
+    the env draws (:class:`~bpp3d.core.items.Density`, :class:`~bpp3d.core.items.Fragile`;
+    seeded as the drift), recorded in the placements.
     With a lookahead search: :func:`bpp3d.evaluate.evaluate`."""
     return run(_run_chunk, _run_chunk_ray, policy, seqset, rule=rule, episodes=episodes,
                seed=seed, workers=workers, record=record, progress=progress,
                ray_address=ray_address, lookahead=lookahead, reorder=reorder, warm=warm,
-               drift_cm=drift_cm, drift_prob=drift_prob)
+               drift_cm=drift_cm, drift_prob=drift_prob,
+               density=density, fragile=fragile)
 
 
 def run(run_job, run_job_ray, policy, seqset, *, rule: str = "stacking_tree",
         episodes: int | None = None, seed: int = 0, workers: int = 1, record: bool = False,
         progress=None, ray_address: str | None = None, lookahead: int = 1,
         search: dict | None = None, check_search=None, reorder: bool = False,
-        warm: bool = True, drift_cm: float = 0.0, drift_prob: float = 0.0) -> dict:
+        warm: bool = True, drift_cm: float = 0.0, drift_prob: float = 0.0,
+             density=None, fragile=None) -> dict:
     """:func:`evaluate`, its jobs (chunks of episodes) run by ``run_job(job)`` (here, or in a
     local process: a module-level function) or ``run_job_ray(policy, seqset, *rest)`` (a Ray
     task).
@@ -193,6 +199,13 @@ def run(run_job, run_job_ray, policy, seqset, *, rule: str = "stacking_tree",
 
     dm = DriftModel(drift_cm, drift_prob)  # fail early on bad values
     drift = {"drift_cm": dm.drift_cm, "drift_prob": dm.drift_prob} if dm.active else {}
+    from bpp3d.core.items import Density, Fragile
+
+    dens, frag = Density.of(density), Fragile.of(fragile)  # fail early on bad values
+    if dens is not None:  # (env options that ride along with the drift's)
+        drift["density"] = (dens.lo, dens.hi)
+    if frag is not None:
+        drift["fragile"] = (frag.p, frag.lo, frag.hi)
     if search and check_search:
         check_search(search)  # fail early on bad options
     base = get_policy(policy, seed=seed)  # fail early on an unknown name
@@ -264,6 +277,8 @@ def run(run_job, run_job_ray, policy, seqset, *, rule: str = "stacking_tree",
         "seed": seed,
         "drift_cm": dm.drift_cm,
         "drift_prob": dm.drift_prob,
+        "density": None if dens is None else [dens.lo, dens.hi],
+        "fragile": None if frag is None else [frag.p, frag.lo, frag.hi],
         "utilization_mean": float(util.mean()),
         "utilization_std": float(util.std()),
         "items_mean": float(items.mean()),

@@ -26,6 +26,7 @@ import numpy as np
 
 __all__ = [
     "Density",
+    "Fragile",
     "ITEM_SETS",
     "NONUNIT_SIDES_FRAC",
     "ItemSetSpec",
@@ -95,6 +96,42 @@ class Density:
         if self.lo == self.hi:
             return v * self.lo
         return v * rng.uniform(self.lo, self.hi, v.shape)
+
+
+@dataclass(frozen=True)
+class Fragile:
+    """Fragile cartons: each item is fragile with probability ``p``; a fragile one may carry
+    at most ``c`` times its own mass on its top, ``c`` drawn uniformly from ``[lo, hi]``; the
+    others carry any load (``max_load = inf``). The limits feed the ``stacking_tree`` rule's
+    ``load_limits`` (``Bin.max_load``) and the physics replay's load check."""
+
+    p: float = 0.0
+    lo: float = 1.0
+    hi: float = 1.0
+
+    def __post_init__(self):
+        if not 0 <= self.p <= 1:
+            raise ValueError(f"fragile share must be in [0, 1], got {self.p}")
+        if not 0 <= self.lo <= self.hi < float("inf"):
+            raise ValueError(f"fragile load range must be 0 ≤ lo ≤ hi (times the box's own "
+                             f"mass), got [{self.lo}, {self.hi}]")
+
+    @classmethod
+    def of(cls, spec) -> "Fragile | None":
+        """``None`` (no fragile cartons, no draws) or ``(p, lo, hi)``; ``p = 0`` is ``None``."""
+        if spec is None:
+            return None
+        f = spec if isinstance(spec, Fragile) else cls(*(float(v) for v in spec))
+        return None if f.p == 0 else f
+
+    def max_loads(self, masses, rng: np.random.Generator) -> np.ndarray:
+        """Load limits of items of these ``masses`` (the same unit): two draws per item, which
+        are fragile and their factor ``c`` (a constant ``lo == hi`` draws no factor)."""
+        m = np.asarray(masses, dtype=np.float64)
+        frag = rng.random(m.shape) < self.p
+        c = np.full(m.shape, self.lo) if self.lo == self.hi else rng.uniform(self.lo, self.hi,
+                                                                             m.shape)
+        return np.where(frag, c * m, np.inf)
 
 
 def get_spec(name: str) -> ItemSetSpec:

@@ -67,8 +67,13 @@ class OnlineBPPEnv(gym.Env):
     ``action_space`` ("multidiscrete" or "flat", see the module docstring), ``density``
     (``None``: uniform, mass = true volume; a number or a range ``(lo, hi)`` each item's
     density is drawn from, relative to the reference: its mass weighs in the stacking tree,
-    section 3.2; :class:`~bpp3d.core.items.Density`). ``reset(options={"masses": ...})``
-    gives the masses of a given sequence.
+    section 3.2; :class:`~bpp3d.core.items.Density`). ``fragile`` (``None``: no limits; a
+    triple ``(p, lo, hi)``: each item is fragile with probability ``p`` and then carries at
+    most ``c`` × its own mass, ``c`` drawn from ``[lo, hi]``;
+    :class:`~bpp3d.core.items.Fragile`): each box is placed with its ``max_load``, which the
+    ``stacking_tree`` rule's ``load_limits`` enforce for every later box.
+    ``reset(options={"masses": ..., "max_loads": ...})`` gives the masses and limits of a
+    given sequence.
 
     Drift: with probability ``drift_prob`` a box lands up to ``±drift_cm`` (cm on the bin's
     x side taken as 1 m, so ``drift_cm · L / 100`` cells) off its LP in x and y, rounded to
@@ -89,7 +94,7 @@ class OnlineBPPEnv(gym.Env):
                  render_mode: str | None = None, resolution: int | None = None,
                  item_set: str = "125", action_space: str = "multidiscrete",
                  drift_cm: float = 0.0, drift_prob: float = 0.0, corrections: int = 3,
-                 density=None):
+                 density=None, fragile=None):
         if resolution is not None:
             bin_size = (resolution, resolution, resolution)
         self.L, self.W, self.H = check_bin_size(bin_size)
@@ -104,7 +109,7 @@ class OnlineBPPEnv(gym.Env):
         self.rule = get_rule(stability)
         self.reward_fn = PackingReward(reward_alpha, reward_beta, entrance, safe_lps)
         self.generator = SequenceGenerator(sequences, (self.L, self.W, self.H), nonunit, item_set,
-                                           density=density)
+                                           density=density, fragile=fragile)
         self.render_mode = render_mode
         side = max(self.L, self.W, self.H)
         self.observation_space = spaces.Dict({
@@ -179,8 +184,15 @@ class OnlineBPPEnv(gym.Env):
                 raise ValueError("options['masses'] needs one positive mass per item")
         else:  # drawn after the sequence: without a density the env draws as before
             mass = self.generator.masses(self.np_random, vol)
+        if "max_loads" in options:
+            lim = np.asarray(options["max_loads"], dtype=np.float64).reshape(-1).copy()
+            if len(lim) != len(seq) or not (lim >= 0).all():
+                raise ValueError("options['max_loads'] needs one load limit ≥ 0 (inf: none) "
+                                 "per item")
+        else:  # drawn after the masses: without fragile cartons the env draws as before
+            lim = self.generator.max_loads(self.np_random, vol if mass is None else mass)
         self.state = State(Bin(self.L, self.W, self.H), seq, vol, 0,
-                           np.zeros((2, self.L, self.W), dtype=np.uint8), self.k, mass)
+                           np.zeros((2, self.L, self.W), dtype=np.uint8), self.k, mass, lim)
         self._update_mask()
         return self._obs(), self._info()
 
@@ -198,7 +210,8 @@ class OnlineBPPEnv(gym.Env):
         # where the box lands: the current mask (this item, this bin) says which landings stand
         land = self.drift.land(self.np_random, s.mask[o], x, y, fa, fb)
         s.bin.place(item, o, land.x, land.y, volume=vol,
-                    mass=None if s.masses is None else s.mass(s.index))
+                    mass=None if s.masses is None else s.mass(s.index),
+                    max_load=s.max_load(s.index))
         s.index += 1
         terminated = not self._update_mask()
         reward = self.reward_fn(vol, s.bin.heightmap, self.H, s.mask)
@@ -220,6 +233,8 @@ class OnlineBPPEnv(gym.Env):
             s.volumes[[a, b]] = s.volumes[[b, a]]
             if s.masses is not None:
                 s.masses[[a, b]] = s.masses[[b, a]]
+            if s.max_loads is not None:
+                s.max_loads[[a, b]] = s.max_loads[[b, a]]
             self._update_mask()
         return self._obs()
 

@@ -21,12 +21,14 @@ class SequenceGenerator:
     item_set: str = "125"
     sample: bool = True  # for a fixed set: sample a sequence (True) or go through in order
     density: object = None  # None (uniform), a number or (lo, hi): see core.items.Density
+    fragile: object = None  # None (none fragile) or (p, lo, hi): see core.items.Fragile
 
     def __post_init__(self):
         from bpp3d.core import datasets
-        from bpp3d.core.items import Density
+        from bpp3d.core.items import Density, Fragile
 
         self.density = Density.of(self.density)
+        self.fragile = Fragile.of(self.fragile)
 
         self._set = None
         self._next = 0
@@ -65,6 +67,11 @@ class SequenceGenerator:
     def masses(self, rng: np.random.Generator, volumes: np.ndarray) -> np.ndarray | None:
         """Per-item masses for a drawn sequence (``None``: uniform density, no draws)."""
         return None if self.density is None else self.density.masses(volumes, rng)
+
+    def max_loads(self, rng: np.random.Generator, masses: np.ndarray) -> np.ndarray | None:
+        """Per-item load limits for a drawn sequence's ``masses`` (``None``: no fragile
+        cartons, no draws)."""
+        return None if self.fragile is None else self.fragile.max_loads(masses, rng)
 
 
 def sequence_with_volumes(seqset, i: int) -> tuple[np.ndarray, np.ndarray]:

@@ -22,10 +22,15 @@ class State:
     mask: np.ndarray              # (2, L, W) uint8 mask of the current item
     lookahead: int
     masses: np.ndarray | None = None  # (n,) mass per item; None: uniform density (= volumes)
+    max_loads: np.ndarray | None = None  # (n,) load limit per item; None: no limits (inf)
 
     def mass(self, i: int) -> float:
         """Item ``i``'s mass: its drawn mass, or its true volume (uniform density)."""
         return float((self.volumes if self.masses is None else self.masses)[i])
+
+    def max_load(self, i: int) -> float | None:
+        """Item ``i``'s load limit (``None``: no limit)."""
+        return None if self.max_loads is None else float(self.max_loads[i])
 
     @property
     def done(self) -> bool:

@@ -11,6 +11,8 @@ degrees marks that placement as the first unstable one.
   base state once (pre-settled, snapshot with ``saveState``) and labels many candidate
   placements on it; ``check_state(bin, extra)`` is the one-candidate shortcut;
   ``Scene.top_loads()`` reads each item's load from the contact forces on its top.
+- :func:`check_loads` / :func:`check_record_loads` — each box with a finite ``max_load``
+  (fragile cartons): Bullet's load on its top against its limit.
 - :func:`validate_placements` / :func:`load_placements_jsonl` — sanity checks for
   ``bpp3d evaluate --save-placements`` files before any physics.
 - :class:`PhysicsRule` — the mask rule ``physics`` (slow: one simulation per feasible LP).
@@ -349,6 +351,85 @@ def check_record(rec: dict, walls: bool = False) -> "PhysicsResult":
         return check_real_poses(cm)
     with PhysicsChecker.for_bin(rec["bin"][0], walls=walls) as ck:
         return ck.check(rec["placements"], bin_size=rec["bin"])
+
+
+#: Default tolerance of the load check: a box counts "over by more than the tolerance" when
+#: Bullet's top load exceeds ``(1 + LOAD_TOL) · max_load``. Where a box above stands on
+#: several supports its split among them is statically indeterminate and Bullet's solver
+#: picks one of many (the tree's split differs from it by a median 16–21%,
+#: docs/results/physics.md), so the strict count also counts that noise.
+LOAD_TOL = 0.05
+
+
+@dataclass
+class LoadCheck:
+    """Outcome of :func:`check_loads`: loads and limits in the bin's mass unit, per box."""
+
+    loads: np.ndarray        # (N,) Bullet's load on each box's top
+    max_loads: np.ndarray    # (N,) each box's limit (inf: none)
+    tol: float
+
+    @property
+    def limited(self) -> int:
+        """Boxes with a finite limit."""
+        return int(np.isfinite(self.max_loads).sum())
+
+    @property
+    def over_boxes(self) -> tuple[int, ...]:
+        """Boxes whose load exceeds their limit at all (a 1e-6 unit slack for float noise)."""
+        return tuple(int(i) for i in np.flatnonzero(self.loads > self.max_loads + 1e-6))
+
+    @property
+    def over_tol_boxes(self) -> tuple[int, ...]:
+        """Boxes whose load exceeds ``(1 + tol)`` times their limit."""
+        return tuple(int(i) for i in np.flatnonzero(
+            self.loads > self.max_loads * (1 + self.tol) + 1e-6))
+
+    @property
+    def worst_ratio(self) -> float:
+        """The largest load / limit over the limited boxes (0 without any)."""
+        f = np.isfinite(self.max_loads)
+        if not f.any():
+            return 0.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(self.max_loads[f] > 0, self.loads[f] / self.max_loads[f],
+                         np.where(self.loads[f] > 1e-6, np.inf, 0.0))
+        return float(r.max())
+
+
+def _max_loads(placements) -> np.ndarray:
+    """Each placement's ``max_load`` (inf where it has none); bad values raise."""
+    out = []
+    for i, p in enumerate(placements):
+        v = p.get("max_load") if isinstance(p, dict) else getattr(p, "max_load", None)
+        if v is None:
+            out.append(math.inf)
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
+            raise PlacementError(f"placement {i}: 'max_load' must be a number ≥ 0, got {v!r}")
+        out.append(float(v))
+    return np.array(out, dtype=np.float64)
+
+
+def check_loads(checker: "PhysicsChecker", placements, bin_size=None, tol: float = LOAD_TOL,
+                steps: int = 240) -> LoadCheck:
+    """Bullet's load on each box's top (:meth:`Scene.top_loads`: the whole packing built,
+    pre-settled, contact normal forces averaged over ``steps`` steps) against its
+    ``max_load``."""
+    if not tol >= 0:
+        raise ValueError(f"load tolerance must be ≥ 0, got {tol}")
+    lim = _max_loads(placements.placements() if isinstance(placements, Bin) else placements)
+    sc = checker.scene(placements, bin_size)
+    loads = sc.top_loads(steps) if len(lim) else np.zeros(0)
+    return LoadCheck(loads, lim, float(tol))
+
+
+def check_record_loads(rec: dict, walls: bool = False, tol: float = LOAD_TOL) -> LoadCheck:
+    """:func:`check_loads` on one record of a grid placements file."""
+    if "cell_m" in rec:
+        raise PlacementError("the load check is for grid files; a cell's file holds real poses")
+    with PhysicsChecker.for_bin(rec["bin"][0], walls=walls) as ck:
+        return check_loads(ck, rec["placements"], rec["bin"], tol)
 
 
 class PhysicsChecker:
