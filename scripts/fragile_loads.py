@@ -1,6 +1,7 @@
 """Fragile cartons end to end (issue 26): pack RS pallets with per-box densities and fragile
-cartons, replay each in Bullet (stability as ``bpp3d physics-check``, then every limited box's
-top load against its ``max_load``), with the rule's load limits on and off.
+cartons, replay each in Bullet (the whole pallet built and pre-settled: does it stand, and
+every limited box's top load against its ``max_load``), with the rule's load limits on and
+off. ``--replay`` adds ``bpp3d physics-check``'s box-by-box stability replay (slower).
 
     PYTHONPATH=src python scripts/fragile_loads.py --policy br --episodes 100 --out DIR
 """
@@ -28,6 +29,7 @@ def main() -> None:
     ap.add_argument("--fragile", default="0.3,0.5,3")
     ap.add_argument("--rules", default="stacking_tree,stacking_tree:load_limits=0")
     ap.add_argument("--tol", type=float, default=LOAD_TOL)
+    ap.add_argument("--replay", action="store_true")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
@@ -44,10 +46,11 @@ def main() -> None:
         rows = []
         for i, e in enumerate(r["episodes"]):
             rec = {"bin": (10, 10, 10), "placements": e.placements}
-            st = check_record(rec)
             lc = check_record_loads(rec, tol=a.tol)
             rows.append({"pallet": i, "boxes": len(e.placements), "util": e.utilization,
-                         "stable": st.stable, "limited": lc.limited,
+                         "stands": lc.stands,
+                         "stable": check_record(rec).stable if a.replay else None,
+                         "limited": lc.limited,
                          "over": list(lc.over_boxes), "over_tol": list(lc.over_tol_boxes),
                          "worst_ratio": lc.worst_ratio,
                          "ratios": [[j, float(lc.loads[j]), float(lc.max_loads[j])]
@@ -55,7 +58,8 @@ def main() -> None:
         s = {"policy": a.policy, "rule": rule, "episodes": a.episodes, "seed": a.seed,
              "density": dens, "fragile": frag, "tol": a.tol,
              "utilization_mean": float(np.mean([x["util"] for x in rows])),
-             "stable": sum(x["stable"] for x in rows),
+             "stands": sum(x["stands"] for x in rows),
+             "stable": sum(x["stable"] for x in rows) if a.replay else None,
              "limited": sum(x["limited"] for x in rows),
              "over": sum(len(x["over"]) for x in rows),
              "over_tol": sum(len(x["over_tol"]) for x in rows),

@@ -72,6 +72,19 @@ class UserError(Exception):
     """An input problem: reported as one line, exit code 2."""
 
 
+def _floats(flag: str, text: Optional[str], n: int) -> Optional[tuple[float, ...]]:
+    """``"a,b,..."`` as ``n`` numbers (None stays None); else a one-line error."""
+    if text is None:
+        return None
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != n:
+        raise UserError(f"{flag} needs {n} comma-separated numbers, got {text!r}")
+    return vals
+
+
 def _fail(msg: str) -> None:
     typer.echo(f"error: {msg}", err=True)
     raise typer.Exit(2)
@@ -209,7 +222,15 @@ def evaluate(
                                    "stochastic rounding)"),
     drift_prob: float = typer.Option(0.0, "--drift-prob", help="the share of boxes that "
                                      "drift"),
-    save_placements: Optional[Path] = typer.Option(None, "--save-placements"),
+    density: Optional[str] = typer.Option(None, "--density", metavar="LO,HI",
+                                          help="each box's density drawn from [LO, HI] "
+                                          "(relative; its mass weighs in the rule)"),
+    fragile: Optional[str] = typer.Option(None, "--fragile", metavar="P,LO,HI",
+                                          help="a box is fragile with probability P and "
+                                          "then carries at most C x its own mass, C in "
+                                          "[LO, HI] (the rule's load limits)"),
+    save_placements: Optional[Path] = typer.Option(None, "--save-placements",
+                                                   help="JSONL, with mass and max_load"),
     json_out: Optional[Path] = typer.Option(None, "--json"),
 ):
     """Pack a test set with a policy; report utilization, items and decision time."""
@@ -227,6 +248,12 @@ def evaluate(
         get_policy(policy)
         get_rule(stability)
         DriftModel(drift_cm, drift_prob)  # bad values: one line
+        dens = _floats("--density", density, 2)
+        frag = _floats("--fragile", fragile, 3)
+        from bpp3d.core.items import Density, Fragile
+
+        Density.of(dens)  # bad values: one line
+        Fragile.of(frag)
         if plans not in ("buildable", "any"):
             raise UserError(f"unknown --plans {plans!r}; choose buildable or any")
         spec = None
@@ -250,12 +277,17 @@ def evaluate(
                            record=save_placements is not None, ray_address=ray,
                            lookahead=lookahead, search=spec, reorder=reorder,
                            drift_cm=drift_cm, drift_prob=drift_prob,
+                           density=dens, fragile=frag,
                            progress=lambda k: prog.advance(task, k))
         s = res["summary"]
         s["dataset"] = dataset
         la = f" · k={lookahead} {spec['method']}" if spec else ""
         if drift_cm > 0 and drift_prob > 0:
             la += f" · drift ±{drift_cm:g} cm p={drift_prob:g}"
+        if dens:
+            la += f" · density {dens[0]:g}–{dens[1]:g}"
+        if frag:
+            la += f" · fragile p={frag[0]:g} {frag[1]:g}–{frag[2]:g}×"
         t = Table(title=f"{policy} · {dataset} · {s['bin']} · {stability}{la} · {n} episodes")
         for c in ("utilization", "items", "decision ms (median)", "decision ms (p99)"):
             t.add_column(c, justify="right")
@@ -556,19 +588,26 @@ def physics_check(
     placements: Path = typer.Argument(..., help="a --save-placements JSONL file"),
     index: Optional[int] = typer.Option(None, "--index", min=0, help="only this bin (0-based)"),
     walls: bool = typer.Option(False, "--walls", help="simulate the bin's walls too"),
+    load_tol: float = typer.Option(0.05, "--load-tol", min=0.0,
+                                   help="boxes with a max_load: also count those whose "
+                                   "Bullet top load exceeds (1 + this) x the limit"),
     json_out: Optional[Path] = typer.Option(None, "--json"),
 ):
     """Replay packed bins in PyBullet; report the first placement after which anything moved.
 
     The file is checked first (boxes outside the bin, overlapping or floating: exit 2). A bin's
-    x side is taken as 1 m (the paper's pallet), whatever its resolution.
+    x side is taken as 1 m (the paper's pallet), whatever its resolution. Boxes keep their
+    recorded mass; where any has a max_load (evaluate --fragile), each such box's load in
+    Bullet (contact forces on its top) is checked against it: over at all, and over by more
+    than --load-tol (Bullet's split over several supports is noisy).
     """
     def go():
         from rich.console import Console
         from rich.table import Table
 
         from bpp3d.evaluate import write_atomic
-        from bpp3d.stability.physics import check_record, load_placements_jsonl
+        from bpp3d.stability.physics import (check_record, check_record_loads,
+                                             load_placements_jsonl)
 
         _out(json_out)
         if not placements.is_file():
@@ -580,6 +619,8 @@ def physics_check(
             if index >= len(recs):
                 raise UserError(f"--index {index}: the file has {len(recs)} bins")
             recs = [recs[index]]
+        limits = any(isinstance(p, dict) and "max_load" in p
+                     for rec in recs for p in rec["placements"])
         rows = []
         for i, rec in enumerate(recs):
             r = check_record(rec, walls)  # a PlacementError is one line (_run)
@@ -588,17 +629,35 @@ def physics_check(
                          "first_unstable": r.first_unstable, "moved_item": r.moved_item,
                          "max_displacement": r.max_displacement,
                          "max_tilt_deg": r.max_tilt_deg, "seconds": r.seconds})
+            if limits:
+                lc = check_record_loads(rec, walls, load_tol)
+                rows[-1].update(limited=lc.limited, over_limit=list(lc.over_boxes),
+                                over_limit_tol=list(lc.over_tol_boxes),
+                                worst_load_ratio=lc.worst_ratio)
         t = Table(title=f"physics check · {placements}")
-        for c in ("bin", "boxes", "first unstable placement", "moved item", "seconds"):
+        cols = ["bin", "boxes", "first unstable placement", "moved item", "seconds"]
+        if limits:
+            cols[4:4] = ["limited", "over limit", f"over +{100 * load_tol:g}%"]
+        for c in cols:
             t.add_column(c, justify="right")
         for r in rows:
-            t.add_row(str(r["bin"]), str(r["placements"]),
-                      "stable" if r["first_unstable"] is None else str(r["first_unstable"]),
-                      "-" if r["moved_item"] is None else str(r["moved_item"]),
-                      f"{r['seconds']:.2f}")
+            cells = [str(r["bin"]), str(r["placements"]),
+                     "stable" if r["first_unstable"] is None else str(r["first_unstable"]),
+                     "-" if r["moved_item"] is None else str(r["moved_item"]),
+                     f"{r['seconds']:.2f}"]
+            if limits:
+                cells[4:4] = [str(r["limited"]), str(len(r["over_limit"])),
+                              str(len(r["over_limit_tol"]))]
+            t.add_row(*cells)
         Console().print(t)
         stable = sum(r["first_unstable"] is None for r in rows)
         typer.echo(f"{stable} of {len(rows)} bins stable")
+        if limits:
+            lim = sum(r["limited"] for r in rows)
+            over = sum(len(r["over_limit"]) for r in rows)
+            tol = sum(len(r["over_limit_tol"]) for r in rows)
+            typer.echo(f"{over} of {lim} boxes with a load limit over it in Bullet, {tol} by "
+                       f"more than {100 * load_tol:g}%")
         if json_out is not None:
             write_atomic(str(json_out), json.dumps({"bins": rows}, indent=2) + "\n")
     _run(go)

@@ -368,6 +368,9 @@ class LoadCheck:
     loads: np.ndarray        # (N,) Bullet's load on each box's top
     max_loads: np.ndarray    # (N,) each box's limit (inf: none)
     tol: float
+    stands: bool = True      # the whole packing, built at once and pre-settled, kept every
+                             # box within tolerance (Scene.base_label; not the box-by-box
+                             # replay of PhysicsChecker.check)
 
     @property
     def limited(self) -> int:
@@ -421,7 +424,7 @@ def check_loads(checker: "PhysicsChecker", placements, bin_size=None, tol: float
     lim = _max_loads(placements.placements() if isinstance(placements, Bin) else placements)
     sc = checker.scene(placements, bin_size)
     loads = sc.top_loads(steps) if len(lim) else np.zeros(0)
-    return LoadCheck(loads, lim, float(tol))
+    return LoadCheck(loads, lim, float(tol), bool(sc.base_label.stable))
 
 
 def check_record_loads(rec: dict, walls: bool = False, tol: float = LOAD_TOL) -> LoadCheck:
