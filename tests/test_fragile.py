@@ -134,3 +134,15 @@ def test_cli_rejects_bad_density_and_fragile():
         assert res.exit_code == 2, (args, res.output)
         assert res.output.strip().startswith("error:") and len(res.output.strip().split(
             "\n")) == 1
+
+
+def test_load_factor_is_a_safety_factor_on_the_limits():
+    b = Bin()
+    b.place((5, 5, 2), 0, 0, 0, mass=10.0, max_load=20.0)
+    for factor, m, ok in [(1.0, 20.0, True), (1.0, 21.0, False), (0.8, 16.0, True),
+                          (0.8, 17.0, False)]:
+        r = get_rule(f"stacking_tree:load_factor={factor}")
+        assert bool(r.mask(b, (5, 5, 2), mass=m)[0, 0, 0]) == ok, (factor, m)
+        assert r.feasible(b, (5, 5, 2), 0, 0, 0, mass=m) == ok
+    with pytest.raises(ValueError):
+        get_rule("stacking_tree:load_factor=0")

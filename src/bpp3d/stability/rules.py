@@ -137,6 +137,9 @@ class StackingTreeRule(KernelRule):
     3.2: each group's mass split among its supports and passed down) would put more on some
     packed box than its ``Bin.max_load`` — a fragile carton below, directly or through the
     boxes between. Such an LP gets no LP second chance (the equilibrium LP knows no limits).
+    ``load_factor`` (in (0, 1], default 1): a safety factor, the tree's load on a box may
+    reach only ``load_factor × max_load`` (the tree's split over several supports is one
+    choice of many, and Bullet's differs from it: docs/results/physics.md).
     Loads are in the bin's mass unit (:func:`bpp3d.core.bin.mass_unit_kg`). Costs nothing
     while every packed box has ``max_load = inf`` (the default); with limits the robust-item
     shortcut is off (a robust box cannot tip, but it can be crushed).
@@ -149,7 +152,7 @@ class StackingTreeRule(KernelRule):
 
     def __init__(self, mass_coef: float = 1.0, margin: float = TREE_MARGIN,
                  tilt_deg: float = 0.0, cop: bool = True, lp: int = 2, mu: float = 0.0,
-                 drift: float = 0.0, load_limits: bool = True,
+                 drift: float = 0.0, load_limits: bool = True, load_factor: float = 1.0,
                  max_weight: float = math.inf, max_height: float = math.inf,
                  com_x0: float = -math.inf, com_x1: float = math.inf,
                  com_y0: float = -math.inf, com_y1: float = math.inf):
@@ -165,6 +168,8 @@ class StackingTreeRule(KernelRule):
             raise ValueError("mu (friction) needs lp=2")
         if not 0 <= drift <= 50:
             raise ValueError(f"drift must be in [0, 50] cells, got {drift}")
+        if not 0 < load_factor <= 1:
+            raise ValueError(f"load_factor must be in (0, 1], got {load_factor}")
         super().__init__(K.RULE_CENTROID, np.array([margin, 0.0, 0.0]), "stacking_tree")
         self.mass_coef = float(mass_coef)
         self.margin = float(margin)
@@ -178,6 +183,7 @@ class StackingTreeRule(KernelRule):
         self.mu = float(mu)
         self.drift = float(drift)
         self.load_limits = bool(load_limits)
+        self.load_factor = float(load_factor)
         self.pallet = PalletLimits(float(max_weight), float(max_height),
                                    (float(com_x0), float(com_y0), float(com_x1), float(com_y1)))
         self._pallet_on = self.pallet.active
@@ -197,7 +203,8 @@ class StackingTreeRule(KernelRule):
         else:
             fine = bin.refined(k)
             plain = StackingTreeRule(self.mass_coef, self.margin * k, self.tilt_deg, self.cop,
-                                     self.lp, self.mu, load_limits=self.load_limits)
+                                     self.lp, self.mu, load_limits=self.load_limits,
+                                     load_factor=self.load_factor)
             Zk = np.empty((2, fine.L, fine.W), dtype=np.int32)
             Mk = plain.mask(fine, (l * k, w * k, h * k), z_out=Zk, mass=m * k ** 3 /
                             self.mass_coef)
@@ -207,6 +214,10 @@ class StackingTreeRule(KernelRule):
                 break
             a, b = ((l, w) if o == 0 else (w, l))
             K.drift_lattice_and(out[o], Mk[o], Zk[o], k, J, fine.L - a * k, fine.W - b * k)
+
+    def _limits(self, bin: Bin) -> np.ndarray:
+        """The load limits the tree checks: ``load_factor`` × each box's ``max_load``."""
+        return bin.max_load if self.load_factor == 1 else bin.max_load * self.load_factor
 
     def tree_of(self, bin: Bin):
         """The bin's stacking tree, built (or rebuilt for another margin) when needed."""
@@ -239,6 +250,7 @@ class StackingTreeRule(KernelRule):
         screen = out.copy() if self.lp else None
         lim = self.load_limits and bin.limited()
         lbad = np.zeros((2, bin.L, bin.W), dtype=np.uint8) if lim else _NO_LBAD
+        ml = self._limits(bin) if lim else bin.max_load
         for o in (0, 1):
             if o == 1 and l == w:
                 out[1] = out[0]
@@ -249,7 +261,7 @@ class StackingTreeRule(KernelRule):
             tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m, out[o], z_out[o],
                           t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
                           t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop,
-                          bin.max_load, lim, lbad[o if lim else 0])
+                          ml, lim, lbad[o if lim else 0])
         if self.lp:
             from bpp3d.stability.equilibrium import equilibrium_exists, rescue
 
@@ -307,7 +319,7 @@ class StackingTreeRule(KernelRule):
         tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m * self.mass_coef, one,
                       z, t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
                       t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop,
-                      bin.max_load, lim, lbad)
+                      self._limits(bin) if lim else bin.max_load, lim, lbad)
         if lim and lbad[x, y]:
             return False
         if not one[x, y] and self.lp == 2:
