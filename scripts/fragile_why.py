@@ -24,8 +24,8 @@ from mass_agreement import _determinate  # noqa: E402
 
 def main() -> None:
     stem = Path(sys.argv[1])
-    res = json.loads(stem.with_suffix(".json").read_text())
-    recs = load_placements_jsonl(stem.with_suffix(".jsonl"))
+    res = json.loads(Path(f"{stem}.json").read_text())
+    recs = load_placements_jsonl(f"{stem}.jsonl")
     det_n = ind_n = 0
     ratios = []
     for row in res["rows"]:
