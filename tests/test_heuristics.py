@@ -1,5 +1,6 @@
 """Heuristic baselines: feasible actions only, known choices, evaluation determinism."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -87,3 +88,18 @@ def test_heuristics_beat_random_on_rs():
     r = evaluate("random", ss, episodes=40)["summary"]["utilization_mean"]
     for name in ("dblf", "br"):
         assert evaluate(name, ss, episodes=40)["summary"]["utilization_mean"] > r + 0.1
+
+
+@pytest.mark.parametrize("name", ["br", "dblf", "bph", "lsah", "hm"])
+def test_a_square_item_whose_mask_differs_by_orientation_gets_a_feasible_pick(name):
+    """The service's fine twin masks a 15×20 cm box (2×2 cells) at its real sizes: it may fit
+    turned and not straight. The heuristics pick from the turned orientation then, instead
+    of returning a placement the mask forbids."""
+    from bpp3d.agents.registry import get_policy
+
+    mask = np.zeros((2, 4, 4), dtype=np.uint8)
+    mask[1, 1, 2] = 1
+    obs = {"heightmap": np.zeros((4, 4), np.int32), "boxes": np.array([[2, 2, 1]]),
+           "mask": mask}
+    o, x, y = get_policy(name).act(obs)
+    assert mask[o, x, y], (o, x, y)

@@ -50,8 +50,9 @@ def _candidates(obs):
     mask = obs["mask"]
     out = []
     for o in (0, 1):
-        if o == 1 and l == w:
-            break
+        if o == 1 and l == w and np.array_equal(mask[1], mask[0]):
+            break  # a square item: the same placements (a mask from real, non-square
+            #        sizes, e.g. the service's fine twin, can differ between the two)
         a, b = (l, w) if o == 0 else (w, l)
         if a > hm.shape[0] or b > hm.shape[1]:
             continue
