@@ -6,7 +6,8 @@
 # e.g. scripts/cell_results.sh pretrained:rs-10 rs10 "10" 50
 # Environment: SERVE_ARGS (extra `serve` options, e.g. "--corrections 0"), CELL_ARGS (extra
 # `cell` options, e.g. "--slide" or "--corrections 0"), NONUNIT ("unit nonunit"), DRIFTS
-# ("0 0,5 0.2": drift cm and probability pairs), OUT (runs/cell).
+# ("0 0,5 0.2": drift cm and probability pairs), OUT (runs/cell). The cell's progress and any
+# error go to OUT/cell-TAG.err.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 POLICY=${1:-br}; TAG=${2:-br}; GRIDS=${3:-"10 100"}; EP=${4:-50}
@@ -29,7 +30,7 @@ for R in $GRIDS; do
       name="$TAG-g$R${NU:+-nonunit}-d$1"
       [ -s "$OUT/$name.json" ] && continue
       $BIN cell --server 127.0.0.1:$PORT --episodes "$EP" --cell-cm "$CELL" $NU $CELL_ARGS \
-          --drift-cm "$1" --drift-prob "$2" --seed 0 --json "$OUT/$name.json" 2>/dev/null \
+          --drift-cm "$1" --drift-prob "$2" --seed 0 --json "$OUT/$name.json" 2>>"$OUT/cell-$TAG.err" \
           | sed "s/^/$name: /"
     done
   done
