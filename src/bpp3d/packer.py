@@ -148,8 +148,9 @@ class Packer:
     ``simulations``); ``corrections``: per box, for poses reported unstable; ``origin_cm``,
     ``yaw_deg``: the pallet's pose in the robot's frame; ``warm_up``: compile the kernels now,
     so that no plan pays for it; ``limits``: the pallet's ``max_kg``, ``max_height_cm`` and
-    ``com_cm`` window ``[x0, x1, y0, y1]`` (docs/protocol.md, ``open``). Bad options raise :class:`PackerError` (``bad_request``); a
-    missing optional dependency :class:`~bpp3d.extras.MissingExtra`."""
+    ``com_cm`` window ``[x0, x1, y0, y1]`` (docs/protocol.md, ``open``). Bad options raise
+    :class:`PackerError` (``bad_request``); a missing optional dependency
+    :class:`~bpp3d.extras.MissingExtra`."""
 
     def __init__(self, bin_cm=(100, 100, 100), cell_cm: float = 10,
                  policy: str = "pretrained:rs-10", stability: str = "stacking_tree",
@@ -224,8 +225,8 @@ class Packer:
         — the pose the robot reached. The reply's ``correction``, if any, is where to put it
         again; report that with ``replace=True`` (the default for a :class:`Correction` of
         an unstable box, ``attempt`` ≥ 1). ``kg``: its weight; ``max_load_kg``: the most it
-        may carry on its top (a fragile carton; None: no limit). A refused pose raises :class:`PackerError` with
-        the code and, where one is left, a ``correction``."""
+        may carry on its top (a fragile carton; None: no limit). A refused pose raises
+        :class:`PackerError` with the code and, where one is left, a ``correction``."""
         if isinstance(pose, (Placement, Correction)):
             pos, o = pose.pos_cm, pose.orientation
         elif isinstance(pose, Mapping):

@@ -601,7 +601,8 @@ def limit_options(spec: PalletSpec, cell_cm: float) -> list[str]:
     units of a bin of ``cell_cm`` cells) for ``spec``'s pallet limits."""
     opts = []
     if spec.max_kg is not None:
-        opts.append(f"max_weight={spec.max_kg / mass_unit_kg(cell_cm / 100.0, REF_DENSITY_KG_M3):.9g}")
+        unit = mass_unit_kg(cell_cm / 100.0, REF_DENSITY_KG_M3)
+        opts.append(f"max_weight={spec.max_kg / unit:.9g}")
     if spec.max_height_cm is not None:
         opts.append(f"max_height={spec.max_height_cm / cell_cm:.9g}")
     if spec.com_cm is not None:
