@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from bpp3d.agents.registry import get_policy
+from bpp3d.audit import lifted_candidates
 from bpp3d.env.env import OnlineBPPEnv
 from bpp3d.stability.physics import PhysicsChecker
 from bpp3d.stability.rules import get_rule
@@ -50,10 +51,7 @@ def run(density, samples: int, seed: int, per_state: int = 6) -> dict:
             if term or b.n == 0:
                 continue
             item, mass = np.asarray(obs["boxes"][0]), s.mass(s.index)
-            z = np.empty((2, b.L, b.W), dtype=np.int32)
-            free = none.mask(b, item, z_out=z)
-            cand = [(int(o), int(x), int(y)) for o, x, y in np.argwhere(free & (z > 0))
-                    if not (o == 1 and item[0] == item[1])]
+            cand = lifted_candidates(none, b, item)
             if not cand:
                 continue
             sc = ck.scene(b)

@@ -94,6 +94,16 @@ def estimator_time_us(rule: str, seqset, states: int = 20, seed: int = 0) -> dic
     return {"us_per_mask": med, "us_per_lp": med / lps}
 
 
+def lifted_candidates(none, b, item) -> list[tuple[int, int, int]]:
+    """The placements ``(o, x, y)`` of ``item`` on ``b`` that fit (``none``: the rule
+    without stability) off the floor (z > 0), a square item's two orientations counted once:
+    the candidates a stability audit samples from."""
+    z = np.empty((2, b.L, b.W), dtype=np.int32)
+    free = none.mask(b, item, z_out=z)  # the mask also gives each LP's height
+    return [(int(o), int(x), int(y)) for o, x, y in np.argwhere(free & (z > 0))
+            if not (o == 1 and item[0] == item[1])]
+
+
 def sample_candidates(seqset, n_samples: int, checker, rules, seed: int = 0,
                       per_state: int = 8, progress=None) -> dict:
     """Physics-labelled candidate LPs on random reachable states; every rule's verdicts."""
@@ -121,11 +131,7 @@ def sample_candidates(seqset, n_samples: int, checker, rules, seed: int = 0,
         if term or b.n == 0:
             continue
         item = np.asarray(obs["boxes"][0])
-        z = np.empty((2, b.L, b.W), dtype=np.int32)
-        free = none.mask(b, item, z_out=z)  # the mask also gives each LP's height
-        # a square item's two orientations are one placement: count it once
-        cand = [(int(o), int(x), int(y)) for o, x, y in np.argwhere(free & (z > 0))
-                if not (o == 1 and item[0] == item[1])]
+        cand = lifted_candidates(none, b, item)
         if not cand:
             continue
         sc = checker.scene(b)
