@@ -89,6 +89,7 @@ def test_the_journal_keeps_weights_and_limits_across_a_restart(tmp_path):
 @pytest.mark.parametrize("req, words", [
     ({"op": "plan", "items_cm": [CUBE], "items_kg": [-1]}, "kg must be a number > 0"),
     ({"op": "plan", "items_cm": [CUBE], "items_kg": [1, 2]}, "one for each of items_cm"),
+    ({"op": "plan", "items_cm": [CUBE, SLAB], "items_kg": [1, "x"]}, "items_kg[1]: kg must be"),
     ({"op": "plan", "items_cm": [CUBE], "items_kg": 3}, "items_kg must be a list"),
     ({"op": "place", "item_cm": CUBE, "pos_cm": [0, 0, 0], "orientation": 0, "kg": "x"},
      "kg must be a number > 0"),

@@ -16,8 +16,8 @@ import sys
 
 from bpp3d._version import __version__
 from bpp3d.service.journal import Journal, JournalError
-from bpp3d.service.pallet import (Pallet, PalletError, PalletSpec, _vec3, limit_options,
-                                  parse_limits)
+from bpp3d.service.pallet import (Pallet, PalletError, PalletSpec, _vec3, check_kg,
+                                  limit_options, parse_limits)
 from bpp3d.stability.rules import TREE_MARGIN, StackingTreeRule
 
 MAX_LINE = 64 * 1024          # bytes per request line, newline excluded
@@ -268,6 +268,7 @@ class PlanningService:
                 req.get("items_cm"), list) or len(kgs) != len(req["items_cm"])):
             raise PalletError("bad_request", "items_kg must be a list of weights (kg or null), "
                               "one for each of items_cm")
+        kgs = [check_kg(k, f"items_kg[{i}]: kg") for i, k in enumerate(kgs or [])]
         fine_rule, fine = self._fine(p)
         return {"pallet": p.spec.pallet,
                 **p.plan(req.get("items_cm"), self.policy, rule, search, seed, fine_rule,
