@@ -12,6 +12,28 @@ from bpp3d.stability.rules import get_rule
 RULE = get_rule("stacking_tree")            # the default: tree + whole-bin LP, limits on
 TREE = get_rule("stacking_tree:lp=0")
 NOLIM = get_rule("stacking_tree:load_limits=0")
+SPLIT = get_rule("stacking_tree:load_bound=0")  # limits on the tree's split, not the bound
+
+
+def upper_loads(b: Bin) -> np.ndarray:
+    """Oracle for ``StackingTree.upper``, from the geometry alone: box j rests on box i when
+    its bottom is i's top and their footprints overlap by a positive area; each box's bound
+    is the mass of every box resting on it, directly or through others."""
+    bx = b.boxes[:b.n]
+    n = b.n
+    on = np.zeros((n, n), dtype=bool)  # on[j, i]: j rests on i
+    for j in range(n):
+        for i in range(n):
+            ox = min(bx[i, 0] + bx[i, 3], bx[j, 0] + bx[j, 3]) - max(bx[i, 0], bx[j, 0])
+            oy = min(bx[i, 1] + bx[i, 4], bx[j, 1] + bx[j, 4]) - max(bx[i, 1], bx[j, 1])
+            on[j, i] = bx[j, 2] == bx[i, 2] + bx[i, 5] and ox > 0 and oy > 0
+    above = on.T.copy()  # above[i, j]: j rests on i, directly so far
+    for _ in range(n):
+        nxt = above | (above.astype(int) @ above.astype(int) > 0)
+        if (nxt == above).all():
+            break
+        above = nxt
+    return above.astype(float) @ b.mass[:n]
 
 
 def random_bin(rng, n_items, limits: bool, rule=RULE):
@@ -82,43 +104,81 @@ def test_a_fragile_box_rejects_a_heavy_box_directly_and_through_another():
 
 
 def test_the_load_follows_the_lever_split_of_a_bridge():
-    """Plank across two posts, the left one fragile: a box over the left post puts more than
-    the limit on it, the same box over the right post does not (section 3.2, eq. 2-3)."""
+    """Plank across two posts, the left one fragile, limits on the tree's split
+    (``load_bound=0``): a box over the left post puts more than the limit on it, the same box
+    over the right post does not (section 3.2, eq. 2-3)."""
     b = Bin()
     b.place((2, 4, 3), 0, 0, 0, max_load=20)
     b.place((2, 4, 3), 0, 6, 0)
     b.place((8, 4, 1), 0, 0, 0)                  # 32: 16 on each post
-    assert RULE.tree_of(b).load[:2] == pytest.approx([16, 16])
+    assert SPLIT.tree_of(b).load[:2] == pytest.approx([16, 16])
     # (2, 4, 2), mass 16: at x=0 the group (48) sits at x=3, the left post takes 32
-    assert not RULE.feasible(b, (2, 4, 2), 0, 0, 0)
+    assert not SPLIT.feasible(b, (2, 4, 2), 0, 0, 0)
     # at x=6 it sits at x=5: the left post takes 16
-    assert RULE.feasible(b, (2, 4, 2), 0, 6, 0)
-    m = RULE.mask(b, (2, 4, 2))
+    assert SPLIT.feasible(b, (2, 4, 2), 0, 6, 0)
+    m = SPLIT.mask(b, (2, 4, 2))
     assert not m[0, 0, 0] and m[0, 6, 0]
     assert NOLIM.mask(b, (2, 4, 2))[0, 0, 0]
 
 
-@pytest.mark.parametrize("seed", range(6))
-def test_mask_accepts_exactly_the_placements_that_keep_every_load_under_its_limit(seed):
+def test_the_bound_charges_each_post_the_whole_weight_above_it():
+    """The default rule checks the bound over every split: the plank and anything on it
+    count whole on the fragile post, wherever they stand on the plank."""
+    b = Bin()
+    b.place((2, 4, 3), 0, 0, 0, max_load=60)
+    b.place((2, 4, 3), 0, 6, 0)
+    b.place((8, 4, 1), 0, 0, 0)                  # 32 on the plank
+    t = RULE.tree_of(b)
+    assert t.upper[:3] == pytest.approx([32, 32, 0]) and t.load[:2] == pytest.approx([16, 16])
+    # a box of 28 anywhere on the plank: 60, at the limit; 29: over, even over the far post
+    for x in (0, 6):
+        assert RULE.feasible(b, (2, 4, 2), 0, x, 0, mass=28)
+        assert not RULE.feasible(b, (2, 4, 2), 0, x, 0, mass=29)
+        assert SPLIT.feasible(b, (2, 4, 2), 0, 6, 0, mass=29)   # the split: 30.5 on it
+    m = RULE.mask(b, (2, 4, 2), mass=29)
+    assert not m[0, :7, 0].any() and NOLIM.mask(b, (2, 4, 2), mass=29)[0, 6, 0]
+    assert m[0, 8, 0]                                          # on the floor past the plank
+    # a box beside the plank, on the floor, is not above the post
+    assert RULE.feasible(b, (2, 4, 2), 0, 0, 4, mass=100)
+    # the bound follows place and undo
+    b.place((2, 4, 2), 0, 6, 0, mass=10)
+    assert b.tree.upper[:4] == pytest.approx([42, 42, 10, 0])
+    b.undo()
+    assert b.tree.upper[:3] == pytest.approx([32, 32, 0])
+
+
+@pytest.mark.parametrize("rule", ["bound", "split"])
+def test_mask_accepts_exactly_the_placements_that_keep_every_load_under_its_limit(rule):
     """Oracle: place the item at each LP the unlimited rule accepts; the limited rule accepts
-    it iff the tree's committed loads stay within every ``max_load``. Also mask = feasible."""
-    rng = np.random.default_rng(seed)
-    b = random_bin(rng, 25, limits=True)
-    assert (RULE.tree_of(b).load[:b.n] <= b.max_load[:b.n] * (1 + 1e-9) + 1e-12).all()
-    for _ in range(3):
-        item = rng.integers(1, 6, 3)
-        mass = float(np.prod(item)) * rng.uniform(0.5, 2.0)
-        m = RULE.mask(b, item, mass=mass)
-        m0 = NOLIM.mask(b, item, mass=mass)
-        assert not (m & ~m0).any()
-        for o, x, y in np.argwhere(m0):
-            if item[0] == item[1] and o == 1:
-                continue
-            c = b.copy()
-            c.place(item, o, x, y, mass=mass)
-            ok = bool((c.tree.load[:b.n] <= c.max_load[:b.n] * (1 + 1e-9) + 1e-12).all())
-            assert bool(m[o, x, y]) == ok, (o, x, y)
-            assert RULE.feasible(b, item, o, x, y, mass=mass) == ok
+    it iff every packed box's load stays within its ``max_load`` — the geometric bound
+    (``upper_loads``) for the default rule, the tree's committed loads for ``load_bound=0``.
+    Also mask = feasible, the tree's incremental bound is the oracle's and never below the
+    tree's split, and some LPs are rejected for a load (the comparison is not vacuous)."""
+    r = RULE if rule == "bound" else SPLIT
+    loads = upper_loads if rule == "bound" else (lambda c: c.tree.load[:c.n])
+    n_rejected = 0
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        b = random_bin(rng, 25, limits=True, rule=r)
+        assert r.tree_of(b).upper[:b.n] == pytest.approx(upper_loads(b))
+        assert (b.tree.load[:b.n] <= b.tree.upper[:b.n] * (1 + 1e-9) + 1e-9).all()
+        assert (loads(b) <= b.max_load[:b.n] * (1 + 1e-9) + 1e-12).all()
+        for _ in range(3):
+            item = rng.integers(1, 6, 3)
+            mass = float(np.prod(item)) * rng.uniform(0.5, 2.0)
+            m = r.mask(b, item, mass=mass)
+            m0 = NOLIM.mask(b, item, mass=mass)
+            assert not (m & ~m0).any()
+            for o, x, y in np.argwhere(m0):
+                if item[0] == item[1] and o == 1:
+                    continue
+                c = b.copy()
+                c.place(item, o, x, y, mass=mass)
+                ok = bool((loads(c)[:b.n] <= c.max_load[:b.n] * (1 + 1e-9) + 1e-12).all())
+                assert bool(m[o, x, y]) == ok, (seed, o, x, y)
+                assert r.feasible(b, item, o, x, y, mass=mass) == ok
+                n_rejected += not ok
+    assert n_rejected > 0
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -133,22 +193,24 @@ def test_no_limits_no_change(seed):
 
 def test_lp_rescue_does_not_override_a_load_limit():
     """An LP the tree rejects for tipping and the whole-bin LP rescues is still rejected when
-    the tree's load flow overloads a fragile box: the equilibrium LP knows no limits."""
+    the tree's load flow overloads a fragile box (``load_bound=0``; under the bound the same
+    holds by construction, it is checked before the tree): the equilibrium LP knows no
+    limits."""
     rng = np.random.default_rng(7)
     found = 0
     for _ in range(60):
         b = random_bin(rng, 20, limits=False)
         item = rng.integers(1, 6, 3)
-        rescued = RULE.mask(b, item) & ~TREE.mask(b, item)
+        rescued = SPLIT.mask(b, item) & ~TREE.mask(b, item)
         for o, x, y in np.argwhere(rescued)[:3]:
             c = b.copy()
             c.place(item, o, x, y)
             i = int(np.argmax(c.tree.load[:b.n] - b.tree.load[:b.n]))  # a box under it
             lim = b.copy()
             lim.set_max_load(i, 0.99 * c.tree.load[i])   # just under what it would carry
-            assert not RULE.feasible(lim, item, o, x, y) and not RULE.mask(lim, item)[o, x, y]
+            assert not SPLIT.feasible(lim, item, o, x, y) and not SPLIT.mask(lim, item)[o, x, y]
             lim.set_max_load(i, 1.01 * c.tree.load[i])
-            assert RULE.feasible(lim, item, o, x, y)
+            assert SPLIT.feasible(lim, item, o, x, y)
             found += 1
         if found >= 3:
             break
@@ -237,6 +299,28 @@ def test_tree_loads_match_bullet_on_a_bridge_within_its_indeterminacy(ck, m_top,
     assert bullet[0] + bullet[1] == pytest.approx(G, rel=0.01)
     assert bullet[2] == pytest.approx(m_top, rel=0.01)
     assert bullet[:2] == pytest.approx(tree[:2], abs=0.1 * G)
+
+
+def test_the_split_can_miss_a_load_bullet_puts_on_and_the_bound_cannot(ck):
+    """A plank of 100 on three posts in a row, the first one fragile (limit 20): the tree's
+    split gives the middle post nearly all and the first one 0, so the split accepts the
+    plank; Bullet puts about a third on each post, over the limit; the bound rejects it. A
+    plank of 18 the bound accepts, and Bullet keeps it within the limit."""
+    b = Bin()
+    b.place((2, 4, 3), 0, 0, 0, max_load=20)
+    b.place((2, 4, 3), 0, 4, 0)
+    b.place((2, 4, 3), 0, 8, 0)
+    assert SPLIT.feasible(b, (10, 4, 1), 0, 0, 0, mass=100)
+    assert not RULE.feasible(b, (10, 4, 1), 0, 0, 0, mass=100)
+    assert RULE.feasible(b, (10, 4, 1), 0, 0, 0, mass=18)
+    for m, over in ((100, True), (18, False)):
+        c = b.copy()
+        c.place((10, 4, 1), 0, 0, 0, mass=m)
+        assert SPLIT.tree_of(c).load[0] < 20
+        sc = ck.scene(c)
+        assert sc.base_label.stable
+        bullet = sc.top_loads()[0]
+        assert (bullet > 20 * 1.05) if over else (bullet <= 20), bullet
 
 
 # -- item densities ----------------------------------------------------------------------------

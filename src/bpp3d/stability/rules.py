@@ -133,16 +133,21 @@ class StackingTreeRule(KernelRule):
     another), so no finite set of offsets proves the continuum; the lattice step is what
     makes the residual small (at most half the drift, and one cell at 1 cm cells).
 
-    ``load_limits`` (default on): an LP is infeasible when the tree's load flow (section
-    3.2: each group's mass split among its supports and passed down) would put more on some
-    packed box than its ``Bin.max_load`` — a fragile carton below, directly or through the
-    boxes between. Such an LP gets no LP second chance (the equilibrium LP knows no limits).
-    ``load_factor`` (in (0, 1], default 1): a safety factor, the tree's load on a box may
-    reach only ``load_factor × max_load`` (the tree's split over several supports is one
-    choice of many, and Bullet's differs from it: docs/results/physics.md).
+    ``load_limits`` (default on): an LP is infeasible when it would put more on some packed
+    box than its ``Bin.max_load`` — a fragile carton below, directly or through the boxes
+    between. Such an LP gets no LP second chance (the equilibrium LP knows no limits).
+    ``load_bound`` (default on) decides what "put on" means: the box's bound ``U`` over
+    every split, the whole mass of each box resting on it directly or through others (a
+    **safe bound**: no static equilibrium with compressive contacts loads a box with more;
+    ``bpp3d.stability.stacking_tree``), or with ``load_bound=0`` the tree's own load flow
+    (section 3.2: each group's mass split among its supports by the lever rule and passed
+    down) — one split of many, which Bullet's differs from (docs/results/physics.md), so
+    not safe where a box above stands on several supports.
+    ``load_factor`` (in (0, 1], default 1): a safety factor, the load on a box may reach
+    only ``load_factor × max_load``.
     Loads are in the bin's mass unit (:func:`bpp3d.core.bin.mass_unit_kg`). Costs nothing
     while every packed box has ``max_load = inf`` (the default); with limits the robust-item
-    shortcut is off (a robust box cannot tip, but it can be crushed).
+    shortcut is off under ``load_bound=0`` (a robust box cannot tip, but it can be crushed).
 
     Pallet limits (:class:`PalletLimits`, off by default): ``max_weight`` (the bin's total
     mass with the new item, mass units), ``max_height`` (cells: the new item's top at most
@@ -153,7 +158,8 @@ class StackingTreeRule(KernelRule):
     def __init__(self, mass_coef: float = 1.0, margin: float = TREE_MARGIN,
                  tilt_deg: float = 0.0, cop: bool = True, lp: int = 2, mu: float = 0.0,
                  drift: float = 0.0, load_limits: bool = True, load_factor: float = 1.0,
-                 max_weight: float = math.inf, max_height: float = math.inf,
+                 load_bound: bool = True, max_weight: float = math.inf,
+                 max_height: float = math.inf,
                  com_x0: float = -math.inf, com_x1: float = math.inf,
                  com_y0: float = -math.inf, com_y1: float = math.inf):
         if margin < 0:
@@ -184,6 +190,7 @@ class StackingTreeRule(KernelRule):
         self.drift = float(drift)
         self.load_limits = bool(load_limits)
         self.load_factor = float(load_factor)
+        self.load_bound = bool(load_bound)
         self.pallet = PalletLimits(float(max_weight), float(max_height),
                                    (float(com_x0), float(com_y0), float(com_x1), float(com_y1)))
         self._pallet_on = self.pallet.active
@@ -204,7 +211,7 @@ class StackingTreeRule(KernelRule):
             fine = bin.refined(k)
             plain = StackingTreeRule(self.mass_coef, self.margin * k, self.tilt_deg, self.cop,
                                      self.lp, self.mu, load_limits=self.load_limits,
-                                     load_factor=self.load_factor)
+                                     load_factor=self.load_factor, load_bound=self.load_bound)
             Zk = np.empty((2, fine.L, fine.W), dtype=np.int32)
             Mk = plain.mask(fine, (l * k, w * k, h * k), z_out=Zk, mass=m * k ** 3 /
                             self.mass_coef)
@@ -261,7 +268,7 @@ class StackingTreeRule(KernelRule):
             tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m, out[o], z_out[o],
                           t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
                           t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop,
-                          ml, lim, lbad[o if lim else 0])
+                          ml, lim, lbad[o if lim else 0], t.upper, self.load_bound)
         if self.lp:
             from bpp3d.stability.equilibrium import equilibrium_exists, rescue
 
@@ -319,7 +326,8 @@ class StackingTreeRule(KernelRule):
         tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m * self.mass_coef, one,
                       z, t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
                       t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop,
-                      self._limits(bin) if lim else bin.max_load, lim, lbad)
+                      self._limits(bin) if lim else bin.max_load, lim, lbad, t.upper,
+                      self.load_bound)
         if lim and lbad[x, y]:
             return False
         if not one[x, y] and self.lp == 2:

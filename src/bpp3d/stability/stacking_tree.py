@@ -25,6 +25,14 @@ box ``i`` carries on its top; with load limits (``lim``, the rule's ``load_limit
 also rejected when the flow would raise some ``L_i`` past ``Bin.max_load[i]`` — the walk then
 goes on past a tipping item, so that a tipped LP the equilibrium LP may rescue has had its
 loads checked too. Robust items are not skipped then: a box that cannot tip can be crushed.
+
+That split is one choice among the many a box on several supports admits (it is statically
+indeterminate), and physics picks another. ``U_i`` (``StackingTree.upper``) bounds ``L_i``
+over every split: the total mass of the boxes that rest on ``i``, directly or through
+others. Any set of boxes closed upwards (each box resting on a member is a member) feels,
+besides gravity, only upward contact forces from below, so what ``i`` carries of it is at
+most its weight. With ``bound`` the limits are checked on ``U`` (a safe bound for normal
+contact forces, exact for a single column) instead of on the tree's split.
 """
 
 from __future__ import annotations
@@ -144,6 +152,33 @@ def _clear_below(s, dirty, dL, dQ) -> None:
 
 
 @nb.njit(cache=True)
+def below(sup, k, e_start, e_cnt, e_dst, seen, stamp, out) -> int:
+    """The boxes under supports ``sup[:k]``, directly or through others, into ``out``; returns
+    their count. ``seen`` marks visited boxes with ``stamp`` (a fresh value each call, so the
+    array is never cleared). Every support of a box was placed before it: a box's index is
+    larger than its supports', so the walk ends."""
+    n = 0
+    for e in range(k):
+        t = sup[e]
+        if seen[t] != stamp:
+            seen[t] = stamp
+            out[n] = t
+            n += 1
+    j = 0
+    while j < n:
+        s = out[j]
+        j += 1
+        e0 = e_start[s]
+        for e in range(e_cnt[s]):
+            t = e_dst[e0 + e]
+            if seen[t] != stamp:
+                seen[t] = stamp
+                out[n] = t
+                n += 1
+    return n
+
+
+@nb.njit(cache=True)
 def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect, e_F, e_Q,
               sup, F0, q0x, q0y, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb, qxb, qyb,
               commit, log_items, log_edges, log_F, log_Q, margin, tilt, cop,
@@ -250,12 +285,14 @@ def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
 @nb.njit(cache=True)
 def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, load, moment,
                   e_start, e_cnt, e_dst, e_rect, e_F, e_Q, margin, tilt, cop,
-                  max_load, lim, lbad):
+                  max_load, lim, lbad, upper, bound):
     """Refine a centroid-screened mask (one orientation) with the stacking tree, in place.
 
-    With ``lim`` (load limits) an LP is also rejected when the tree's load flow would put
-    more than ``max_load`` on some packed item; ``lbad[x, y]`` is set to 1 there (an LP
-    rejected for its load is not one the equilibrium LP may rescue)."""
+    With ``lim`` (load limits) an LP is also rejected when the load would put more than
+    ``max_load`` on some packed item — the tree's load flow, or with ``bound`` the bound
+    ``upper`` (each box's ``U_i``, the module docstring) plus the new mass on every box
+    under the LP; ``lbad[x, y]`` is set to 1 there (an LP rejected for its load is not one
+    the equilibrium LP may rescue)."""
     L, W = hm.shape
     if a > L or b > W or h > H:
         return 0
@@ -280,6 +317,9 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
     dummy_f = np.empty(1)
     dummy_q = np.empty((1, 2))
     over = np.zeros(1, dtype=np.int64)
+    seen = np.zeros(cap, dtype=np.int64)
+    under = np.empty(cap, dtype=np.int64)
+    split_lim = lim and not bound
     count = 0
     for x in range(L - a + 1):
         for y in range(W - b + 1):
@@ -290,6 +330,18 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
                 count += 1
                 continue
             k = K.contact_rects(x, y, a, b, z, boxes, n, order, tops_sorted, sup, rects)
+            if lim and bound:
+                nb_ = below(sup, k, e_start, e_cnt, e_dst, seen, x * W + y + 1, under)
+                crushed = False
+                for j in range(nb_):
+                    d = under[j]
+                    if upper[d] + m_new > max_load[d] * (1.0 + 1e-9) + 1e-12:
+                        crushed = True
+                        break
+                if crushed:
+                    mask[x, y] = 0
+                    lbad[x, y] = 1
+                    continue
             cx = x + 0.5 * a
             cy = y + 0.5 * b
             if tilt > 0.0:  # the new item itself, with its height-dependent margin
@@ -300,7 +352,7 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
             # robust items hold any load put on their top face: their own mass keeps the group
             # centroid strictly inside; exact for a vanishing margin only (loads may act at
             # an edge of the face)
-            all_robust = margin <= 1e-4 and tilt * z <= 1e-4 and not lim
+            all_robust = margin <= 1e-4 and tilt * z <= 1e-4 and not split_lim
             for e in range(k):
                 if not robust[sup[e]]:
                     all_robust = False
@@ -317,7 +369,7 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
             ok, _, _ = propagate(n, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
                                  e_F, e_Q, sup, F0, q0x, q0y, k, dL, dQ, dirty, pts, Fbuf,
                                  pxb, pyb, qxb, qyb, False, dummy_i, dummy_e, dummy_f, dummy_q,
-                                 margin, tilt, cop, max_load, lim, over)
+                                 margin, tilt, cop, max_load, split_lim, over)
             if ok:
                 count += 1
             else:
@@ -403,14 +455,15 @@ def add_item(i, boxes, mass, load, moment, robust, e_start, e_cnt, e_dst, e_rect
 class StackingTree:
     """Loads and support edges of a bin's boxes, updated incrementally on place/undo."""
 
-    __slots__ = ("load", "moment", "robust", "e_start", "e_cnt", "e_dst", "e_rect", "e_F",
-                 "e_Q", "n_edges", "n", "stable", "margin", "tilt", "cop", "_undo")
+    __slots__ = ("load", "upper", "moment", "robust", "e_start", "e_cnt", "e_dst", "e_rect",
+                 "e_F", "e_Q", "n_edges", "n", "stable", "margin", "tilt", "cop", "_undo")
 
     def __init__(self, cap: int = 64, margin: float = 1e-6, tilt: float = 0.0, cop: bool = True):
         self.margin = float(margin)
         self.tilt = float(tilt)
         self.cop = bool(cop)
         self.load = np.zeros(cap)
+        self.upper = np.zeros(cap)  # U_i: the mass resting on box i, directly or not
         self.moment = np.zeros((cap, 2))
         self.robust = np.zeros(cap, dtype=np.bool_)
         self.e_start = np.zeros(cap, dtype=np.int64)
@@ -438,7 +491,7 @@ class StackingTree:
         cap = self.load.shape[0]
         if n_items > cap:
             new = max(2 * cap, n_items)
-            for name in ("load", "moment", "robust", "e_start", "e_cnt"):
+            for name in ("load", "upper", "moment", "robust", "e_start", "e_cnt"):
                 old = getattr(self, name)
                 arr = np.zeros((new,) + old.shape[1:], dtype=old.dtype)
                 arr[:cap] = old
@@ -464,15 +517,25 @@ class StackingTree:
             i, bin.boxes, bin.mass, self.load, self.moment, self.robust, self.e_start,
             self.e_cnt, self.e_dst, self.e_rect, self.e_F, self.e_Q, self.n_edges, log_items,
             log_edges, log_F, log_Q, self.margin, self.tilt, self.cop)
+        s0, k = int(self.e_start[i]), int(self.e_cnt[i])
+        under = np.empty(i + 1, dtype=np.int64)
+        nu = below(self.e_dst[s0:s0 + k], k, self.e_start, self.e_cnt, self.e_dst,
+                   np.zeros(i + 1, dtype=np.int64), 1, under)
+        under = under[:nu].copy()
+        m = float(bin.mass[i])
+        self.upper[i] = 0.0
+        self.upper[under] += m
         self._undo.append((self.n_edges, self.stable, log_items[:nli].copy(),
-                           log_edges[:nle].copy(), log_F[:nle].copy(), log_Q[:nle].copy()))
+                           log_edges[:nle].copy(), log_F[:nle].copy(), log_Q[:nle].copy(),
+                           under, m))
         self.n_edges = n_edges
         self.n = i + 1
         self.stable = self.stable and bool(ok)
         return bool(ok)
 
     def undo(self) -> None:
-        n_edges, stable, li, le, lf, lq = self._undo.pop()
+        n_edges, stable, li, le, lf, lq, under, m = self._undo.pop()
+        self.upper[under] -= m
         for row in li[::-1]:
             s = int(row[0])
             self.load[s] = row[1]
@@ -485,8 +548,8 @@ class StackingTree:
 
     def copy(self) -> "StackingTree":
         c = StackingTree.__new__(StackingTree)
-        for name in ("load", "moment", "robust", "e_start", "e_cnt", "e_dst", "e_rect", "e_F",
-                     "e_Q"):
+        for name in ("load", "upper", "moment", "robust", "e_start", "e_cnt", "e_dst", "e_rect",
+                     "e_F", "e_Q"):
             setattr(c, name, getattr(self, name).copy())
         c.n_edges, c.n, c.stable = self.n_edges, self.n, self.stable
         c.margin, c.tilt, c.cop = self.margin, self.tilt, self.cop
