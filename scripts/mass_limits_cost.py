@@ -1,7 +1,8 @@
 """Cost of load limits in the mask: the bench scenes (``bpp3d.bench.bench_scene``) with no
 limits against the same scenes with a (never binding) finite ``max_load`` on every box, so
 the limited path runs (load checks, no robust-item shortcut) with the same verdicts;
-alternating call by call, median of per-round ratios.
+alternating call by call, median of per-round ratios. The default rule checks the limits on
+the bound ``U``; ``load_bound=0`` on the tree's split.
 
     PYTHONPATH=src .venv/bin/python scripts/mass_limits_cost.py
 """
@@ -19,7 +20,8 @@ for R in (10, 100):
     lim = free.copy()
     for i in range(lim.n):
         lim.set_max_load(i, 1e12)
-    for name in ("stacking_tree:lp=0", "stacking_tree"):
+    for name in ("stacking_tree:lp=0", "stacking_tree", "stacking_tree:lp=0,load_bound=0",
+                 "stacking_tree:load_bound=0"):
         rule = get_rule(name)
         ratios, t0s, t1s = [], [], []
         for item in ([3, 2, 2], [2, 2, 1], [4, 3, 2], [1, 2, 3]):

@@ -111,8 +111,27 @@ def test_first_fit_takes_the_first_pallet_that_fits():
     assert a.pallet == 2 and a.closed is None
     a = pl.place((10, 10, 5))
     assert a.pallet == 2 and a.closed is None
-    a = pl.place((10, 10, 5))  # no open pallet fits: the fullest (the first opened) closes
+    a = pl.place((10, 10, 5))  # none fits: 0 and 1 have no room left, the first opened closes
     assert a.closed == 0 and a.pallet == 3 and len(pl.open) == 3
+
+
+@pytest.mark.parametrize("close,closed", [("space", 1), ("fullest", 0)])
+def test_closing_rule_picks_the_pallet_with_least_room_or_the_fullest(close, closed):
+    """Pallet 0 holds a 10×10×6 slab (600 packed, 400 of room above it); pallet 1 a plank on
+    two posts (260 packed, but its top at 9 everywhere: 100 of room). A 10×10×5 box fits
+    neither: ``space`` closes pallet 1, ``fullest`` pallet 0."""
+    pl = MultiPalletPlanner(get_policy("br"), 2, "first_fit", close=close)
+    a, b = sorted(pl.open, key=lambda p: p.id)
+    a.bin.place((10, 10, 6), 0, 0, 0)
+    b.bin.place((1, 10, 8), 0, 0, 0)
+    b.bin.place((1, 10, 8), 0, 9, 0)
+    b.bin.place((10, 10, 1), 0, 0, 0)
+    assert (a.bin.packed_volume, b.bin.packed_volume) == (600, 260)
+    got = pl.place((10, 10, 5))
+    assert got.closed == closed and got.pallet == 2
+    assert [p.id for p in pl.closed] == [closed]
+    with pytest.raises(ValueError, match="closing rule"):
+        MultiPalletPlanner(get_policy("br"), 2, "first_fit", close="oldest")
 
 
 def test_best_fit_height_and_best_fit_choose_differently():
@@ -188,12 +207,18 @@ def test_cli_smoke(tmp_path):
             assert k in x
     r = runner.invoke(app, ["pallets", "--stream", "30", "--streams", "1", "--json", str(js)])
     assert r.exit_code == 0 and json.loads(js.read_text())["pallets"] == 2
+    assert json.loads(js.read_text())["close"] == "space"
+    r = runner.invoke(app, ["pallets", "--close", "space,fullest", "--stream", "60",
+                            "--streams", "1", "--json", str(js)])
+    assert r.exit_code == 0, r.output
+    assert [x["close"] for x in json.loads(js.read_text())["runs"]] == ["space", "fullest"]
 
 
 @pytest.mark.parametrize("args, msg", [
     (["--pallets", "0"], "pallets must be an integer"),
     (["--pallets", "two"], "pallets must be an integer"),
     (["--pallet-choice", "worst_fit"], "unknown pallet choice"),
+    (["--close", "oldest"], "unknown closing rule"),
     (["--dataset", "zz"], "unknown dataset"),
     (["--policy", "genius"], "unknown policy"),
     (["--stream", "0"], "--stream"),

@@ -378,6 +378,10 @@ def pallets(
     choice: str = typer.Option("first_fit", "--pallet-choice",
                                help="first_fit | best_fit | best_fit_height; several, "
                                "comma-separated"),
+    close: str = typer.Option("space", "--close",
+                              help="which open pallet closes when none takes a box: space "
+                              "(least room above its height map) | fullest; several, "
+                              "comma-separated"),
     stream: int = typer.Option(1000, "--stream", min=1, help="boxes per stream"),
     streams: int = typer.Option(3, "--streams", min=1, help="streams (stream i: seed + i)"),
     dataset: str = typer.Option("rs", "--dataset", help="rs | cut1 | cut2"),
@@ -397,13 +401,16 @@ def pallets(
         from bpp3d.agents.registry import get_policy
         from bpp3d.core import datasets
         from bpp3d.evaluate import write_atomic
-        from bpp3d.search.pallets import check_choice, check_pallets, evaluate_pallets
+        from bpp3d.search.pallets import (check_choice, check_close, check_pallets,
+                                          evaluate_pallets)
         from bpp3d.stability.rules import get_rule
 
         ns = [check_pallets(v.strip()) for v in pallets_.split(",") if v.strip()]
         choices = [check_choice(v.strip()) for v in choice.split(",") if v.strip()]
-        if not ns or not choices:
-            raise UserError("--pallets and --pallet-choice must name at least one value")
+        closes = [check_close(v.strip()) for v in close.split(",") if v.strip()]
+        if not ns or not choices or not closes:
+            raise UserError("--pallets, --pallet-choice and --close must name at least one "
+                            "value")
         if dataset not in datasets.KINDS:
             raise UserError(f"unknown dataset {dataset!r}; choose from "
                             f"{', '.join(datasets.KINDS)}")
@@ -413,17 +420,20 @@ def pallets(
         rows = []
         for n in ns:
             for ch in choices:
-                typer.echo(f"  {policy} · {n} pallet(s) · {ch} …", err=True)
-                rows.append(evaluate_pallets(policy, n, ch, streams=streams, length=stream,
-                                             kind=dataset, resolution=resolution, seed=seed,
-                                             rule=stability)["summary"])
+                for cl in closes:
+                    typer.echo(f"  {policy} · {n} pallet(s) · {ch} · close {cl} …", err=True)
+                    rows.append(evaluate_pallets(policy, n, ch, streams=streams,
+                                                 length=stream, kind=dataset,
+                                                 resolution=resolution, seed=seed,
+                                                 rule=stability, close=cl)["summary"])
         t = Table(title=f"{policy} · {dataset} {resolution}×{resolution} · {stability} · "
                   f"{streams} stream(s) of {stream} boxes")
-        for c in ("N", "choice", "used", "bound", "used/bound", "util.", "util. full",
+        for c in ("N", "choice", "close", "used", "bound", "used/bound", "util.", "util. full",
                   "ms median", "ms p99"):
             t.add_column(c, justify="right")
         for s in rows:
-            t.add_row(str(s["pallets"]), s["pallet_choice"], f"{s['pallets_used_mean']:.1f}",
+            t.add_row(str(s["pallets"]), s["pallet_choice"], s["close"],
+                      f"{s['pallets_used_mean']:.1f}",
                       f"{s['lower_bound_mean']:.1f}",
                       f"{s['ratio_mean']:.3f}±{s['ratio_se']:.3f}",
                       f"{100 * s['utilization_mean']:.1f}±{100 * s['utilization_se']:.1f}",

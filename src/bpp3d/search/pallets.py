@@ -17,8 +17,16 @@ among the open pallets where the policy has a feasible placement:
   heuristics' own keys (``br``'s lateral contact) rank placements within one bin only.
 - ``best_fit_height``: the lowest top of the pallet after the placement, then opening order.
 
-When no open pallet can take the box, the fullest open pallet is closed and a fresh one
-opened in its place, which takes the box (a box that fits no empty pallet is *not placed*,
+When no open pallet can take the box, one open pallet is closed and a fresh one opened in
+its place, which takes the box. Which one (``close``):
+
+- ``space`` (default): the one with the least space left above its height map
+  (``L·W·H − Σ heightmap``, the room a robot can still fill from above), the fullest on a
+  tie. A pallet whose boxes trap empty space under others holds little room though its
+  packed volume is lower, while a fuller one with an open corner can still take boxes.
+- ``fullest``: the one with the most packed volume.
+
+Either way the first opened wins a remaining tie (a box that fits no empty pallet is *not placed*,
 and no pallet closes for it). At the end of the stream every pallet is closed; pallets that
 never got a box are not counted. With N = 1 and ``first_fit`` the first pallet gets exactly
 the placements of a plain single-bin episode on the stream (the env's episode ends at the
@@ -43,6 +51,7 @@ from bpp3d.stability.rules import Rule, get_rule
 
 
 PALLET_CHOICES = ("first_fit", "best_fit", "best_fit_height")
+CLOSE_RULES = ("space", "fullest")  # which open pallet closes when none takes a box
 CRITIC_SAMPLES = 4  # next-item draws of a network's best_fit (fixed for the whole stream)
 
 
@@ -52,6 +61,13 @@ def check_choice(choice: str) -> str:
         raise ValueError(f"unknown pallet choice {choice!r}; choose from "
                          f"{', '.join(PALLET_CHOICES)}")
     return choice
+
+
+def check_close(close: str) -> str:
+    """``close`` if it is a closing rule, else ``ValueError`` naming them."""
+    if close not in CLOSE_RULES:
+        raise ValueError(f"unknown closing rule {close!r}; choose from {', '.join(CLOSE_RULES)}")
+    return close
 
 
 def check_pallets(n) -> int:
@@ -101,18 +117,19 @@ class _Candidate:
 
 class MultiPalletPlanner:
     """N open pallets, a per-pallet ``policy`` (``act(obs)`` on the env's observation) and a
-    pallet ``choice`` (module docstring). :meth:`place` one box at a time, then
-    :meth:`finish`; ``closed`` lists the closed pallets in closing order."""
+    pallet ``choice`` and a closing rule ``close`` (module docstring). :meth:`place` one box
+    at a time, then :meth:`finish`; ``closed`` lists the closed pallets in closing order."""
 
     def __init__(self, policy: Policy, pallets: int = 2, choice: str = "first_fit",
                  bin_size=(10, 10, 10), rule: str | Rule = "stacking_tree",
-                 samples: int = CRITIC_SAMPLES, seed: int = 0):
+                 samples: int = CRITIC_SAMPLES, seed: int = 0, close: str = "space"):
         if getattr(policy, "reorders", False) or hasattr(policy, "bind"):
             raise ValueError(f"policy {getattr(policy, 'name', policy)!r} needs the env bound "
                              "to it (re-ordering, +critic); give a plain per-pallet policy")
         self.policy = policy
         self.n = check_pallets(pallets)
         self.choice = check_choice(choice)
+        self.close = check_close(close)
         self.bin_size = check_bin_size(bin_size)
         self.rule = get_rule(rule)
         self.samples, self.seed = int(samples), int(seed)
@@ -194,8 +211,10 @@ class MultiPalletPlanner:
         return v[:len(cands)] - np.array([c.pallet.value for c in cands])
 
     def _to_close(self) -> Pallet:
-        """The pallet to close when no open one takes the box: the fullest (first opened on
-        a tie)."""
+        """The pallet to close when no open one takes the box (``close``, module docstring)."""
+        if self.close == "space":
+            return max(self.open, key=lambda q: (int(q.bin.heightmap.sum()),
+                                                 q.bin.packed_volume, -q.id))
         return max(self.open, key=lambda q: (q.bin.packed_volume, -q.id))
 
     def _fits_fresh(self, item, volume: float) -> bool:
@@ -293,9 +312,10 @@ def _mean_se(v) -> tuple[float, float]:
 def evaluate_pallets(policy: str, pallets: int = 2, choice: str = "first_fit", *,
                      streams: int = 3, length: int = 1000, kind: str = "rs",
                      resolution: int = 10, seed: int = 0, rule: str = "stacking_tree",
-                     warm: bool = True) -> dict:
+                     close: str = "space", warm: bool = True) -> dict:
     """Pack ``streams`` streams of ``length`` boxes (stream i seeded ``seed + i``) on
-    ``pallets`` open pallets; the report of ``bpp3d pallets`` (its ``summary`` is JSON).
+    ``pallets`` open pallets, closing by ``close``; the report of ``bpp3d pallets`` (its
+    ``summary`` is JSON).
 
     Per stream: pallets used, the volume lower bound and their ratio; over all streams: the
     utilization of every closed pallet (mean ± SE), of the pallets closed *during* the stream
@@ -305,13 +325,14 @@ def evaluate_pallets(policy: str, pallets: int = 2, choice: str = "first_fit", *
 
     check_pallets(pallets)
     check_choice(choice)
+    check_close(close)
     if int(streams) < 1:
         raise ValueError(f"streams must be ≥ 1, got {streams}")
     bin_size = (int(resolution),) * 3
     pol = get_policy(policy, seed=seed)
     if hasattr(pol, "factor"):
         pol.factor(bin_size)
-    planner = MultiPalletPlanner(pol, pallets, choice, bin_size, rule, seed=seed)
+    planner = MultiPalletPlanner(pol, pallets, choice, bin_size, rule, seed=seed, close=close)
     data = [draw_stream(kind, length, bin_size, seed + i) for i in range(int(streams))]
     if warm:  # compile the kernels and the policy's first call before any timed decision
         from bpp3d.stability.rules import warm_up
@@ -329,13 +350,15 @@ def evaluate_pallets(policy: str, pallets: int = 2, choice: str = "first_fit", *
     ratio = [u / b for u, b in zip(used, lb)]
     util = [p.utilization for r in results for p in r.pallets]
     k = int(pallets)
-    util_full = [p.utilization for r in results for p in r.pallets[:max(0, len(r.pallets) - k)]]
+    full = [[p.utilization for p in r.pallets[:max(0, len(r.pallets) - k)]] for r in results]
+    util_full = [u for f in full for u in f]
     dms = np.concatenate([np.asarray(r.decision_ms) for r in results])
     rm, rse = _mean_se(ratio)
     um, use = _mean_se(util)
     fm, fse = _mean_se(util_full)
     summary = {
-        "policy": policy, "pallets": k, "pallet_choice": choice, "dataset": kind,
+        "policy": policy, "pallets": k, "pallet_choice": choice, "close": close,
+        "dataset": kind,
         "resolution": int(resolution), "bin": list(bin_size), "stability": str(rule),
         "streams": int(streams), "stream_length": int(length), "seed": int(seed),
         "pallets_used": used, "lower_bound": lb, "ratio": [round(v, 6) for v in ratio],
@@ -345,6 +368,7 @@ def evaluate_pallets(policy: str, pallets: int = 2, choice: str = "first_fit", *
         "utilization_full_mean": fm if util_full else None,
         "utilization_full_se": fse if util_full else None,
         "full_pallets": len(util_full),
+        "utilization_full_streams": [float(np.mean(f)) if f else None for f in full],
         "unplaced": int(sum(len(r.unplaced) for r in results)),
         "decision_ms_median": float(np.median(dms)),
         "decision_ms_p99": float(np.percentile(dms, 99)),
