@@ -70,6 +70,25 @@ def check_close(close: str) -> str:
     return close
 
 
+def fit_key(bin: Bin, item, o: int, x: int, y: int, z: int, choice: str = "best_fit") -> float:
+    """The heuristic pallet choices' key of placing ``item`` at ``(o, x, y)``, level ``z``, on
+    ``bin`` (smaller is better), in shares of the pallet's volume so that pallets of other
+    sizes compare: ``best_fit`` the volume the box traps under itself (cells of its footprint
+    below its bottom) less the packed volume — the pallet left fullest, the trapped volume
+    counted as lost; ``best_fit_height`` the pallet's top after the placement."""
+    a, b, h = oriented(item, o)
+    hm = bin.heightmap
+    if choice == "best_fit_height":
+        return max(int(hm.max()), z + h) / bin.H
+    trapped = a * b * z - int(hm[x:x + a, y:y + b].sum())
+    return (trapped - bin.packed_volume) / (bin.L * bin.W * bin.H)
+
+
+def room(bin: Bin) -> float:
+    """The share of the pallet's volume left above its height map (``space`` closing)."""
+    return 1.0 - float(bin.heightmap.sum()) / (bin.L * bin.W * bin.H)
+
+
 def check_pallets(n) -> int:
     """The number of open pallets, an integer ≥ 1."""
     try:
@@ -189,13 +208,7 @@ class MultiPalletPlanner:
 
     def _score(self, c: _Candidate, item) -> tuple:
         """best_fit/best_fit_height key of a candidate heuristic placement, smallest best."""
-        o, x, y = c.action
-        a, b, h = oriented(item, o)
-        hm = c.pallet.bin.heightmap
-        if self.choice == "best_fit_height":
-            return (max(int(hm.max()), c.z + h), c.pallet.id)
-        trapped = a * b * c.z - int(hm[x:x + a, y:y + b].sum())
-        return (trapped - c.pallet.bin.packed_volume, c.pallet.id)
+        return (fit_key(c.pallet.bin, item, *c.action, c.z, self.choice), c.pallet.id)
 
     def _value_gain(self, cands: list[_Candidate], item, volume: float) -> np.ndarray:
         """E V(s'_p) − E V(s_p) of each candidate (the network's critic)."""
@@ -213,8 +226,7 @@ class MultiPalletPlanner:
     def _to_close(self) -> Pallet:
         """The pallet to close when no open one takes the box (``close``, module docstring)."""
         if self.close == "space":
-            return max(self.open, key=lambda q: (int(q.bin.heightmap.sum()),
-                                                 q.bin.packed_volume, -q.id))
+            return max(self.open, key=lambda q: (-room(q.bin), q.bin.packed_volume, -q.id))
         return max(self.open, key=lambda q: (q.bin.packed_volume, -q.id))
 
     def _fits_fresh(self, item, volume: float) -> bool:

@@ -24,6 +24,8 @@ MAX_LINE = 64 * 1024          # bytes per request line, newline excluded
 MAX_ID = 128                  # characters of a pallet id
 EDGE_CM = 10.0 * TREE_MARGIN  # the stacking tree's hull margin as a length (on 10 cm cells)
 MAX_CORRECTIONS = 3           # corrections the service issues for one box (0: none)
+MAX_PALLETS_PLAN = 16         # pallets one plan may choose among
+PLAN_CHOICES = ("first_fit", "best_fit")  # how a plan over several pallets picks one
 OPS = ("hello", "open", "plan", "place", "status", "close", "list")
 
 
@@ -245,7 +247,62 @@ class PlanningService:
         return out
 
     def op_plan(self, req) -> dict:
-        p = self._pallet(req)
+        if "pallets" in req:
+            return self._plan_many(req)
+        return {"pallet": self._pallet(req).spec.pallet, **self._plan_on(self._pallet(req), req)}
+
+    def _plan_many(self, req) -> dict:
+        """``plan`` over several open pallets (``pallets``, in the client's order): the box
+        goes to the first that takes it (``pallet_choice`` ``first_fit``, the default) or to
+        the one left fullest, the volume the box traps under itself counted as lost
+        (``best_fit``, :func:`bpp3d.search.pallets.fit_key`, for any policy). When none takes
+        it the ``no_fit`` error names the pallet to close, the one with the least room left
+        above its height map (``close``; :func:`bpp3d.search.pallets.room`)."""
+        from bpp3d.search.pallets import fit_key, room
+
+        if "pallet" in req:
+            raise PalletError("bad_request", "give pallet or pallets, not both")
+        ids = req["pallets"]
+        if (not isinstance(ids, list) or not 1 <= len(ids) <= MAX_PALLETS_PLAN
+                or not all(isinstance(i, str) and i for i in ids)):
+            raise PalletError("bad_request", f"pallets must be a list of 1 to "
+                              f"{MAX_PALLETS_PLAN} pallet ids")
+        if len(set(ids)) != len(ids):
+            raise PalletError("bad_request", "pallets names a pallet twice")
+        choice = req.get("pallet_choice", "first_fit")
+        if choice not in PLAN_CHOICES:
+            raise PalletError("bad_request", f"pallet_choice must be one of "
+                              f"{', '.join(PLAN_CHOICES)}, got {choice!r}")
+        pallets = [self._pallet({"pallet": i}) for i in ids]
+        best = None
+        for p in pallets:
+            before = p.planned
+            try:
+                out = self._plan_on(p, req)
+            except PalletError as e:
+                if e.code != "no_fit":
+                    raise
+                continue
+            key = fit_key(p.bin, p.item_cells(req["items_cm"][0]), out["orientation"],
+                          *out["cell"], out["z_cell"]) if choice == "best_fit" else 0.0
+            if best is None or key < best[0]:
+                if best is not None:  # the plan not taken leaves no target behind
+                    best[1].planned = best[3]
+                best = (key, p, out, before)
+            else:
+                p.planned = before
+            if choice == "first_fit":
+                break
+        if best is None:
+            close = max(pallets, key=lambda q: (-room(q.bin), q.bin.packed_volume))
+            raise PalletError("no_fit", f"item {req['items_cm'][0]} cm has no stable "
+                              f"placement left on any of pallets {', '.join(ids)}",
+                              {"close": close.spec.pallet})
+        _, p, out, _ = best
+        return {"pallet": p.spec.pallet, "pallet_choice": choice, **out}
+
+    def _plan_on(self, p: Pallet, req) -> dict:
+        """One pallet's plan for ``req`` (``items_cm``, ``items_kg``, ``time_budget_ms``)."""
         if not self._plays(p.bin.size):  # a resumed pallet
             raise PalletError("bad_request", f"policy {self.policy_name!r} plans "
                               f"{'×'.join(map(str, self.policy_grid))} grids or integer "
@@ -270,9 +327,8 @@ class PlanningService:
                               "one for each of items_cm")
         kgs = [check_kg(k, f"items_kg[{i}]: kg") for i, k in enumerate(kgs or [])]
         fine_rule, fine = self._fine(p)
-        return {"pallet": p.spec.pallet,
-                **p.plan(req.get("items_cm"), self.policy, rule, search, seed, fine_rule,
-                         fine_mask=fine, kg=kgs[0] if kgs else None)}
+        return p.plan(req.get("items_cm"), self.policy, rule, search, seed, fine_rule,
+                      fine_mask=fine, kg=kgs[0] if kgs else None)
 
     def op_place(self, req) -> dict:
         """The robot's report. An unstable pose (the rule's verdict on it, the whole stack
