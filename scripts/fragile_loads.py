@@ -27,7 +27,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--density", default="0.25,4")
     ap.add_argument("--fragile", default="0.3,0.5,3")
-    ap.add_argument("--rules", default="stacking_tree,stacking_tree:load_limits=0")
+    ap.add_argument("--rules", nargs="+",
+                    default=["stacking_tree", "stacking_tree:load_limits=0"],
+                    help="rules, space-separated (a rule's options are comma-separated)")
     ap.add_argument("--tol", type=float, default=LOAD_TOL)
     ap.add_argument("--replay", action="store_true")
     ap.add_argument("--out", type=Path, required=True)
@@ -37,7 +39,7 @@ def main() -> None:
     frag = tuple(float(v) for v in a.fragile.split(","))
     ss = datasets.generate("rs", a.episodes, (10, 10, 10), a.seed)
     tag = a.policy.replace(":", "-")
-    for rule in a.rules.split(","):
+    for rule in a.rules:
         t0 = time.time()
         r = evaluate(a.policy, ss, rule=rule, episodes=a.episodes, seed=a.seed, record=True,
                      density=dens, fragile=frag)
