@@ -34,11 +34,12 @@ def test_gymnasium_check_env_passes_for_every_id(env_id):
                   skip_render_check=True)
 
 
-# SB3's checker also gives advice as UserWarnings. These four are about shapes its default
-# extractors do not special-case: MultiInputPolicy flattens the 2-D `heightmap` and `boxes`
-# and the {0, 1} `mask` (not an image: its bounds are not [0, 255]), which is what we want.
+# SB3's checker also gives advice as UserWarnings. These are about shapes its default
+# extractors do not special-case: MultiInputPolicy flattens the 2-D `heightmap` and `boxes`,
+# the {0, 1} `mask` (not an image: its bounds are not [0, 255]) and the multi-pallet env's
+# N×L×W int32 `heightmaps` (not an image: not uint8), which is what we want.
 SB3_ADVICE = ("has an unconventional shape", "is an image but the upper and lower bounds",
-              "minimal resolution for an image")
+              "minimal resolution for an image", "is an image but its `dtype` is (int32)")
 
 
 @pytest.mark.skipif(importlib.util.find_spec("stable_baselines3") is None,

@@ -401,8 +401,8 @@ def pallets(
         from bpp3d.agents.registry import get_policy
         from bpp3d.core import datasets
         from bpp3d.evaluate import write_atomic
-        from bpp3d.search.pallets import (check_choice, check_close, check_pallets,
-                                          evaluate_pallets)
+        from bpp3d.env.pallets import check_close
+        from bpp3d.search.pallets import check_choice, check_pallets, evaluate_pallets
         from bpp3d.stability.rules import get_rule
 
         ns = [check_pallets(v.strip()) for v in pallets_.split(",") if v.strip()]

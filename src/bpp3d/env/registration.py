@@ -6,9 +6,13 @@ load at the first ``gym.make``), never torch.
 
 ENV_ID = "bpp3d/OnlineBPP-v0"
 FLAT_ENV_ID = "bpp3d/OnlineBPP-flat-v0"
-ENV_IDS = {  # id -> the keyword arguments it fixes
-    ENV_ID: {},
-    FLAT_ENV_ID: {"action_space": "flat"},
+MULTI_ENV_ID = "bpp3d/MultiPallet-v0"
+MULTI_FLAT_ENV_ID = "bpp3d/MultiPallet-flat-v0"
+ENV_IDS = {  # id -> (entry point, the keyword arguments it fixes)
+    ENV_ID: ("bpp3d.env.env:OnlineBPPEnv", {}),
+    FLAT_ENV_ID: ("bpp3d.env.env:OnlineBPPEnv", {"action_space": "flat"}),
+    MULTI_ENV_ID: ("bpp3d.env.pallets:MultiPalletEnv", {}),
+    MULTI_FLAT_ENV_ID: ("bpp3d.env.pallets:MultiPalletEnv", {"action_space": "flat"}),
 }
 
 
@@ -16,6 +20,6 @@ def register_envs() -> None:
     """Register every id in :data:`ENV_IDS` (again: a no-op)."""
     import gymnasium as gym
 
-    for env_id, kwargs in ENV_IDS.items():
+    for env_id, (entry, kwargs) in ENV_IDS.items():
         if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point="bpp3d.env.env:OnlineBPPEnv", kwargs=kwargs)
+            gym.register(id=env_id, entry_point=entry, kwargs=kwargs)

@@ -18,16 +18,11 @@ among the open pallets where the policy has a feasible placement:
 - ``best_fit_height``: the lowest top of the pallet after the placement, then opening order.
 
 When no open pallet can take the box, one open pallet is closed and a fresh one opened in
-its place, which takes the box. Which one (``close``):
-
-- ``space`` (default): the one with the least space left above its height map
-  (``L·W·H − Σ heightmap``, the room a robot can still fill from above), the fullest on a
-  tie. A pallet whose boxes trap empty space under others holds little room though its
-  packed volume is lower, while a fuller one with an open corner can still take boxes.
-- ``fullest``: the one with the most packed volume.
-
-Either way the first opened wins a remaining tie (a box that fits no empty pallet is *not placed*,
-and no pallet closes for it). At the end of the stream every pallet is closed; pallets that
+its place, which takes the box. Which one (``close``, :func:`bpp3d.env.pallets.close_key`,
+shared with the ``bpp3d/MultiPallet-v0`` env): ``space`` (default), the one with the least
+room left above its height map; ``fullest``, the most packed volume. The first opened wins
+a remaining tie. A box that fits no empty pallet is *not placed*, and no pallet closes for
+it. At the end of the stream every pallet is closed; pallets that
 never got a box are not counted. With N = 1 and ``first_fit`` the first pallet gets exactly
 the placements of a plain single-bin episode on the stream (the env's episode ends at the
 first box that does not fit; here that box opens the next pallet).
@@ -47,11 +42,11 @@ import numpy as np
 from bpp3d.agents.heuristics import Policy
 from bpp3d.core.bin import Bin, check_bin_size, oriented
 from bpp3d.env.env import item_mask, observation
+from bpp3d.env.pallets import check_close, close_key
 from bpp3d.stability.rules import Rule, get_rule
 
 
 PALLET_CHOICES = ("first_fit", "best_fit", "best_fit_height")
-CLOSE_RULES = ("space", "fullest")  # which open pallet closes when none takes a box
 CRITIC_SAMPLES = 4  # next-item draws of a network's best_fit (fixed for the whole stream)
 
 
@@ -61,13 +56,6 @@ def check_choice(choice: str) -> str:
         raise ValueError(f"unknown pallet choice {choice!r}; choose from "
                          f"{', '.join(PALLET_CHOICES)}")
     return choice
-
-
-def check_close(close: str) -> str:
-    """``close`` if it is a closing rule, else ``ValueError`` naming them."""
-    if close not in CLOSE_RULES:
-        raise ValueError(f"unknown closing rule {close!r}; choose from {', '.join(CLOSE_RULES)}")
-    return close
 
 
 def fit_key(bin: Bin, item, o: int, x: int, y: int, z: int, choice: str = "best_fit") -> float:
@@ -82,11 +70,6 @@ def fit_key(bin: Bin, item, o: int, x: int, y: int, z: int, choice: str = "best_
         return max(int(hm.max()), z + h) / bin.H
     trapped = a * b * z - int(hm[x:x + a, y:y + b].sum())
     return (trapped - bin.packed_volume) / (bin.L * bin.W * bin.H)
-
-
-def room(bin: Bin) -> float:
-    """The share of the pallet's volume left above its height map (``space`` closing)."""
-    return 1.0 - float(bin.heightmap.sum()) / (bin.L * bin.W * bin.H)
 
 
 def check_pallets(n) -> int:
@@ -225,9 +208,7 @@ class MultiPalletPlanner:
 
     def _to_close(self) -> Pallet:
         """The pallet to close when no open one takes the box (``close``, module docstring)."""
-        if self.close == "space":
-            return max(self.open, key=lambda q: (-room(q.bin), q.bin.packed_volume, -q.id))
-        return max(self.open, key=lambda q: (q.bin.packed_volume, -q.id))
+        return max(self.open, key=lambda q: (close_key(q.bin, self.close), -q.id))
 
     def _fits_fresh(self, item, volume: float) -> bool:
         key = (tuple(int(v) for v in item), float(volume))

@@ -257,8 +257,9 @@ class PlanningService:
         the one left fullest, the volume the box traps under itself counted as lost
         (``best_fit``, :func:`bpp3d.search.pallets.fit_key`, for any policy). When none takes
         it the ``no_fit`` error names the pallet to close, the one with the least room left
-        above its height map (``close``; :func:`bpp3d.search.pallets.room`)."""
-        from bpp3d.search.pallets import fit_key, room
+        above its height map (``close``; :func:`bpp3d.env.pallets.close_key`)."""
+        from bpp3d.env.pallets import close_key
+        from bpp3d.search.pallets import fit_key
 
         if "pallet" in req:
             raise PalletError("bad_request", "give pallet or pallets, not both")
@@ -294,7 +295,7 @@ class PlanningService:
             if choice == "first_fit":
                 break
         if best is None:
-            close = max(pallets, key=lambda q: (-room(q.bin), q.bin.packed_volume))
+            close = max(pallets, key=lambda q: close_key(q.bin, "space"))
             raise PalletError("no_fit", f"item {req['items_cm'][0]} cm has no stable "
                               f"placement left on any of pallets {', '.join(ids)}",
                               {"close": close.spec.pallet})
