@@ -274,3 +274,56 @@ def test_fine_planning_stacks_on_a_box_between_grid_levels():
         else:
             assert r["ok"] and r["pos_cm"] == [0.0, 0.0, z]
     assert check_real_poses([[0, 0, 0, 50, 50, 15], [0, 0, 15, 50, 50, 10]]).stable
+
+
+# -------------------------------------------------------------- compaction
+def _twin(*boxes) -> Pallet:
+    """A 1 m pallet on 10 cm cells with ``boxes`` ((size, pos) in cm) reported on it."""
+    p = Pallet(PalletSpec("p", (100.0, 100.0, 100.0), 10.0, 1.0))
+    for size, pos in boxes:
+        p.apply(p.validate_place(list(size), list(pos), 0))
+    return p
+
+
+def _fine_rule(svc, p):
+    return svc.rules_for(p.fine_cm, drift=False, spec=p.spec)[0]
+
+
+def test_compaction_pushes_a_plan_to_contact_off_the_lattice():
+    svc = PlanningService("br")
+    p = _twin(((15, 100, 20), (0, 0, 0)))               # a row of 15 cm ends at x = 15
+    assert p.compacted((15, 15, 20), 0, (20.0, 0.0, 0.0), _fine_rule(svc, p)) == (15.0, 0.0, 0.0)
+    # on top of the row it slides to the edge: nothing at its height stops it
+    assert p.compacted((15, 15, 10), 0, (0.0, 30.0, 20.0), _fine_rule(svc, p)) == (0.0, 0.0, 20.0)
+    assert p.compacted((15, 15, 20), 0, (15.0, 0.0, 0.0), _fine_rule(svc, p)) is None  # at contact
+
+
+def test_compaction_never_takes_a_pose_the_fine_twin_finds_unstable():
+    """A 20 cm box planned on a support spanning x 15–40: pushed to x = 0 it would rest on
+    the support's first 5 cm only, its centroid off it; the plan keeps its pose."""
+    svc = PlanningService("br")
+    p = _twin(((25, 40, 20), (15, 0, 0)))
+    assert p.compacted((20, 20, 10), 0, (20.0, 0.0, 20.0), _fine_rule(svc, p)) is None
+    # a box half on the support, half on a neighbour of the same height, may go there
+    q = _twin(((25, 40, 20), (15, 0, 0)), ((15, 40, 20), (0, 0, 0)))
+    assert q.compacted((20, 20, 10), 0, (20.0, 0.0, 20.0), _fine_rule(svc, q)) == (0.0, 0.0, 20.0)
+
+
+def test_compacted_plans_are_reported_stable_and_pack_tighter():
+    """Six 15 cm cubes on a 1 m pallet, planned and placed as planned: compaction puts them
+    at a 15 cm pitch (the grid alone at 20), every report stable."""
+    rows = {}
+    for compact in (False, True):
+        svc = PlanningService("br", compact=compact)
+        assert svc.handle({"op": "hello"})["compact"] is compact
+        assert svc.handle({"op": "open", "pallet": "p", "bin_cm": BIN, "cell_cm": 10})["ok"]
+        ys = []
+        for _ in range(6):
+            r = svc.handle({"op": "plan", "pallet": "p", "items_cm": [[15, 15, 20]]})
+            assert ("compacted" in r) == (compact and r["pos_cm"][1] % 10 != 0)
+            q = _place(svc, [15, 15, 20], r["pos_cm"], len(ys), orientation=r["orientation"])
+            assert q["ok"] and q["stable"], q
+            ys.append(r["pos_cm"][1] if r["pos_cm"][0] == 0 else None)
+        rows[compact] = ys
+    assert rows[False][:5] == [0.0, 20.0, 40.0, 60.0, 80.0]
+    assert rows[True] == [0.0, 15.0, 30.0, 45.0, 60.0, 75.0]
