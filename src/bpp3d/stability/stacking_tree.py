@@ -179,6 +179,34 @@ def below(sup, k, e_start, e_cnt, e_dst, seen, stamp, out) -> int:
 
 
 @nb.njit(cache=True)
+def add_upper(i, m, e_start, e_cnt, e_dst, upper) -> None:
+    """Add ``m`` to ``U`` of every box under box ``i`` (its supports, directly or through
+    others; ``m`` < 0 takes it back). Box ``i``'s own edges must be registered."""
+    seen = np.zeros(i + 1, dtype=np.bool_)
+    stack = np.empty(i + 1, dtype=np.int64)
+    n = 0
+    e0 = e_start[i]
+    for e in range(e_cnt[i]):
+        t = e_dst[e0 + e]
+        if not seen[t]:
+            seen[t] = True
+            stack[n] = t
+            n += 1
+    j = 0
+    while j < n:
+        s = stack[j]
+        j += 1
+        upper[s] += m
+        e0 = e_start[s]
+        for e in range(e_cnt[s]):
+            t = e_dst[e0 + e]
+            if not seen[t]:
+                seen[t] = True
+                stack[n] = t
+                n += 1
+
+
+@nb.njit(cache=True)
 def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect, e_F, e_Q,
               sup, F0, q0x, q0y, k, dL, dQ, dirty, pts, Fbuf, pxb, pyb, qxb, qyb,
               commit, log_items, log_edges, log_F, log_Q, margin, tilt, cop,
@@ -517,25 +545,19 @@ class StackingTree:
             i, bin.boxes, bin.mass, self.load, self.moment, self.robust, self.e_start,
             self.e_cnt, self.e_dst, self.e_rect, self.e_F, self.e_Q, self.n_edges, log_items,
             log_edges, log_F, log_Q, self.margin, self.tilt, self.cop)
-        s0, k = int(self.e_start[i]), int(self.e_cnt[i])
-        under = np.empty(i + 1, dtype=np.int64)
-        nu = below(self.e_dst[s0:s0 + k], k, self.e_start, self.e_cnt, self.e_dst,
-                   np.zeros(i + 1, dtype=np.int64), 1, under)
-        under = under[:nu].copy()
         m = float(bin.mass[i])
         self.upper[i] = 0.0
-        self.upper[under] += m
+        add_upper(i, m, self.e_start, self.e_cnt, self.e_dst, self.upper)
         self._undo.append((self.n_edges, self.stable, log_items[:nli].copy(),
-                           log_edges[:nle].copy(), log_F[:nle].copy(), log_Q[:nle].copy(),
-                           under, m))
+                           log_edges[:nle].copy(), log_F[:nle].copy(), log_Q[:nle].copy(), m))
         self.n_edges = n_edges
         self.n = i + 1
         self.stable = self.stable and bool(ok)
         return bool(ok)
 
     def undo(self) -> None:
-        n_edges, stable, li, le, lf, lq, under, m = self._undo.pop()
-        self.upper[under] -= m
+        n_edges, stable, li, le, lf, lq, m = self._undo.pop()
+        add_upper(self.n - 1, -m, self.e_start, self.e_cnt, self.e_dst, self.upper)
         for row in li[::-1]:
             s = int(row[0])
             self.load[s] = row[1]
