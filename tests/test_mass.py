@@ -176,6 +176,9 @@ def test_mask_accepts_exactly_the_placements_that_keep_every_load_under_its_limi
                 c.place(item, o, x, y, mass=mass)
                 ok = bool((loads(c)[:b.n] <= c.max_load[:b.n] * (1 + 1e-9) + 1e-12).all())
                 assert bool(m[o, x, y]) == ok, (seed, o, x, y)
+                assert c.tree.upper[:c.n] == pytest.approx(upper_loads(c))
+                c.undo()                                  # U follows the undo
+                assert c.tree.upper[:b.n] == pytest.approx(b.tree.upper[:b.n])
                 assert r.feasible(b, item, o, x, y, mass=mass) == ok
                 n_rejected += not ok
     assert n_rejected > 0
