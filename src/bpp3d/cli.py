@@ -839,9 +839,6 @@ def serve(
     plan_on: str = typer.Option("auto", "--plan-on", help="mask from the fine twin (real "
                                 "heights and sizes, ~1 cm) or the grid; auto: fine where it "
                                 "is finer than the pallet's cells"),
-    compact: bool = typer.Option(False, "--compact/--no-compact", help="push each plan to "
-                                 "contact towards -x, -y off the grid's lattice, where the "
-                                 "fine twin finds it stable (coarse cells, real-size boxes)"),
 ):
     """The planning terminal of a robot cell (section 4.1): NDJSON over TCP (docs/protocol.md)."""
     def go():
@@ -870,7 +867,7 @@ def serve(
 
         svc = PlanningService(policy, stability, str(journal) if journal else None, token,
                               cfg, tol_cm, support, EDGE_CM if edge_cm is None else edge_cm,
-                              corrections, drift_tolerance_cm, plan_on, compact)
+                              corrections, drift_tolerance_cm, plan_on)
         svc.warm_up()
 
         def ready(p):

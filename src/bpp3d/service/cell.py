@@ -28,8 +28,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bpp3d.service.pallet import slide_to_contact
-
 
 # ------------------------------------------------------------------------------ detection
 @dataclass
@@ -162,7 +160,19 @@ class World:
         ``x_min``, then likewise towards −y; it then rests on what is beneath its new
         footprint. The robot passes its target as ``x_min, y_min``: it pushes back the drift
         away from the target, never past it (the plan may leave a gap there on purpose)."""
-        x, y = slide_to_contact(self.boxes, x, y, z, a, b, c, self.give_cm, x_min, y_min)
+        g = self.give_cm
+        side = [bx for bx in self.boxes
+                if bx[2] + bx[5] > z + g and bx[2] < z + c - g]  # boxes at its height
+        stop = max(0.0, x_min)
+        for bx in side:
+            if _ov(y, b, bx[1], bx[4]) > g and bx[0] + bx[3] <= x + g:
+                stop = max(stop, bx[0] + bx[3])
+        x = min(x, stop)
+        stop = max(0.0, y_min)
+        for bx in side:
+            if _ov(x, a, bx[0], bx[3]) > g and bx[1] + bx[4] <= y + g:
+                stop = max(stop, bx[1] + bx[4])
+        y = min(y, stop)
         x, y = round(x, 2), round(y, 2)
         return x, y, self.drop(x, y, a, b)
 

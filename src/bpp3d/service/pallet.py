@@ -201,8 +201,7 @@ class Pallet:
 
     # -- planning ---------------------------------------------------------------------------
     def plan(self, items_cm, policy, rule, search=None, seed: int = 0, fine_rule=None,
-             veto=(), fine_mask: bool = False, kg: float | None = None,
-             compact: bool = False) -> dict:
+             veto=(), fine_mask: bool = False, kg: float | None = None) -> dict:
         """Where to put the first of the visible items (arrival order), weighing ``kg`` (None:
         uniform density). ``search``: a
         ``(Planner, SearchConfig)`` pair for BPP-k with k > 1 (section 3.4). ``fine_rule``:
@@ -212,10 +211,7 @@ class Pallet:
         :data:`MAX_VETOES` times. ``veto``: placements ``(o, x, y)`` not to choose.
         ``fine_mask``: the mask itself comes from the fine twin (``fine_rule``, at the grid's
         LPs; only the clearance test vetoes then): real heights and real sizes, so a 15 cm
-        box on 10 cm cells carries what fits on it (see :meth:`fine_mask`). ``compact``: the
-        planned pose is pushed towards −x and −y to contact on the fine twin, off the grid's
-        lattice, where it stays stable there (:meth:`compacted`); ``pos_cm`` is that pose and
-        ``compacted`` the shift in cm."""
+        box on 10 cm cells carries what fits on it (see :meth:`fine_mask`)."""
         t0 = time.perf_counter()
         if not isinstance(items_cm, list) or not items_cm:
             raise PalletError("bad_request", "items_cm must be a non-empty list of [l, w, h]")
@@ -247,16 +243,8 @@ class Pallet:
         pos = [x * self.c, y * self.c, z * self.c]
         if fine_mask:  # where it really comes down
             pos[2] = self._box_at(items[0], o, x, y).pos_cm[2]
-        shift = None
-        if compact and fine_rule is not None and self.fine_cm < self.c:
-            moved = self.compacted(items[0], o, pos, fine_rule, kg)
-            if moved is not None:
-                shift = [round(pos[0] - moved[0], 3), round(pos[1] - moved[1], 3)]
-                pos = list(moved)
         out = {"pos_cm": pos, "orientation": o, "size_cm": list(size), "cell": [x, y],
                "z_cell": z, "k": len(grid), "robot": self.robot_pose(pos, size, o)}
-        if shift is not None:
-            out["compacted"] = shift
         if "tree_checks" in info:
             out["tree_checks"] = info["tree_checks"]
         elif info:
@@ -277,34 +265,6 @@ class Pallet:
         if box.pos_cm[2] > self.bin.z_at(x, y, a, b) * self.c + self.spec.tol_cm:
             return False
         return self.clear(box) and self.stable(box, fine_rule)
-
-    def compacted(self, item_cm, o: int, pos, fine_rule, kg=None):
-        """The planned pose ``pos`` pushed to contact towards −x then −y
-        (:func:`slide_to_contact`, against the reported boxes, stopping :data:`CLEAR_CM`
-        short of overlap), coming down on the fine twin where it lands — or, if that pose is
-        not clear from above or not stable under ``fine_rule``, the push along x alone, then
-        along y alone; None when none moves the box or none holds. Off-lattice poses let the
-        grid's round-up go: two 15 cm boxes side by side take 30 cm, not 40."""
-        size = oriented_f(item_cm, o)
-        x0, y0, z0 = (float(v) for v in pos)
-        rows = [list(q.pos_cm) + list(q.size_cm) for q in self.boxes]
-        xs, ys = slide_to_contact(rows, x0, y0, z0, *size, CLEAR_CM)
-        xa, _ = slide_to_contact(rows, x0, y0, z0, *size, CLEAR_CM, y_min=y0)
-        _, yb = slide_to_contact(rows, x0, y0, z0, *size, CLEAR_CM, x_min=x0)
-        for x, y in ((xs, ys), (xa, y0), (x0, yb)):
-            if x >= x0 - 0.05 and y >= y0 - 0.05:
-                continue  # (too small a push to matter)
-            x, y = round(x, 2), round(y, 2)
-            f0, f1, g0, g1 = self._fine_span(x, y, size[0], size[1])
-            if f1 <= f0 or g1 <= g0:
-                continue
-            z = self.fine.z_at(f0, g0, f1 - f0, g1 - g0) * self.fine_cm
-            if z > z0 + self.spec.tol_cm or z + size[2] > self.spec.bin_cm[2] + 1e-9:
-                continue
-            box = Box(tuple(item_cm), o, size, (x, y, z), kg)
-            if self.clear(box) and self.stable(box, fine_rule):
-                return (x, y, z)
-        return None
 
     def clear(self, box: Box) -> bool:
         """Nothing is in the way of ``box`` coming down from above to its pose: no reported
@@ -522,7 +482,7 @@ class Pallet:
         return self.boxes.pop()
 
     def correction_target(self, box: Box, policy, rule, seq: int, fine_rule=None,
-                          fine_mask: bool = False, compact: bool = False) -> dict | None:
+                          fine_mask: bool = False) -> dict | None:
         """Where a box reported at an unstable (or refused) pose should go instead, on the
         grid without it: the planned pose if the plan was for this box and the robot missed
         it; else — the box was put where planned, and it is still not right there — a fresh
@@ -536,7 +496,7 @@ class Pallet:
         veto = {(box.orientation, round(box.pos_cm[0] / self.c), round(box.pos_cm[1] / self.c))}
         try:
             q = self.plan([list(box.item_cm)], policy, rule, fine_rule=fine_rule, veto=veto,
-                          fine_mask=fine_mask, kg=box.kg, compact=compact)
+                          fine_mask=fine_mask, kg=box.kg)
         except PalletError:
             return None
         return {"pos_cm": q["pos_cm"], "orientation": q["orientation"], "size_cm": q["size_cm"]}
@@ -676,27 +636,6 @@ def oriented_f(item, o: int) -> tuple[float, float, float]:
 
 def _overlap(a0: float, la: float, b0: float, lb: float) -> float:
     return min(a0 + la, b0 + lb) - max(a0, b0)
-
-
-def slide_to_contact(boxes, x: float, y: float, z: float, a: float, b: float, c: float,
-                     give: float, x_min: float = 0.0, y_min: float = 0.0) -> tuple[float, float]:
-    """Where a box at ``(x, y, z)`` of size ``(a, b, c)`` stops when pushed towards −x, then
-    towards −y: at a box beside it (``boxes``: ``[x, y, z, a, b, c]`` rows; one whose height
-    range and cross-extent overlap the pushed box's by more than ``give``), the pallet's edge,
-    or ``x_min`` / ``y_min``. The box keeps its height; what it rests on afterwards is the
-    caller's to find. The cell's compliant arm (:meth:`bpp3d.service.cell.World.slide`) and
-    the planner's compaction (:meth:`Pallet.compacted`) push by this one rule."""
-    side = [q for q in boxes if q[2] + q[5] > z + give and q[2] < z + c - give]
-    stop = max(0.0, x_min)
-    for q in side:
-        if _overlap(y, b, q[1], q[4]) > give and q[0] + q[3] <= x + give:
-            stop = max(stop, q[0] + q[3])
-    x = min(x, stop)
-    stop = max(0.0, y_min)
-    for q in side:
-        if _overlap(x, a, q[0], q[3]) > give and q[1] + q[4] <= y + give:
-            stop = max(stop, q[1] + q[4])
-    return x, min(y, stop)
 
 
 def _vec3(v, what: str) -> tuple[float, float, float]:

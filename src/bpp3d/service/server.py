@@ -50,16 +50,14 @@ class PlanningService:
 
     ``search``: a :class:`~bpp3d.search.lookahead.SearchConfig` for requests with k > 1
     visible items (None: the policy sees only the first item). ``edge_cm``: the stacking
-    tree's hull margin as a length (see :meth:`rules_for`). ``compact``: where the fine twin
-    is finer than the pallet's cells, each plan is pushed to contact towards −x and −y off
-    the grid's lattice (:meth:`bpp3d.service.pallet.Pallet.compacted`).
+    tree's hull margin as a length (see :meth:`rules_for`).
     """
 
     def __init__(self, policy: str = "bph", stability: str = "stacking_tree",
                  journal: str | None = None, token: str | None = None, search=None,
                  tol_cm: float = 1.0, support: str = "levels", edge_cm: float = EDGE_CM,
                  max_corrections: int = MAX_CORRECTIONS, drift_cm: float = 0.0,
-                 plan_on: str = "auto", compact: bool = False):
+                 plan_on: str = "auto"):
         from bpp3d.agents.registry import get_policy
         from bpp3d.stability.rules import get_rule
 
@@ -88,7 +86,6 @@ class PlanningService:
         if plan_on not in ("auto", "grid", "fine"):
             raise ValueError(f"plan_on must be auto, grid or fine, got {plan_on!r}")
         self.plan_on = plan_on
-        self.compact = bool(compact)  # plans pushed to contact off the grid's lattice
         self._per_cell: dict[tuple, tuple] = {}  # (cell_cm, drift, pallet limits) -> rules
         self.pallets: dict[str, Pallet] = {}
         self.journal = Journal(journal) if journal else None
@@ -201,7 +198,6 @@ class PlanningService:
                 "stability": self.rule_name, "pallets": len(self.pallets),
                 "lookahead": self.search_cfg is not None, "support": self.support,
                 "corrections": self.max_corrections, "plan_on": self.plan_on,
-                "compact": self.compact,
                 "drift_tolerance_cm": self.drift_cm,
                 "grid": list(self.policy_grid) if self.policy_grid else None}
 
@@ -333,7 +329,7 @@ class PlanningService:
         kgs = [check_kg(k, f"items_kg[{i}]: kg") for i, k in enumerate(kgs or [])]
         fine_rule, fine = self._fine(p)
         return p.plan(req.get("items_cm"), self.policy, rule, search, seed, fine_rule,
-                      fine_mask=fine, kg=kgs[0] if kgs else None, compact=self.compact)
+                      fine_mask=fine, kg=kgs[0] if kgs else None)
 
     def op_place(self, req) -> dict:
         """The robot's report. An unstable pose (the rule's verdict on it, the whole stack
@@ -368,8 +364,7 @@ class PlanningService:
         try:
             p.check_place(box)
         except PalletError as e:  # the box is not where the twin can take it: put it back
-            target = p.correction_target(box, self.policy, rule, n, *self._fine(p),
-                                         compact=self.compact) \
+            target = p.correction_target(box, self.policy, rule, n, *self._fine(p)) \
                 if self.max_corrections else None
             if target is not None:
                 e.extra["correction"] = {"seq": n, "try": 0, **target, "reason": e.code}
@@ -393,8 +388,7 @@ class PlanningService:
         """The ``k``-th correction for an unstable box ``seq`` (None: stable, or no more)."""
         if stable or k > self.max_corrections:
             return None
-        target = p.correction_target(box, self.policy, rule, seq, *self._fine(p),
-                                     compact=self.compact)
+        target = p.correction_target(box, self.policy, rule, seq, *self._fine(p))
         return None if target is None else {"seq": seq, "try": k, **target,
                                             "reason": "unstable"}
 
