@@ -93,3 +93,58 @@ def test_bad_requests_get_one_line_errors_and_the_service_goes_on(req, msg):
     assert r["code"] in ("bad_request", "no_pallet")
     json.dumps(r)
     assert svc.handle({"op": "plan", "pallets": ["a", "b"], "items_cm": [[20, 20, 20]]})["ok"]
+
+
+# -------------------------------------------------------------- the cell with several pallets
+class _Direct:
+    """The service's protocol without a socket, as :class:`ServiceClient` answers it."""
+
+    def __init__(self, svc):
+        self.svc = svc
+
+    def call(self, op, **kw):
+        from bpp3d.service.client import ServiceError
+
+        r = self.svc.handle({"op": op, **kw})
+        if not r.get("ok"):
+            raise ServiceError(r["code"], r["error"], r)
+        return r
+
+
+def test_a_cell_stream_fills_several_pallets_through_the_service():
+    """40 boxes, 2 open pallets: every box placed on some pallet, the pallets used at least
+    the volume bound, each closed pallet replayed in Bullet, and the real poses recorded."""
+    from bpp3d.service.cell import CellConfig, run_cell_pallets
+
+    svc = PlanningService("br")
+    res = run_cell_pallets(_Direct(svc), CellConfig(seed=2), 2, 40, record=True)
+    assert res["boxes_placed"] + res["unplaced"] == 40 and res["unplaced"] == 0
+    assert res["pallets_used"] >= res["lower_bound"] >= 1
+    assert len(res["pallets"]) == len(res["placements"]) == res["pallets_used"]
+    assert sum(len(r["placements"]) for r in res["placements"]) == 40
+    assert all(ep["stable"] is not None for ep in res["pallets"])
+    assert not svc.pallets  # every pallet closed at the end
+
+
+def test_cell_cli_with_several_pallets(tmp_path):
+    import subprocess
+
+    from test_service import BPP3D, Server
+
+    s = Server("--policy", "br")
+    js = tmp_path / "cell.json"
+    try:
+        r = subprocess.run(BPP3D + ["cell", "--server", f"127.0.0.1:{s.port}", "--pallets", "2",
+                                    "--stream", "40", "--no-physics", "--json", str(js)],
+                           capture_output=True, text=True, timeout=300)
+        bad = subprocess.run(BPP3D + ["cell", "--server", f"127.0.0.1:{s.port}", "--pallets",
+                                      "2", "--pallet-choice", "worst_fit"],
+                             capture_output=True, text=True, timeout=300)
+    finally:
+        s.kill()
+    assert r.returncode == 0, r.stderr
+    res = json.loads(js.read_text())
+    assert res["boxes_placed"] == 40 and res["config"]["pallets"] == 2
+    assert "40 boxes on 2 open pallets" in r.stdout
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+    assert "pallet-choice" in bad.stderr

@@ -905,6 +905,13 @@ def cell(
                                     "answers its pose with a correction (0: none)"),
     slide: bool = typer.Option(False, "--slide/--no-slide",
                                help="the arm slides each box to contact towards -x, -y"),
+    pallets: int = typer.Option(1, "--pallets", min=1, help="open pallets: with 2 or more, "
+                                "one stream of --stream boxes fills them, the service "
+                                "choosing the pallet (plan with pallets)"),
+    stream: int = typer.Option(1000, "--stream", min=1, help="boxes of the stream, with "
+                               "--pallets 2 or more"),
+    pallet_choice: str = typer.Option("first_fit", "--pallet-choice",
+                                      help="first_fit | best_fit, with --pallets 2 or more"),
     save_placements: Optional[Path] = typer.Option(
         None, "--save-placements", help="finished pallets, real poses in cm (JSONL)"),
     token: Optional[str] = typer.Option(None, "--token"),
@@ -929,6 +936,9 @@ def cell(
         host, port = parse_address(server)
         cfg = CellConfig(dataset, episodes, bin_cm, cell_cm, lookahead, drift_cm, drift_prob,
                          nonunit, seed, entrance, physics, corrections, slide)
+        if pallets > 1:
+            return _cell_pallets(cfg, host, port, token, pallets, stream, pallet_choice,
+                                 json_out, save_placements)
         with ServiceClient(host, port, token) as c:
             try:
                 res = run_cell(c, cfg, record=save_placements is not None,
@@ -956,6 +966,45 @@ def cell(
         if json_out is not None:
             write_text_atomic(json_out, json.dumps(res, indent=1))
     _run(go)
+
+
+def _cell_pallets(cfg, host, port, token, pallets, stream, choice, json_out,
+                  save_placements) -> None:
+    """``bpp3d cell --pallets N`` (N ≥ 2): one stream, N open pallets, the service choosing."""
+    from bpp3d.io import write_text_atomic
+    from bpp3d.service.cell import run_cell_pallets
+    from bpp3d.service.client import ServiceClient, ServiceError
+
+    if choice not in ("first_fit", "best_fit"):
+        raise UserError(f"unknown --pallet-choice {choice!r}; choose first_fit or best_fit")
+    with ServiceClient(host, port, token) as c:
+        try:
+            res = run_cell_pallets(c, cfg, pallets, stream, choice,
+                                   record=save_placements is not None,
+                                   progress=lambda ep: typer.echo(
+                f"  closed: {100 * ep['utilization']:.1f}% · {ep['items']} items · "
+                f"{ep['corrections']} corrections · stable {ep['stable']}", err=True))
+        except ServiceError as e:
+            raise UserError(f"planning service: {e}") from None
+    lat = res["latency_ms"]
+    parts = [f"{stream} boxes on {pallets} open pallets: {res['pallets_used']} used, bound "
+             f"{res['lower_bound']} ({res['ratio']:.3f}×)",
+             f"utilization {100 * res['utilization_mean']:.1f}% ± "
+             f"{100 * res['utilization_se']:.1f}",
+             "physics-stable pallets " + (f"{100 * res['physics_stable_pallets']:.0f}%"
+                                          if res["physics_stable_pallets"] is not None
+                                          else "n/a"),
+             (f"latency median {lat['median']:.1f} ms, p99 {lat['p99']:.1f} ms"
+              if lat["median"] is not None else "no decisions"),
+             f"{res['corrections_per_pallet']:.2f} corrections per pallet",
+             f"{res['unplaced']} box(es) unplaced",
+             f"{res['rejected_reports']} pose report(s) refused"]
+    typer.echo(" · ".join(parts))
+    recs = res.pop("placements", None)
+    if save_placements is not None:
+        write_text_atomic(save_placements, "".join(json.dumps(r) + "\n" for r in recs))
+    if json_out is not None:
+        write_text_atomic(json_out, json.dumps(res, indent=1))
 
 
 @app.command("app",

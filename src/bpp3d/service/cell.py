@@ -285,6 +285,37 @@ def place_box(client, world: World, robot: Robot, pid: str, i: int, item_cm, tru
             "collisions": hits, "refused": refused, "orientation": int(target["orientation"])}
 
 
+def finished_pallet(world: World, log: list[dict], physics: bool = True) -> dict:
+    """One finished pallet's report: utilization, items, collisions, corrections and, with
+    ``physics``, Bullet's verdict on the real poses (``stable``) and, for a pallet that does
+    not stand, ``first_moved``: the first box that moved, the placement after which it did,
+    its drift from its target and the service's verdict on it when it was reported."""
+    ep = {"utilization": world.utilization, "items": len(world.boxes),
+          "collisions": sum(g["collisions"] for g in log),
+          "corrections": sum(g["corrections"] for g in log), "stable": None}
+    if physics:
+        from bpp3d.stability.physics import check_real_poses
+
+        res = check_real_poses(world.boxes)  # Bullet on the real poses
+        ep["stable"] = res.first_unstable is None
+        if res.moved_item is not None:
+            j = res.moved_item
+            ep["first_moved"] = {"box": j, "after_placement": res.first_unstable,
+                                 "drift_cm": log[j]["drift_cm"],
+                                 "service_stable": log[j]["stable"],
+                                 "corrections": log[j]["corrections"]}
+    return ep
+
+
+def pallet_record(world: World, log: list[dict], items) -> dict:
+    """A finished pallet as a placements record (real poses in cm, ``cell_m`` 0.01; the
+    schema of ``evaluate --save-placements``): ``items[k]`` is box k's true size."""
+    return {"bin": list(world.bin_cm), "cell_m": 0.01, "utilization": world.utilization,
+            "placements": [{"item": [float(v) for v in items[k]],
+                            "orientation": g["orientation"], "pos": bx[:3], "size": bx[3:]}
+                           for k, (g, bx) in enumerate(zip(log, world.boxes))]}
+
+
 def run_cell(client, cfg: CellConfig, progress=None, camera: DepthCamera | None = None,
              record: bool = False) -> dict:
     """Pack ``cfg.episodes`` sequences through the planning service behind ``client``.
@@ -333,29 +364,10 @@ def run_cell(client, cfg: CellConfig, progress=None, camera: DepthCamera | None 
                 rejected.append(f"pallet {e} box {i}: {got['refused']}")  # this pallet (an
                 break                                                     # operator steps in)
         client.call("close", pallet=pid)
-        n = len(world.boxes)
-        ep = {"utilization": world.utilization, "items": n,
-              "collisions": sum(g["collisions"] for g in log),
-              "corrections": sum(g["corrections"] for g in log), "stable": None}
-        if cfg.physics:
-            from bpp3d.stability.physics import check_real_poses
-
-            res = check_real_poses(world.boxes)  # Bullet on the real poses
-            ep["stable"] = res.first_unstable is None
-            if res.moved_item is not None:
-                j = res.moved_item
-                ep["first_moved"] = {"box": j, "after_placement": res.first_unstable,
-                                     "drift_cm": log[j]["drift_cm"],
-                                     "service_stable": log[j]["stable"],
-                                     "corrections": log[j]["corrections"]}
+        ep = finished_pallet(world, log, cfg.physics)
         episodes.append(ep)
         if record:
-            placements_out.append({
-                "bin": list(world.bin_cm), "cell_m": 0.01,
-                "utilization": world.utilization,
-                "placements": [{"item": [float(v) for v in seq[k]], "orientation": g["orientation"],
-                                "pos": bx[:3], "size": bx[3:]}
-                               for k, (g, bx) in enumerate(zip(log, world.boxes))]})
+            placements_out.append(pallet_record(world, log, seq))
         if progress:
             progress(ep)
     n_place = sum(ep["items"] for ep in episodes)
@@ -382,4 +394,122 @@ def run_cell(client, cfg: CellConfig, progress=None, camera: DepthCamera | None 
     }
     if record:
         out["placements"] = placements_out
+    return out
+
+
+def run_cell_pallets(client, cfg: CellConfig, pallets: int, stream: int,
+                     choice: str = "first_fit", progress=None,
+                     camera: DepthCamera | None = None, record: bool = False) -> dict:
+    """A cell that fills ``pallets`` pallets at once from one stream of ``stream`` boxes
+    (the ``cfg.dataset`` sequences of seed ``cfg.seed`` one after another; ``cfg.episodes``
+    is not used): each box is planned over every open
+    pallet (``plan`` with ``pallets``, ``pallet_choice`` ``choice``) and placed on the one
+    the service picks. When none takes it, the service names the pallet to close; the cell
+    closes it, opens a fresh one in its place and plans again (a box that fits no empty
+    pallet either is skipped: ``unplaced``). A pallet whose real pose the twin refuses is
+    closed there (an operator steps in). Every closed pallet is replayed in Bullet
+    (:func:`finished_pallet`). Reports pallets used against the volume lower bound
+    ``ceil(Σ placed volume / pallet volume)``."""
+    from bpp3d.service.client import ServiceError
+
+    camera = camera or DepthCamera()
+    robot = Robot(cfg.drift_cm, cfg.drift_prob, cfg.entrance, cfg.slide)
+    hello = client.call("hello")
+    cell = cfg.cell_cm
+    if cell is None:
+        grid = hello.get("grid")
+        cell = cfg.bin_cm / (grid[0] if grid else 10)
+    rng = np.random.default_rng(cfg.seed)
+    # a sequence fills a pallet: ≥ 8 boxes of sides ≤ half (as generator.draw_stream)
+    src = CellConfig(**{**cfg.__dict__, "episodes": int(stream) // 8 + 1})
+    boxes = [b for seq in sequences_cm(src) for b in seq][:int(stream)]
+    tag = f"cell-{cfg.seed}-{os.getpid()}-{time.monotonic_ns()}"
+    opened = 0
+    slots: list[dict] = []
+
+    def fresh() -> dict:
+        nonlocal opened
+        pid = f"{tag}-{opened}"
+        opened += 1
+        client.call("open", pallet=pid, bin_cm=[cfg.bin_cm] * 3, cell_cm=cell)
+        return {"pid": pid, "world": World((cfg.bin_cm,) * 3), "log": [], "items": []}
+
+    closed, records, rtts, unplaced, rejected = [], [], [], 0, []
+
+    def close(slot: dict) -> None:
+        client.call("close", pallet=slot["pid"])
+        if slot["world"].boxes:
+            ep = finished_pallet(slot["world"], slot["log"], cfg.physics)
+            closed.append(ep)
+            if record:
+                records.append(pallet_record(slot["world"], slot["log"], slot["items"]))
+            if progress:
+                progress(ep)
+
+    slots = [fresh() for _ in range(pallets)]
+    measured: list = []
+    for i in range(len(boxes)):
+        while len(measured) < min(len(boxes), i + cfg.lookahead):
+            m = camera.measure(camera.render(boxes[len(measured)], rng))
+            measured.append([round(v, 2) for v in m])
+        plan = None
+        for attempt in range(2):
+            t0 = time.perf_counter()
+            try:
+                plan = client.call("plan", pallets=[q["pid"] for q in slots],
+                                   items_cm=measured[i:i + cfg.lookahead], pallet_choice=choice)
+                rtts.append((time.perf_counter() - t0) * 1e3)
+                break
+            except ServiceError as err:
+                if err.code != "no_fit" or attempt or "close" not in err.reply:
+                    raise
+                k = next(j for j, q in enumerate(slots) if q["pid"] == err.reply["close"])
+                close(slots[k])
+                slots[k] = fresh()
+        if plan is None:
+            unplaced += 1  # fits no empty pallet
+            continue
+        slot = next(q for q in slots if q["pid"] == plan["pallet"])
+        got = place_box(client, slot["world"], robot, slot["pid"], len(slot["log"]),
+                        measured[i], boxes[i], plan, rng, cfg.corrections)
+        slot["log"].append(got)
+        slot["items"].append(boxes[i])
+        if got["refused"] is not None:
+            rejected.append(f"box {i} on {slot['pid']}: {got['refused']}")
+            slot["world"].boxes.pop()  # never entered the twin: the operator takes it off
+            slot["log"].pop()
+            slot["items"].pop()
+            k = slots.index(slot)
+            close(slot)
+            slots[k] = fresh()
+    for q in slots:
+        close(q)
+    L = W = H = cfg.bin_cm
+    placed = sum(ep["utilization"] for ep in closed) * L * W * H
+    bound = max(1, math.ceil(placed / (L * W * H) - 1e-9))
+    util = np.array([ep["utilization"] for ep in closed])
+    out = {
+        "config": {k: v for k, v in cfg.__dict__.items()} | {"cell_cm": cell,
+                                                              "pallets": pallets,
+                                                              "stream": stream,
+                                                              "pallet_choice": choice},
+        "server": {k: hello.get(k) for k in ("policy", "stability", "version", "support",
+                                              "corrections", "plan_on", "drift_tolerance_cm")},
+        "pallets_used": len(closed), "lower_bound": bound, "ratio": len(closed) / bound,
+        "utilization_mean": float(util.mean()) if len(util) else 0.0,
+        "utilization_se": float(util.std(ddof=1) / np.sqrt(len(util))) if len(util) > 1 else 0.0,
+        "boxes_placed": int(sum(ep["items"] for ep in closed)), "unplaced": unplaced,
+        "physics_stable_pallets": (float(np.mean([ep["stable"] for ep in closed]))
+                                   if cfg.physics and closed else None),
+        "corrections_per_pallet": float(np.mean([ep["corrections"] for ep in closed]))
+        if closed else 0.0,
+        "collision_rate": sum(ep["collisions"] for ep in closed) /
+        max(1, sum(ep["items"] for ep in closed)),
+        "latency_ms": {"median": float(np.median(rtts)) if rtts else None,
+                       "p99": float(np.percentile(rtts, 99)) if rtts else None},
+        "rejected_reports": len(rejected), "rejected": rejected[:10],
+        "pallets": closed,
+    }
+    if record:
+        out["placements"] = records
     return out
