@@ -404,7 +404,8 @@ def run_cell_pallets(client, cfg: CellConfig, pallets: int, stream: int,
     (the ``cfg.dataset`` sequences of seed ``cfg.seed`` one after another; ``cfg.episodes``
     is not used): each box is planned over every open
     pallet (``plan`` with ``pallets``, ``pallet_choice`` ``choice``) and placed on the one
-    the service picks. When none takes it, the service names the pallet to close; the cell
+    the service picks; the pallets are listed in opening order, so ``first_fit`` is the
+    classic first fit. When none takes it, the service names the pallet to close; the cell
     closes it, opens a fresh one in its place and plans again (a box that fits no empty
     pallet either is skipped: ``unplaced``). A pallet whose real pose the twin refuses is
     closed there (an operator steps in). Every closed pallet is replayed in Bullet
@@ -432,7 +433,8 @@ def run_cell_pallets(client, cfg: CellConfig, pallets: int, stream: int,
         pid = f"{tag}-{opened}"
         opened += 1
         client.call("open", pallet=pid, bin_cm=[cfg.bin_cm] * 3, cell_cm=cell)
-        return {"pid": pid, "world": World((cfg.bin_cm,) * 3), "log": [], "items": []}
+        return {"pid": pid, "opened": opened, "world": World((cfg.bin_cm,) * 3), "log": [],
+                "items": []}
 
     closed, records, rtts, unplaced, rejected = [], [], [], 0, []
 
@@ -456,7 +458,8 @@ def run_cell_pallets(client, cfg: CellConfig, pallets: int, stream: int,
         for attempt in range(2):
             t0 = time.perf_counter()
             try:
-                plan = client.call("plan", pallets=[q["pid"] for q in slots],
+                order = sorted(slots, key=lambda q: q["opened"])  # first opened first
+                plan = client.call("plan", pallets=[q["pid"] for q in order],
                                    items_cm=measured[i:i + cfg.lookahead], pallet_choice=choice)
                 rtts.append((time.perf_counter() - t0) * 1e3)
                 break
