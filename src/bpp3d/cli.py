@@ -921,7 +921,6 @@ def cell(
     def go():
         from bpp3d.core import datasets
         from bpp3d.env.reward import ENTRANCES
-        from bpp3d.io import write_text_atomic
         from bpp3d.service.cell import CellConfig, run_cell
         from bpp3d.service.client import ServiceClient, ServiceError, parse_address
 
@@ -960,18 +959,13 @@ def cell(
                  f"{res['corrections_per_pallet']:.2f} corrections per pallet",
                  f"{res['rejected_reports']} pose report(s) refused"]
         typer.echo(" · ".join(parts))
-        recs = res.pop("placements", None)
-        if save_placements is not None:
-            write_text_atomic(save_placements, "".join(json.dumps(r) + "\n" for r in recs))
-        if json_out is not None:
-            write_text_atomic(json_out, json.dumps(res, indent=1))
+        _cell_files(res, save_placements, json_out)
     _run(go)
 
 
 def _cell_pallets(cfg, host, port, token, pallets, stream, choice, json_out,
                   save_placements) -> None:
     """``bpp3d cell --pallets N`` (N ≥ 2): one stream, N open pallets, the service choosing."""
-    from bpp3d.io import write_text_atomic
     from bpp3d.service.cell import run_cell_pallets
     from bpp3d.service.client import ServiceClient, ServiceError
 
@@ -1000,6 +994,13 @@ def _cell_pallets(cfg, host, port, token, pallets, stream, choice, json_out,
              f"{res['unplaced']} box(es) unplaced",
              f"{res['rejected_reports']} pose report(s) refused"]
     typer.echo(" · ".join(parts))
+    _cell_files(res, save_placements, json_out)
+
+
+def _cell_files(res: dict, save_placements, json_out) -> None:
+    """A cell run's placements (JSONL, one finished pallet a line) and JSON report."""
+    from bpp3d.io import write_text_atomic
+
     recs = res.pop("placements", None)
     if save_placements is not None:
         write_text_atomic(save_placements, "".join(json.dumps(r) + "\n" for r in recs))

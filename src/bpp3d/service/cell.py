@@ -316,6 +316,18 @@ def pallet_record(world: World, log: list[dict], items) -> dict:
                            for k, (g, bx) in enumerate(zip(log, world.boxes))]}
 
 
+def _terminals(client, cfg: CellConfig, camera: DepthCamera | None):
+    """The cell's camera and robot, the service's ``hello``, the planning cell (cm) and the
+    cell's random generator."""
+    hello = client.call("hello")
+    cell = cfg.cell_cm
+    if cell is None:
+        grid = hello.get("grid")
+        cell = cfg.bin_cm / (grid[0] if grid else 10)
+    return (camera or DepthCamera(), Robot(cfg.drift_cm, cfg.drift_prob, cfg.entrance, cfg.slide),
+            hello, cell, np.random.default_rng(cfg.seed))
+
+
 def run_cell(client, cfg: CellConfig, progress=None, camera: DepthCamera | None = None,
              record: bool = False) -> dict:
     """Pack ``cfg.episodes`` sequences through the planning service behind ``client``.
@@ -326,14 +338,7 @@ def run_cell(client, cfg: CellConfig, progress=None, camera: DepthCamera | None 
     verdict on it when it was reported."""
     from bpp3d.service.client import ServiceError
 
-    camera = camera or DepthCamera()
-    robot = Robot(cfg.drift_cm, cfg.drift_prob, cfg.entrance, cfg.slide)
-    hello = client.call("hello")
-    cell = cfg.cell_cm
-    if cell is None:
-        grid = hello.get("grid")
-        cell = cfg.bin_cm / (grid[0] if grid else 10)
-    rng = np.random.default_rng(cfg.seed)
+    camera, robot, hello, cell, rng = _terminals(client, cfg, camera)
     episodes, rtts, server_ms, size_err, rejected = [], [], [], [], []
     placements_out = []
     for e, seq in enumerate(sequences_cm(cfg)):
@@ -413,14 +418,7 @@ def run_cell_pallets(client, cfg: CellConfig, pallets: int, stream: int,
     ``ceil(Σ placed volume / pallet volume)``."""
     from bpp3d.service.client import ServiceError
 
-    camera = camera or DepthCamera()
-    robot = Robot(cfg.drift_cm, cfg.drift_prob, cfg.entrance, cfg.slide)
-    hello = client.call("hello")
-    cell = cfg.cell_cm
-    if cell is None:
-        grid = hello.get("grid")
-        cell = cfg.bin_cm / (grid[0] if grid else 10)
-    rng = np.random.default_rng(cfg.seed)
+    camera, robot, hello, cell, rng = _terminals(client, cfg, camera)
     # a sequence fills a pallet: ≥ 8 boxes of sides ≤ half (as generator.draw_stream)
     src = CellConfig(**{**cfg.__dict__, "episodes": int(stream) // 8 + 1})
     boxes = [b for seq in sequences_cm(src) for b in seq][:int(stream)]

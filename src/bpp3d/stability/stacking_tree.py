@@ -182,28 +182,12 @@ def below(sup, k, e_start, e_cnt, e_dst, seen, stamp, out) -> int:
 def add_upper(i, m, e_start, e_cnt, e_dst, upper) -> None:
     """Add ``m`` to ``U`` of every box under box ``i`` (its supports, directly or through
     others; ``m`` < 0 takes it back). Box ``i``'s own edges must be registered."""
-    seen = np.zeros(i + 1, dtype=np.bool_)
-    stack = np.empty(i + 1, dtype=np.int64)
-    n = 0
-    e0 = e_start[i]
-    for e in range(e_cnt[i]):
-        t = e_dst[e0 + e]
-        if not seen[t]:
-            seen[t] = True
-            stack[n] = t
-            n += 1
-    j = 0
-    while j < n:
-        s = stack[j]
-        j += 1
-        upper[s] += m
-        e0 = e_start[s]
-        for e in range(e_cnt[s]):
-            t = e_dst[e0 + e]
-            if not seen[t]:
-                seen[t] = True
-                stack[n] = t
-                n += 1
+    under = np.empty(i + 1, dtype=np.int64)
+    e0, k = e_start[i], e_cnt[i]
+    n = below(e_dst[e0:e0 + k], k, e_start, e_cnt, e_dst, np.zeros(i + 1, dtype=np.int64), 1,
+              under)
+    for j in range(n):
+        upper[under[j]] += m
 
 
 @nb.njit(cache=True)
