@@ -51,6 +51,21 @@ def item_mask(rule, bin: Bin, item, mass: float, out: np.ndarray | None = None,
     return rule.mask(bin, item, out, z_out, mass=float(mass))
 
 
+def env_options(bin_size, resolution, lookahead, action_space) -> tuple:
+    """``(bin size, k, flat)`` from the options every bpp3d env takes, checked: ``resolution``
+    R (if given) makes the bin R×R×R, ``lookahead`` k ≥ 1, ``action_space`` one of
+    :data:`ACTION_SPACES`."""
+    if resolution is not None:
+        bin_size = (resolution, resolution, resolution)
+    size = check_bin_size(bin_size)
+    if int(lookahead) < 1:
+        raise ValueError(f"lookahead must be ≥ 1, got {lookahead}")
+    if action_space not in ACTION_SPACES:
+        raise ValueError(f"unknown action_space {action_space!r}; choose "
+                         f"{' or '.join(ACTION_SPACES)}")
+    return size, int(lookahead), action_space == "flat"
+
+
 def observation(bin: Bin, boxes: np.ndarray, mask: np.ndarray) -> Observation:
     """The env's observation of ``bin`` with the visible ``boxes`` (k×3, the current item
     first) and the current item's ``mask``: copies, so a later placement does not change it."""
@@ -95,16 +110,8 @@ class OnlineBPPEnv(gym.Env):
                  item_set: str = "125", action_space: str = "multidiscrete",
                  drift_cm: float = 0.0, drift_prob: float = 0.0, corrections: int = 3,
                  density=None, fragile=None):
-        if resolution is not None:
-            bin_size = (resolution, resolution, resolution)
-        self.L, self.W, self.H = check_bin_size(bin_size)
-        if int(lookahead) < 1:
-            raise ValueError(f"lookahead must be ≥ 1, got {lookahead}")
-        self.k = int(lookahead)
-        if action_space not in ACTION_SPACES:
-            raise ValueError(f"unknown action_space {action_space!r}; choose "
-                             f"{' or '.join(ACTION_SPACES)}")
-        self.flat = action_space == "flat"
+        (self.L, self.W, self.H), self.k, self.flat = env_options(bin_size, resolution,
+                                                                 lookahead, action_space)
         self.drift = DriftModel(drift_cm, drift_prob, corrections)
         self.rule = get_rule(stability)
         self.reward_fn = PackingReward(reward_alpha, reward_beta, entrance, safe_lps)

@@ -39,8 +39,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from bpp3d.core.bin import Bin, check_bin_size
-from bpp3d.env.env import ACTION_SPACES, item_mask
+from bpp3d.core.bin import Bin
+from bpp3d.env.env import env_options, item_mask
 from bpp3d.env.generator import draw_stream
 from bpp3d.env.types import BOXES
 from bpp3d.stability.rules import get_rule
@@ -88,22 +88,14 @@ class MultiPalletEnv(gym.Env):
                  sequences: str = "rs", stream: int = 1000, lookahead: int = 1,
                  stability="stacking_tree", close: str = "space",
                  action_space: str = "multidiscrete", render_mode: str | None = None):
-        if resolution is not None:
-            bin_size = (resolution, resolution, resolution)
-        self.L, self.W, self.H = check_bin_size(bin_size)
+        (self.L, self.W, self.H), self.k, self.flat = env_options(bin_size, resolution,
+                                                                 lookahead, action_space)
         if isinstance(pallets, bool) or int(pallets) != pallets or int(pallets) < 1:
             raise ValueError(f"pallets must be an integer ≥ 1, got {pallets!r}")
         self.n = int(pallets)
         if int(stream) < 1:
             raise ValueError(f"stream must be ≥ 1 boxes, got {stream}")
         self.length = int(stream)
-        if int(lookahead) < 1:
-            raise ValueError(f"lookahead must be ≥ 1, got {lookahead}")
-        self.k = int(lookahead)
-        if action_space not in ACTION_SPACES:
-            raise ValueError(f"unknown action_space {action_space!r}; choose "
-                             f"{' or '.join(ACTION_SPACES)}")
-        self.flat = action_space == "flat"
         self.kind = str(sequences)
         self.close_rule = check_close(close)
         self.rule = get_rule(stability)
