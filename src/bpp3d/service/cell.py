@@ -462,8 +462,10 @@ def run_cell_pallets(client, cfg: CellConfig, pallets: int, stream: int,
                 rtts.append((time.perf_counter() - t0) * 1e3)
                 break
             except ServiceError as err:
-                if err.code != "no_fit" or attempt or "close" not in err.reply:
+                if err.code != "no_fit" or "close" not in err.reply:
                     raise
+                if attempt:  # not even on a fresh pallet
+                    break
                 k = next(j for j, q in enumerate(slots) if q["pid"] == err.reply["close"])
                 close(slots[k])
                 slots[k] = fresh()
