@@ -90,7 +90,7 @@ def test_heuristics_beat_random_on_rs():
         assert evaluate(name, ss, episodes=40)["summary"]["utilization_mean"] > r + 0.1
 
 
-@pytest.mark.parametrize("name", ["br", "dblf", "bph", "lsah", "hm"])
+@pytest.mark.parametrize("name", ["br", "brf", "dblf", "bph", "lsah", "hm"])
 def test_a_square_item_whose_mask_differs_by_orientation_gets_a_feasible_pick(name):
     """The service's fine twin masks a 15×20 cm box (2×2 cells) at its real sizes: it may fit
     turned and not straight. The heuristics pick from the turned orientation then, instead
@@ -103,3 +103,43 @@ def test_a_square_item_whose_mask_differs_by_orientation_gets_a_feasible_pick(na
            "mask": mask}
     o, x, y = get_policy(name).act(obs)
     assert mask[o, x, y], (o, x, y)
+
+
+def _two_slots():
+    """A 6×6 height map with two 2×2 floor slots of equal lateral contact for a 2×2×2 box:
+    (0, 0) between the walls and stacks 5 high, (3, 3) ringed by stacks 2 high (level with
+    the box's top)."""
+    hm = np.zeros((6, 6), np.int32)
+    hm[2, 0:2] = hm[0:2, 2] = 5
+    hm[2, 3:5] = hm[5, 3:5] = hm[3:5, 2] = hm[3:5, 5] = 2
+    mask = np.zeros((2, 6, 6), np.uint8)
+    mask[0, 0, 0] = mask[0, 3, 3] = 1
+    return {"heightmap": hm, "boxes": np.array([[2, 2, 2]]), "mask": mask}
+
+
+def test_flush_top_counts_the_perimeter_level_with_the_top():
+    from bpp3d.agents.heuristics import flush_top, side_contact
+
+    hm = _two_slots()["heightmap"]
+    xs, ys, z = np.array([0, 3]), np.array([0, 3]), np.array([0, 0])
+    assert side_contact(hm, xs, ys, z, 2, 2, 2).tolist() == [16, 16]
+    assert flush_top(hm, xs, ys, z, 2, 2, 2).tolist() == [0, 8]
+    assert flush_top(hm, xs, ys, z, 2, 2, 5).tolist() == [4, 0]  # a 5-high box: level at (0, 0)
+
+
+def test_brf_takes_the_level_slot_where_br_ties_on_contact():
+    obs = _two_slots()
+    assert get_policy("br").act(obs) == (0, 0, 0)  # contact ties; then DBL
+    assert get_policy("brf").act(obs) == (0, 3, 3)  # its top is level with its neighbours
+
+
+def test_brf_avoids_trapping_volume_under_the_box():
+    """In the corner, on a 1-cell stub 3 high (walls on two sides, 9 cells of volume trapped
+    under the box), or alone on the floor: br takes the contact, brf the floor."""
+    hm = np.zeros((6, 6), np.int32)
+    hm[0, 0] = 3
+    mask = np.zeros((2, 6, 6), np.uint8)
+    mask[0, 0, 0] = mask[0, 3, 3] = 1
+    obs = {"heightmap": hm, "boxes": np.array([[2, 2, 2]]), "mask": mask}
+    assert get_policy("br").act(obs) == (0, 0, 0)
+    assert get_policy("brf").act(obs) == (0, 3, 3)

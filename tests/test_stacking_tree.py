@@ -276,7 +276,7 @@ def test_single_lp_feasible_equals_the_mask(seed):
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.integers(0, 2**32 - 1), st.sampled_from(["dblf", "hm", "br", "bph", "lsah"]))
+@given(st.integers(0, 2**32 - 1), st.sampled_from(["dblf", "hm", "br", "brf", "bph", "lsah"]))
 def test_lazy_act_picks_what_the_full_mask_picks(seed, name):
     """Policies that minimise over the mask choose the same LP from the centroid screen plus
     single-LP tree checks as from the full stacking-tree mask."""

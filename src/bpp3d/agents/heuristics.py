@@ -8,6 +8,8 @@ and takes the lexicographic minimum of its keys, so ties break the same way ever
 - ``hm``: height-map minimization (Wang & Hauser 2019): min increase of Σ height map.
 - ``br``: boundary rule (Zhao et al. 2020): place side by side with walls and packed boxes —
   max lateral contact area of the new box, then lowest, then DBL.
+- ``brf``: the boundary rule for real-size cartons — lateral contact, plus the perimeter
+  flush with the box's top, minus the volume trapped under it (ours; section 5.4's items).
 - ``bph``: OnlineBPH (Ha et al. 2017) on the height map: candidate LPs are the corner points
   of empty maximal spaces (flush with a wall or a higher stack towards -x and -y); the space
   sorted deepest-bottom-left first, the orientation that fits it best.
@@ -178,6 +180,61 @@ class BoundaryRule(Policy):
         return _lexmin(_candidates(obs), key)
 
 
+@nb.njit(cache=True)
+def flush_top(hm, xs, ys, z, a, b, c):
+    """Cells along a box's outside perimeter (a×b×c at (x, y, z)) whose height equals its top."""
+    L, W = hm.shape
+    out = np.zeros(len(xs), dtype=np.int64)
+    for k in range(len(xs)):
+        x, y, top = xs[k], ys[k], z[k] + c
+        s = 0
+        if x > 0:
+            for t in range(y, y + b):
+                s += hm[x - 1, t] == top
+        if x + a < L:
+            for t in range(y, y + b):
+                s += hm[x + a, t] == top
+        if y > 0:
+            for t in range(x, x + a):
+                s += hm[t, y - 1] == top
+        if y + b < W:
+            for t in range(x, x + a):
+                s += hm[t, y + b] == top
+        out[k] = s
+    return out
+
+
+class FlatBoundaryRule(Policy):
+    """The boundary rule for cartons whose heights are not whole levels (section 5.4's items).
+
+    Score = C − 2·V/h + 0.75·h·F, the largest wins (then lowest, then DBL): C is the lateral
+    contact area (as ``br``), V the volume trapped under the box (footprint × z minus the
+    height map under it), F the cells along the box's outside perimeter whose height equals its
+    top. With heights on a 5 cm lattice a box rarely lands level with its neighbours; ``br``
+    alone leaves a ragged surface that later boxes cannot bridge (a box on two stacks of
+    different heights rests on the higher one only). The weights were chosen on 200 non-unit
+    RS sequences that are not a test set (docs/results/heuristics.md)."""
+
+    name = "brf"
+    argmin_over_mask = True
+
+    def act(self, obs):
+        hm = obs["heightmap"]
+        S = np.zeros((hm.shape[0] + 1, hm.shape[1] + 1), dtype=np.int64)
+        S[1:, 1:] = hm.astype(np.int64).cumsum(0).cumsum(1)
+
+        def key(c):
+            _, a, b, h, x, y, z = c
+            under = S[x + a, y + b] - S[x, y + b] - S[x + a, y] + S[x, y]
+            trapped = a * b * z.astype(np.int64) - under
+            contact = side_contact(hm, x, y, z, a, b, h)
+            flush = flush_top(hm, x, y, z, a, b, h)
+            # 4h × the score, in integers (exact ties)
+            return (-(4 * h * contact - 8 * trapped + 3 * h * h * flush), z, x, y)
+
+        return _lexmin(_candidates(obs), key)
+
+
 class OnlineBPH(Policy):
     """Ha et al. 2017 on a height map: EMS corner points sorted deepest-bottom-left, best fit.
 
@@ -287,6 +344,7 @@ HEURISTICS: dict[str, Callable[..., Policy]] = {
     "dblf": DBLF,
     "hm": HeightMapMin,
     "br": BoundaryRule,
+    "brf": FlatBoundaryRule,
     "bph": OnlineBPH,
     "lsah": LSAH,
 }
