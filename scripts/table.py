@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-POLICIES = ["dblf", "hm", "br", "bph", "lsah", "random"]
+POLICIES = ["dblf", "hm", "br", "brf", "bph", "lsah", "random"]
 DATASETS = ["rs", "cut1", "cut2"]
 
 rows = {}

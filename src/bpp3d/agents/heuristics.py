@@ -212,16 +212,21 @@ class FlatBoundaryRule(Policy):
     height map under it), F the cells along the box's outside perimeter whose height equals its
     top. With heights on a 5 cm lattice a box rarely lands level with its neighbours; ``br``
     alone leaves a ragged surface that later boxes cannot bridge (a box on two stacks of
-    different heights rests on the higher one only). The weights were chosen on 200 non-unit
-    RS sequences that are not a test set (docs/results/heuristics.md)."""
+    different heights rests on the higher one only). The weights (``trapped``, ``level``)
+    were chosen on 200 non-unit RS sequences that are not a test set
+    (docs/results/heuristics.md)."""
 
     name = "brf"
     argmin_over_mask = True
+
+    def __init__(self, trapped: float = 2.0, level: float = 0.75):
+        self.trapped, self.level = float(trapped), float(level)
 
     def act(self, obs):
         hm = obs["heightmap"]
         S = np.zeros((hm.shape[0] + 1, hm.shape[1] + 1), dtype=np.int64)
         S[1:, 1:] = hm.astype(np.int64).cumsum(0).cumsum(1)
+        wv, wf = self.trapped, self.level
 
         def key(c):
             _, a, b, h, x, y, z = c
@@ -229,8 +234,8 @@ class FlatBoundaryRule(Policy):
             trapped = a * b * z.astype(np.int64) - under
             contact = side_contact(hm, x, y, z, a, b, h)
             flush = flush_top(hm, x, y, z, a, b, h)
-            # 4h × the score, in integers (exact ties)
-            return (-(4 * h * contact - 8 * trapped + 3 * h * h * flush), z, x, y)
+            # h × the score (exact in floats for the default weights: multiples of 1/4)
+            return (-(h * contact - wv * trapped + wf * h * h * flush), z, x, y)
 
         return _lexmin(_candidates(obs), key)
 
