@@ -1,6 +1,6 @@
-"""``bpp3d demo``: the shipped model against the best heuristic (``br``) and DBLF on RS
+"""``bpp3d demo``: the shipped model against the best heuristic (``brf``) and DBLF on RS
 sequences, plus a picture of a bin packed by whichever did best; then the 100×100 model
-against ``br`` on the 100×100 test sequences."""
+against ``brf`` on the 100×100 test sequences."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ from pathlib import Path
 
 # Preference order: a trained model once one ships (issue: agent), else the strongest heuristic
 # on the RS test set (docs/results/heuristics.md).
-PREFERENCE = ("pretrained:rs-10", "br")
+BEST_HEURISTIC = "brf"  # the strongest heuristic on the RS test set (docs/results/heuristics.md)
+PREFERENCE = ("pretrained:rs-10", BEST_HEURISTIC)
 
 
 def best_policy() -> str:
@@ -35,7 +36,7 @@ def run_demo(episodes: int, out: Path) -> dict:
     ss = datasets.test_set("rs", 10)
     best = best_policy()
     rows = {}
-    for name in dict.fromkeys((best, "br", "dblf")):  # the model against the best heuristic
+    for name in dict.fromkeys((best, BEST_HEURISTIC, "dblf")):  # the model against the best heuristic
         rows[name] = evaluate(name, ss, rule="stacking_tree", episodes=episodes, record=True)
     t = Table(title=f"RS 10×10×10, first {episodes} test sequences, stacking_tree rule")
     for c in ("policy", "utilization", "items", "decision ms (median)"):
@@ -56,13 +57,13 @@ def run_demo(episodes: int, out: Path) -> dict:
     from bpp3d.agents.registry import pretrained_names
 
     if "pretrained:rs-100" not in pretrained_names():  # the 100×100 model, when one ships,
-        return out_rows                                # against br on the same sequences
+        return out_rows                                # against brf on the same sequences
     n = min(episodes, 20)
     ss = datasets.test_set("rs", 100)
     t = Table(title=f"RS 100×100×100, first {n} test sequences, stacking_tree rule")
     for c in ("policy", "utilization", "items", "decision ms (median)"):
         t.add_column(c, justify="right")
-    for name in ("pretrained:rs-100", "br"):
+    for name in ("pretrained:rs-100", BEST_HEURISTIC):
         s = evaluate(name, ss, rule="stacking_tree", episodes=n)["summary"]
         out_rows[f"{name}@100"] = s
         t.add_row(name, f"{100 * s['utilization_mean']:.1f}%", f"{s['items_mean']:.1f}",
