@@ -48,7 +48,9 @@ def test_joint_logp_refuses_continuous(rng):
 def test_parse_and_bad_options():
     assert parse_critic("") == CriticConfig()
     assert parse_critic("top=8, samples=4,tau=0.5") == CriticConfig(8, 4, 0.5)
-    for bad in ["top=0", "samples=-1", "tau=nan", "top=x", "depth=2", "top", "items=999"]:
+    assert parse_critic("top=2,brf=2") == CriticConfig(top=2, brf=2)
+    for bad in ["top=0", "samples=-1", "tau=nan", "top=x", "depth=2", "top", "items=999",
+                "brf=-1", "brf=x"]:
         with pytest.raises(ValueError):
             parse_critic(bad)
     for bad in ["pretrained:rs-10+criticx", "br+critic", "pretrained:rs-10+critic:top=0"]:
@@ -207,3 +209,34 @@ def test_distilled_models_are_judged_by_their_teachers_critic():
         assert get_policy(f"{name}+critic:value={name}").critic.name == name
     p = get_policy("pretrained:rs-10+critic")
     assert p.critic is p.base
+
+
+def test_brf_adds_the_heuristics_best_placements():
+    """``brf=N``: the candidates are the network's top ones, then brf's N best that the
+    network did not propose, each with its log π; all feasible; brf's own pick among them."""
+    from bpp3d.agents.heuristics import FlatBoundaryRule
+
+    pol = CriticLookahead(_net_policy(5), CriticConfig(top=2, samples=2, brf=3))
+    env = OnlineBPPEnv(bin_size=(10, 10, 10))
+    obs, _ = env.reset(options={"sequence": [[5, 4, 2], [3, 2, 3], [2, 2, 2]]})
+    obs, *_ = env.step(FlatBoundaryRule().act(obs))
+    item = env.state.sequence[1]
+    net = CriticLookahead(pol.base, CriticConfig(top=2)).candidates(obs["heightmap"], item,
+                                                                    obs["mask"])
+    cands = pol.candidates(obs["heightmap"], item, obs["mask"])
+    best3 = FlatBoundaryRule().ranked(obs, 3)
+    assert cands[:2] == net
+    assert [a for a, _ in cands[2:]] == [a for a in best3 if a not in {a for a, _ in net}]
+    assert FlatBoundaryRule().act(obs) in [a for a, _ in cands] and best3[0] == \
+        FlatBoundaryRule().act(obs)
+    assert all(obs["mask"][a] for a, _ in cands) and len(set(a for a, _ in cands)) == len(cands)
+    full = pol.base.model.joint_logp(*_state(pol.base, obs))[0]
+    for a, lp in cands:
+        assert lp == pytest.approx(float(full[a]), abs=1e-5)
+    assert get_policy("pretrained:rs-10+critic:top=2,brf=2").name.endswith("brf=2")
+
+
+def _state(policy, obs):
+    hm, it, mk = obs["heightmap"][None], obs["boxes"][:1][None], obs["mask"][None]
+    _, hm_c, it_c, mk_c = policy._view(hm, it, mk)
+    return state_tensor(hm_c, it_c, mk_c, policy.H), torch.as_tensor(mk_c, dtype=torch.bool)

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from bpp3d.agents.heuristics import Policy
+from bpp3d.agents.heuristics import FlatBoundaryRule, Policy
 from bpp3d.agents.networks import state_tensor
 from bpp3d.agents.policy import _lift
 
@@ -41,19 +41,25 @@ from bpp3d.agents.policy import _lift
 @dataclass(frozen=True)
 class CriticConfig:
     """``top`` candidates, ``samples`` next-item draws, weight ``tau`` of log π, item set;
-    ``value``: another model whose critic scores (default: the proposing network's own)."""
+    ``value``: another model whose critic scores (default: the proposing network's own);
+    ``brf``: also the heuristic ``brf``'s best placements, this many (those the network
+    does not already propose; in the τ term their log π, or 0 where the network plays a
+    coarser grid than the bin's)."""
 
     top: int = 4
     samples: int = 16
     tau: float = 0.0
     items: str = "125"
     value: str = ""
+    brf: int = 0
 
     def __post_init__(self):
         if int(self.top) < 1:
             raise ValueError(f"critic top must be ≥ 1, got {self.top}")
         if int(self.samples) < 1:
             raise ValueError(f"critic samples must be ≥ 1, got {self.samples}")
+        if int(self.brf) < 0:
+            raise ValueError(f"critic brf must be ≥ 0, got {self.brf}")
         if not math.isfinite(float(self.tau)):
             raise ValueError(f"critic tau must be finite, got {self.tau}")
         from bpp3d.core.items import get_spec
@@ -62,6 +68,7 @@ class CriticConfig:
 
     def spec(self) -> str:
         v = f",value={self.value}" if self.value else ""
+        v += f",brf={self.brf}" if self.brf else ""
         return f"top={self.top},samples={self.samples},tau={self.tau:g},items={self.items}{v}"
 
 
@@ -70,9 +77,9 @@ def parse_critic(opts: str) -> CriticConfig:
     kw: dict = {}
     for part in filter(None, (p.strip() for p in opts.split(","))):
         key, eq, val = part.partition("=")
-        if not eq or key not in ("top", "samples", "tau", "items", "value"):
+        if not eq or key not in ("top", "samples", "tau", "items", "value", "brf"):
             raise ValueError(f"bad critic option {part!r}: use top=N, samples=N, tau=X, "
-                             "items=SET, value=MODEL")
+                             "items=SET, value=MODEL, brf=N")
         try:
             kw[key] = val if key in ("items", "value") else \
                 (float(val) if key == "tau" else int(val))
@@ -140,7 +147,8 @@ class CriticLookahead(Policy):
 
     def act(self, obs):
         env = self.env
-        if env is None or self.cfg.top == 1 or env.state is None or env.state.done:
+        if env is None or (self.cfg.top == 1 and not self.cfg.brf) or env.state is None \
+                or env.state.done:
             return self.base.act(obs)
         s = env.state
         return self.plan(s.bin, s.sequence[s.index], float(s.volumes[s.index]),
@@ -162,6 +170,13 @@ class CriticLookahead(Policy):
             o, x, y = (int(v) for v in np.unravel_index(i, shape))
             out.append(((o, x, y) if f == 1 else _lift((o, x, y), mask, mk_c[0], f),
                         float(lp[i])))
+        if self.cfg.brf:  # the heuristic's best placements too, on the bin's own grid
+            have = {a for a, _ in out}
+            obs = {"heightmap": heightmap, "boxes": it[0], "mask": mask}
+            for a in FlatBoundaryRule().ranked(obs, self.cfg.brf):
+                if a not in have:  # its log π where the network's grid is the bin's
+                    out.append((a, float(lp[int(np.ravel_multi_index(a, shape))])
+                                if f == 1 else 0.0))
         return out
 
     def draw(self, bin_size, n: int) -> np.ndarray:

@@ -71,6 +71,12 @@ def _candidates(obs):
 
 def _lexmin(cands, keyfn) -> tuple[int, int, int]:
     """Pick the candidate with the smallest keys (first key most significant)."""
+    best = _lexbest(cands, keyfn, 1)
+    return best[0] if best else (0, 0, 0)  # no feasible LP: any action ends the episode
+
+
+def _lexbest(cands, keyfn, n: int) -> list[tuple[int, int, int]]:
+    """The ``n`` candidates with the smallest keys, best first (ties: the lower orientation)."""
     keys, os_, xs, ys = [], [], [], []
     for c in cands:
         o, _, _, _, x, y, _ = c
@@ -79,13 +85,13 @@ def _lexmin(cands, keyfn) -> tuple[int, int, int]:
         xs.append(x)
         ys.append(y)
     if not keys:
-        return (0, 0, 0)  # no feasible LP: any action ends the episode
+        return []
     cols = [np.concatenate([k[i] for k in keys]) for i in range(len(keys[0]))]
     o = np.concatenate(os_)
     x = np.concatenate(xs)
     y = np.concatenate(ys)
-    idx = np.lexsort(tuple(reversed(cols + [o])))[0]
-    return int(o[idx]), int(x[idx]), int(y[idx])
+    order = np.lexsort(tuple(reversed(cols + [o])))[:n]
+    return [(int(o[i]), int(x[i]), int(y[i])) for i in order]
 
 
 class RandomPolicy(Policy):
@@ -222,7 +228,7 @@ class FlatBoundaryRule(Policy):
     def __init__(self, trapped: float = 2.0, level: float = 0.75):
         self.trapped, self.level = float(trapped), float(level)
 
-    def act(self, obs):
+    def _key(self, obs):
         hm = obs["heightmap"]
         S = np.zeros((hm.shape[0] + 1, hm.shape[1] + 1), dtype=np.int64)
         S[1:, 1:] = hm.astype(np.int64).cumsum(0).cumsum(1)
@@ -237,7 +243,14 @@ class FlatBoundaryRule(Policy):
             # h × the score (exact in floats for the default weights: multiples of 1/4)
             return (-(h * contact - wv * trapped + wf * h * h * flush), z, x, y)
 
-        return _lexmin(_candidates(obs), key)
+        return key
+
+    def act(self, obs):
+        return _lexmin(_candidates(obs), self._key(obs))
+
+    def ranked(self, obs, n: int) -> list[tuple[int, int, int]]:
+        """Its ``n`` best feasible placements, best first (``act`` is the first)."""
+        return _lexbest(_candidates(obs), self._key(obs), n)
 
 
 class OnlineBPH(Policy):
