@@ -36,7 +36,7 @@ def run_demo(episodes: int, out: Path) -> dict:
     ss = datasets.test_set("rs", 10)
     best = best_policy()
     rows = {}
-    for name in dict.fromkeys((best, BEST_HEURISTIC, "dblf")):  # the model against the best heuristic
+    for name in dict.fromkeys((best, BEST_HEURISTIC, "dblf")):  # the model, the best heuristic
         rows[name] = evaluate(name, ss, rule="stacking_tree", episodes=episodes, record=True)
     t = Table(title=f"RS 10×10×10, first {episodes} test sequences, stacking_tree rule")
     for c in ("policy", "utilization", "items", "decision ms (median)"):
