@@ -94,6 +94,14 @@ def _lexbest(cands, keyfn, n: int) -> list[tuple[int, int, int]]:
     return [(int(o[i]), int(x[i]), int(y[i])) for i in order]
 
 
+def _sum_under(hm: np.ndarray):
+    """``f(xs, ys, a, b)``: the height map's sum under each a×b footprint at (xs, ys), from
+    one summed-area table (int64)."""
+    S = np.zeros((hm.shape[0] + 1, hm.shape[1] + 1), dtype=np.int64)
+    S[1:, 1:] = hm.astype(np.int64).cumsum(0).cumsum(1)
+    return lambda x, y, a, b: S[x + a, y + b] - S[x, y + b] - S[x + a, y] + S[x, y]
+
+
 class RandomPolicy(Policy):
     name = "random"
 
@@ -129,13 +137,11 @@ class HeightMapMin(Policy):
     argmin_over_mask = True
 
     def act(self, obs):
-        hm = obs["heightmap"].astype(np.int64)
-        S = np.zeros((hm.shape[0] + 1, hm.shape[1] + 1), dtype=np.int64)
-        S[1:, 1:] = hm.cumsum(0).cumsum(1)
+        under_of = _sum_under(obs["heightmap"])
 
         def key(c):
             _, a, b, h, x, y, z = c
-            under = S[x + a, y + b] - S[x, y + b] - S[x + a, y] + S[x, y]
+            under = under_of(x, y, a, b)
             return (a * b * (z + h) - under, z, x, y)
 
         return _lexmin(_candidates(obs), key)
@@ -230,14 +236,12 @@ class FlatBoundaryRule(Policy):
 
     def _key(self, obs):
         hm = obs["heightmap"]
-        S = np.zeros((hm.shape[0] + 1, hm.shape[1] + 1), dtype=np.int64)
-        S[1:, 1:] = hm.astype(np.int64).cumsum(0).cumsum(1)
+        under_of = _sum_under(hm)
         wv, wf = self.trapped, self.level
 
         def key(c):
             _, a, b, h, x, y, z = c
-            under = S[x + a, y + b] - S[x, y + b] - S[x + a, y] + S[x, y]
-            trapped = a * b * z.astype(np.int64) - under
+            trapped = a * b * z.astype(np.int64) - under_of(x, y, a, b)
             contact = side_contact(hm, x, y, z, a, b, h)
             flush = flush_top(hm, x, y, z, a, b, h)
             # h × the score (exact in floats for the default weights: multiples of 1/4)
