@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from bpp3d.agents.fits import NextItemDraws
 from bpp3d.agents.heuristics import FlatBoundaryRule, Policy
 from bpp3d.agents.networks import state_tensor
 from bpp3d.agents.policy import _lift
@@ -88,7 +89,7 @@ def parse_critic(opts: str) -> CriticConfig:
     return CriticConfig(**kw)
 
 
-class CriticLookahead(Policy):
+class CriticLookahead(NextItemDraws, Policy):
     """A network policy (``NetPolicy``) that picks among its ``top`` placements by the critic
     (module docstring). Named ``BASE+critic[:OPTIONS]``, e.g. ``pretrained:rs-10+critic``."""
 
@@ -97,7 +98,9 @@ class CriticLookahead(Policy):
         registry resolves the name: ``get_policy("BASE+critic:value=MODEL")``); default
         ``base``'s own."""
         self.check_base(base)
+        NextItemDraws.__init__(self)
         self.base, self.cfg = base, cfg or CriticConfig()
+        self.items = self.cfg.items
         if self.cfg.value and critic is None:
             raise ValueError(f"critic value={self.cfg.value!r}: pass its policy as critic= "
                              "(bpp3d.agents.registry.get_policy builds both from the name)")
@@ -111,8 +114,6 @@ class CriticLookahead(Policy):
                                  f"proposing network's grid")
         self.name = f"{getattr(base, 'name', 'net')}+critic:{self.cfg.spec()}"
         self.env = None
-        self.rng = np.random.default_rng(0)
-        self._types: dict = {}
 
     @staticmethod
     def check_base(base) -> None:
@@ -129,21 +130,7 @@ class CriticLookahead(Policy):
 
     def reset(self, seed: int | None = None) -> None:
         self.base.reset(seed)
-        self.rng = np.random.default_rng(0 if seed is None else int(seed))
-
-    def _item_types(self, bin_size) -> np.ndarray:
-        key = tuple(int(v) for v in bin_size)
-        if key not in self._types:
-            from bpp3d.core.items import get_spec, item_set, item_set_units
-
-            try:
-                types = item_set(self.cfg.items, key)
-            except ValueError:  # sides the set's lattice does not divide (a pallet in the
-                spec = get_spec(self.cfg.items)  # service): the same fractions, rounded up
-                u = item_set_units(self.cfg.items).astype(np.float64)
-                types = np.ceil(u * np.array(key) / spec.divisions - 1e-9)
-            self._types[key] = np.unique(np.asarray(types, np.int32), axis=0)
-        return self._types[key]
+        self.reset_draws(seed)
 
     def act(self, obs):
         env = self.env
@@ -178,11 +165,6 @@ class CriticLookahead(Policy):
                     out.append((a, float(lp[int(np.ravel_multi_index(a, shape))])
                                 if f == 1 else 0.0))
         return out
-
-    def draw(self, bin_size, n: int) -> np.ndarray:
-        """``n`` next items drawn uniformly from the item set, (n, 3)."""
-        types = self._item_types(bin_size)
-        return types[self.rng.integers(len(types), size=n)]
 
     def judge(self, bins: list, items: np.ndarray, rule) -> np.ndarray:
         """The critic's value of each bin, averaged over ``items`` as its next item (0 for an

@@ -210,8 +210,8 @@ def run(run_job, run_job_ray, policy, seqset, *, rule: str = "stacking_tree",
         check_search(search)  # fail early on bad options
     base = get_policy(policy, seed=seed)  # fail early on an unknown name
     if search and hasattr(base, "plan"):  # its act() needs the real bin, not a virtual one
-        raise ValueError(f"{policy!r} is itself a one-item search (+critic); with --search "
-                         "give the plain model")
+        raise ValueError(f"{policy!r} is itself a one-item search (+critic, +fits); with "
+                         "--search give the plain policy")
     if hasattr(base, "factor"):  # and on a model whose grid does not divide the bin's
         base.factor(seqset.bin_size)
     if reorder:  # BPP-k with re-ordering: OnlineBPH's relaxed setting

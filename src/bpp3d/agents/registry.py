@@ -67,6 +67,15 @@ def get_policy(name: str | Policy, seed: int | None = 0) -> Policy:
     model without torch installed :class:`~bpp3d.extras.MissingExtra`."""
     if isinstance(name, Policy):
         return name
+    if "+fits" in name:  # one-step lookahead over a heuristic's top placements
+        base, _, opts = name.partition("+fits")
+        if opts and not opts.startswith(":"):
+            raise ValueError(f"bad policy {name!r}: write NAME+fits or NAME+fits:top=N,...")
+        from bpp3d.agents.fits import FitsLookahead, parse_fits
+
+        p = FitsLookahead(get_policy(base, seed=seed), parse_fits(opts[1:]))
+        p.name = name
+        return p
     if "+critic" in name:  # one-step critic lookahead over the network's top placements
         base, _, opts = name.partition("+critic")
         if opts and not opts.startswith(":"):

@@ -439,6 +439,28 @@ def lazy_act(policy, rule: "StackingTreeRule", bin: Bin, item, obs: dict, mass=N
     return None, checks
 
 
+def any_feasible(rule: Rule, bin: Bin, item, mass: float | None = None,
+                 tries: int = 32) -> bool:
+    """Whether ``item`` has a feasible placement on ``bin`` under ``rule``: exactly
+    ``rule.mask(bin, item, mass=mass).any()``, cheaper for the stacking tree without drift.
+    There the centroid screen (a superset of the mask, as in :func:`lazy_act`) is tried
+    lowest LP first with the tree on one LP at a time; after ``tries`` rejections the full
+    mask answers."""
+    if not isinstance(rule, StackingTreeRule) or rule.drift:
+        return bool(rule.mask(bin, item, mass=mass).any())
+    z = np.empty((2, bin.L, bin.W), dtype=np.int32)
+    screen = KernelRule.mask(rule, bin, item, None, z)
+    idx = np.flatnonzero(screen)
+    if len(idx) == 0:
+        return False
+    order = idx[np.argsort(z.ravel()[idx], kind="stable")]
+    for i in order[:tries]:
+        o, x, y = np.unravel_index(i, screen.shape)
+        if rule.feasible(bin, item, int(o), int(x), int(y), mass=mass):
+            return True
+    return len(order) > tries and bool(rule.mask(bin, item, mass=mass).any())
+
+
 def none_rule() -> Rule:
     return KernelRule(K.RULE_NONE, np.zeros(3), "none")
 

@@ -1,0 +1,170 @@
+"""One-step lookahead for a heuristic at k = 1 (``NAME+fits``): keep room for the next box.
+
+The heuristic's ``top`` best placements (its own order, ``ranked``) are each played on a copy
+of the bin, and each resulting bin s'_a is judged by what the next box can still do there:
+
+    Q(a) = E_{next item j} [ vol(j) · 1(j has a feasible placement on s'_a) ]
+
+the expected volume packed at the next step. The next item is unknown, so the expectation
+runs over ``samples`` item types drawn uniformly from the item set, the same draws for every
+candidate (common random numbers). The heuristic's order breaks ties, and it is most often a
+tie: when every draw still fits after the heuristic's own pick, that pick is the answer and
+the other candidates are not played.
+
+Why: an episode ends at the first box that fits nowhere (section 4.2). With cartons whose
+sides are not whole cells the tops are ragged, and episodes end early on a large box that
+finds no stable place (docs/results/heuristics.md). This keeps such places open. Like the
+critic lookahead (:mod:`bpp3d.agents.critic`), it sees only the current item and assumes
+the item distribution; unlike it, it needs no network.
+
+With a bound environment (``bind(env)``, which ``evaluate`` does) the candidates are played
+on the environment's own bin under its rule; the planning service calls ``plan`` with its
+pallet's bin. Unbound, ``act`` is the heuristic's own choice.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from bpp3d.agents.heuristics import Policy
+
+
+class NextItemDraws:
+    """Next items drawn uniformly from an item set, on any bin: for the one-step lookaheads
+    (``+fits`` and ``+critic``). ``reset(seed)`` reseeds the draws."""
+
+    items: str = "125"
+
+    def __init__(self):
+        self.rng = np.random.default_rng(0)
+        self._types: dict = {}
+
+    def reset_draws(self, seed: int | None) -> None:
+        self.rng = np.random.default_rng(0 if seed is None else int(seed))
+
+    def _item_types(self, bin_size) -> np.ndarray:
+        key = tuple(int(v) for v in bin_size)
+        if key not in self._types:
+            from bpp3d.core.items import get_spec, item_set, item_set_units
+
+            try:
+                types = item_set(self.items, key)
+            except ValueError:  # sides the set's lattice does not divide (a pallet in the
+                spec = get_spec(self.items)  # service): the same fractions, rounded up
+                u = item_set_units(self.items).astype(np.float64)
+                types = np.ceil(u * np.array(key) / spec.divisions - 1e-9)
+            self._types[key] = np.unique(np.asarray(types, np.int32), axis=0)
+        return self._types[key]
+
+    def draw(self, bin_size, n: int) -> np.ndarray:
+        """``n`` next items drawn uniformly from the item set's types, (n, 3)."""
+        types = self._item_types(bin_size)
+        return types[self.rng.integers(len(types), size=n)]
+
+
+@dataclass(frozen=True)
+class FitsConfig:
+    """``top`` candidates of the heuristic, ``samples`` next-item draws, the item set."""
+
+    top: int = 8
+    samples: int = 16
+    items: str = "125"
+
+    def __post_init__(self):
+        if int(self.top) < 1:
+            raise ValueError(f"fits top must be ≥ 1, got {self.top}")
+        if int(self.samples) < 1:
+            raise ValueError(f"fits samples must be ≥ 1, got {self.samples}")
+        from bpp3d.core.items import get_spec
+
+        get_spec(self.items)  # fails on an unknown set
+
+    def spec(self) -> str:
+        return f"top={self.top},samples={self.samples},items={self.items}"
+
+
+def parse_fits(opts: str) -> FitsConfig:
+    """``FitsConfig`` from ``"top=8,samples=16,items=nonunit"`` (any subset; "" = defaults)."""
+    kw: dict = {}
+    for part in filter(None, (p.strip() for p in opts.split(","))):
+        key, eq, val = part.partition("=")
+        if not eq or key not in ("top", "samples", "items"):
+            raise ValueError(f"bad fits option {part!r}: use top=N, samples=N, items=SET")
+        try:
+            kw[key] = val if key == "items" else int(val)
+        except ValueError:
+            raise ValueError(f"bad fits option {part!r}: {val!r} is not a whole number") \
+                from None
+    return FitsConfig(**kw)
+
+
+class FitsLookahead(NextItemDraws, Policy):
+    """A heuristic with ``ranked(obs, n)`` that picks among its ``top`` placements the one
+    leaving the most room for the next box (module docstring). Named ``BASE+fits[:OPTIONS]``,
+    e.g. ``brf+fits:items=nonunit``."""
+
+    def __init__(self, base, cfg: FitsConfig | None = None):
+        self.check_base(base)
+        NextItemDraws.__init__(self)
+        self.base, self.cfg = base, cfg or FitsConfig()
+        self.items = self.cfg.items
+        self.name = f"{getattr(base, 'name', 'heuristic')}+fits:{self.cfg.spec()}"
+        self.env = None
+        self.played = 0  # candidates played on a copy of the bin, over all decisions
+
+    @staticmethod
+    def check_base(base) -> None:
+        """Raise ``ValueError`` unless ``base`` ranks its placements (``ranked(obs, n)``)."""
+        if not callable(getattr(base, "ranked", None)):
+            raise ValueError(f"+fits needs a heuristic that ranks its placements (brf), not "
+                             f"{getattr(base, 'name', base)!r}")
+
+    def bind(self, env) -> None:
+        self.env = env
+
+    def reset(self, seed: int | None = None) -> None:
+        self.base.reset(seed)
+        self.reset_draws(seed)
+
+    def act(self, obs):
+        env = self.env
+        if env is None or self.cfg.top == 1 or env.state is None or env.state.done:
+            return self.base.act(obs)
+        s = env.state
+        return self.plan(s.bin, s.sequence[s.index], s.mass(s.index),
+                         np.asarray(obs["heightmap"]), np.asarray(obs["mask"]), env.rule,
+                         max_load=s.max_load(s.index))
+
+    def plan(self, b, item, mass: float, heightmap: np.ndarray, mask: np.ndarray, rule,
+             max_load: float | None = None):
+        """The placement of ``item`` (of ``mass``, carrying at most ``max_load``) on bin ``b``
+        (its ``mask`` under ``rule``): the heuristic's first candidate that keeps the most
+        next-item volume."""
+        obs = {"heightmap": heightmap, "boxes": np.asarray(item, np.int32)[None], "mask": mask}
+        cand = self.base.ranked(obs, self.cfg.top)
+        if len(cand) <= 1:
+            return cand[0] if cand else self.base.act(obs)
+        draws = self.draw((b.L, b.W, b.H), self.cfg.samples)
+        full = float(np.prod(draws.astype(np.float64), axis=1).sum())
+        best, best_v = cand[0], -1.0
+        for a in cand:
+            c = b.copy()
+            c.place(item, *a, mass=mass, max_load=max_load)  # as the environment does
+            self.played += 1
+            v = self.judge(c, draws, rule)
+            if v > best_v:
+                best, best_v = a, v
+            if v >= full:  # every draw fits: no later candidate can do better
+                break
+        return best
+
+    @staticmethod
+    def judge(b, draws: np.ndarray, rule) -> float:
+        """The volume of the ``draws`` (n, 3) that have a feasible placement on bin ``b``
+        under ``rule``, each weighing its volume (uniform density)."""
+        from bpp3d.stability.rules import any_feasible
+
+        vols = np.prod(draws.astype(np.float64), axis=1)
+        return float(sum(v for it, v in zip(draws, vols) if any_feasible(rule, b, it, mass=v)))
