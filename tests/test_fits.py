@@ -13,7 +13,7 @@ from bpp3d.core.bin import Bin
 from bpp3d.env.env import OnlineBPPEnv
 from bpp3d.env.generator import sequence_with_volumes
 from bpp3d.evaluate import evaluate
-from bpp3d.stability.rules import any_feasible, get_rule
+from bpp3d.stability.rules import any_feasible, feasible_lp, get_rule
 
 from helpers import random_bin
 
@@ -23,15 +23,21 @@ RULES = {r: get_rule(r) for r in ("stacking_tree", "stacking_tree:lp=0", "centro
 
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.sampled_from(sorted(RULES)), st.integers(0, 40))
-def test_any_feasible_is_the_mask_has_a_placement(seed, name, tries):
-    """Exactly ``mask.any()``, on crowded bins and large items too, whatever ``tries``."""
+def test_feasible_lp_is_a_placement_of_the_mask(seed, name, tries):
+    """None exactly when the mask is empty, else an LP of the mask, on crowded bins and
+    large items too, whatever ``tries`` and whatever the hint (feasible or not)."""
     rng = np.random.default_rng(seed)
     b = random_bin(rng, n_items=int(rng.integers(0, 40)), rule="centroid")
     rule = RULES[name]
     for item in rng.integers(1, 8, (4, 3)):
         mass = float(np.prod(item)) * rng.uniform(0.5, 2.0)
-        assert any_feasible(rule, b, item, mass=mass, tries=tries) == \
-            bool(rule.mask(b, item, mass=mass).any())
+        m = rule.mask(b, item, mass=mass)
+        hint = (int(rng.integers(2)), int(rng.integers(10)), int(rng.integers(10)))
+        lp = feasible_lp(rule, b, item, mass, tries, hint if rng.random() < 0.5 else None)
+        assert any_feasible(rule, b, item, mass=mass, tries=tries) == (lp is not None)
+        assert (lp is None) == (not m.any())
+        if lp is not None:
+            assert m[lp]
 
 
 def _judge_all(pol, env, draws):

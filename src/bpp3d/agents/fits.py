@@ -113,6 +113,7 @@ class FitsLookahead(NextItemDraws, Policy):
         self.name = f"{getattr(base, 'name', 'heuristic')}+fits:{self.cfg.spec()}"
         self.env = None
         self.played = 0  # candidates played on a copy of the bin, over all decisions
+        self._hints: dict = {}  # item type -> the last placement that stood (judge)
 
     @staticmethod
     def check_base(base) -> None:
@@ -127,6 +128,7 @@ class FitsLookahead(NextItemDraws, Policy):
     def reset(self, seed: int | None = None) -> None:
         self.base.reset(seed)
         self.reset_draws(seed)
+        self._hints = {}
 
     def act(self, obs):
         env = self.env
@@ -153,7 +155,7 @@ class FitsLookahead(NextItemDraws, Policy):
             c = b.copy()
             c.place(item, *a, mass=mass, max_load=max_load)  # as the environment does
             self.played += 1
-            v = self.judge(c, draws, rule)
+            v = self.judge(c, draws, rule, self._hints)
             if v > best_v:
                 best, best_v = a, v
             if v >= full:  # every draw fits: no later candidate can do better
@@ -161,10 +163,20 @@ class FitsLookahead(NextItemDraws, Policy):
         return best
 
     @staticmethod
-    def judge(b, draws: np.ndarray, rule) -> float:
+    def judge(b, draws: np.ndarray, rule, hints: dict | None = None) -> float:
         """The volume of the ``draws`` (n, 3) that have a feasible placement on bin ``b``
-        under ``rule``, each weighing its volume (uniform density)."""
-        from bpp3d.stability.rules import any_feasible
+        under ``rule``, each weighing its volume (uniform density). ``hints``: item type →
+        the last placement found for it, checked first (it most often still stands on the
+        next candidate's bin); updated."""
+        from bpp3d.stability.rules import feasible_lp
 
+        hints = {} if hints is None else hints
         vols = np.prod(draws.astype(np.float64), axis=1)
-        return float(sum(v for it, v in zip(draws, vols) if any_feasible(rule, b, it, mass=v)))
+        out = 0.0
+        for it, v in zip(draws, vols):
+            key = tuple(int(s) for s in it)
+            lp = feasible_lp(rule, b, it, mass=v, hint=hints.get(key))
+            if lp is not None:
+                hints[key] = lp
+                out += v
+        return float(out)

@@ -442,23 +442,61 @@ def lazy_act(policy, rule: "StackingTreeRule", bin: Bin, item, obs: dict, mass=N
 def any_feasible(rule: Rule, bin: Bin, item, mass: float | None = None,
                  tries: int = 32) -> bool:
     """Whether ``item`` has a feasible placement on ``bin`` under ``rule``: exactly
-    ``rule.mask(bin, item, mass=mass).any()``, cheaper for the stacking tree without drift.
-    There the centroid screen (a superset of the mask, as in :func:`lazy_act`) is tried
-    lowest LP first with the tree on one LP at a time; after ``tries`` rejections the full
-    mask answers."""
+    ``rule.mask(bin, item, mass=mass).any()`` (see :func:`feasible_lp`)."""
+    return feasible_lp(rule, bin, item, mass, tries) is not None
+
+
+def feasible_lp(rule: Rule, bin: Bin, item, mass: float | None = None, tries: int = 32,
+                hint=None) -> tuple[int, int, int] | None:
+    """A feasible placement ``(o, x, y)`` of ``item`` on ``bin`` under ``rule``, or None
+    when ``rule.mask(bin, item, mass=mass)`` has none (exact). Cheaper than the mask for the
+    stacking tree without drift: ``hint`` (an LP that stood on a similar bin) is checked
+    first, then the ``tries`` lowest LPs one at a time (most often one of them stands), then
+    the centroid screen (a superset of the mask, as in :func:`lazy_act`) lowest first; after
+    ``tries`` rejections there the full mask answers."""
     if not isinstance(rule, StackingTreeRule) or rule.drift:
-        return bool(rule.mask(bin, item, mass=mass).any())
+        m = rule.mask(bin, item, mass=mass)
+        return tuple(int(v) for v in np.unravel_index(int(np.argmax(m)), m.shape)) \
+            if m.any() else None
+    if hint is not None and rule.feasible(bin, item, *hint, mass=mass):
+        return tuple(hint)
+    l, w, h = int(item[0]), int(item[1]), int(item[2])
+    zs, where = [], []
+    for o in ((0,) if l == w else (0, 1)):
+        a, b = (l, w) if o == 0 else (w, l)
+        if a > bin.L or b > bin.W or h > bin.H:
+            continue
+        z = K.window_max(bin.heightmap, a, b).ravel()
+        ok = np.flatnonzero(z + h <= bin.H)
+        zs.append(z[ok])
+        where.append((o, ok, bin.W - b + 1))
+    n = sum(len(z) for z in zs)
+    if n == 0:
+        return None
+    allz = np.concatenate(zs)
+    k = min(tries, n)
+    low = np.argpartition(allz, k - 1)[:k]
+    low = low[np.argsort(allz[low], kind="stable")]
+    offs = np.cumsum([0] + [len(z) for z in zs])
+    for i in low:
+        j = int(np.searchsorted(offs, i, side="right")) - 1
+        o, ok, my = where[j]
+        x, y = divmod(int(ok[i - offs[j]]), my)
+        if rule.feasible(bin, item, o, x, y, mass=mass):
+            return (o, x, y)
     z = np.empty((2, bin.L, bin.W), dtype=np.int32)
     screen = KernelRule.mask(rule, bin, item, None, z)
     idx = np.flatnonzero(screen)
-    if len(idx) == 0:
-        return False
     order = idx[np.argsort(z.ravel()[idx], kind="stable")]
     for i in order[:tries]:
-        o, x, y = np.unravel_index(i, screen.shape)
-        if rule.feasible(bin, item, int(o), int(x), int(y), mass=mass):
-            return True
-    return len(order) > tries and bool(rule.mask(bin, item, mass=mass).any())
+        o, x, y = (int(v) for v in np.unravel_index(i, screen.shape))
+        if rule.feasible(bin, item, o, x, y, mass=mass):
+            return (o, x, y)
+    if len(order) <= tries:
+        return None
+    m = rule.mask(bin, item, mass=mass)
+    return tuple(int(v) for v in np.unravel_index(int(np.argmax(m)), m.shape)) \
+        if m.any() else None
 
 
 def none_rule() -> Rule:
