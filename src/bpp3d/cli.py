@@ -184,7 +184,8 @@ def evaluate(
                                "PATH.pt or sb3:PATH.zip (a MaskablePPO model of the flat "
                                "env); "
                                "MODEL+critic[:top=N,samples=K] picks among the model's N best "
-                               "placements by its critic (one-step lookahead)"),
+                               "placements by its critic, brf+fits[:top=N,samples=K] among "
+                               "brf's by the next items that still fit (one-step lookaheads)"),
     dataset: Optional[str] = typer.Option(
         None, "--dataset", help="rs | cut1 | cut2 | rs64 | rs-skew | guillotine | FILE "
         "(default rs)"),
@@ -808,7 +809,8 @@ def audit_stability(
 @app.command(epilog=_example("bpp3d serve --policy bph --port 7755",
                              "it serves until Ctrl-C; bpp3d cell is a client"))
 def serve(
-    policy: str = typer.Option("bph", "--policy", help="heuristic name, pretrained:NAME or a .pt"),
+    policy: str = typer.Option("bph", "--policy", help="heuristic name, pretrained:NAME or a "
+                               ".pt, or a one-step lookahead: MODEL+critic, brf+fits"),
     host: str = typer.Option("127.0.0.1", "--host"),
     port: int = typer.Option(7755, "--port", min=0, max=65535, help="0: any free port"),
     journal: Optional[Path] = typer.Option(None, "--journal", help="SQLite journal: open "

@@ -171,12 +171,13 @@ class FitsLookahead(NextItemDraws, Policy):
         from bpp3d.stability.rules import feasible_lp
 
         hints = {} if hints is None else hints
-        vols = np.prod(draws.astype(np.float64), axis=1)
+        types, counts = np.unique(np.asarray(draws, np.int32), axis=0, return_counts=True)
         out = 0.0
-        for it, v in zip(draws, vols):
+        for it, n in zip(types, counts):  # a type drawn twice is tested once
             key = tuple(int(s) for s in it)
+            v = float(np.prod(it.astype(np.float64)))
             lp = feasible_lp(rule, b, it, mass=v, hint=hints.get(key))
             if lp is not None:
                 hints[key] = lp
-                out += v
+                out += n * v  # whole numbers: the sum is exact in any order
         return float(out)
