@@ -66,10 +66,12 @@ class NextItemDraws:
 
 @dataclass(frozen=True)
 class FitsConfig:
-    """``top`` candidates of the heuristic, ``samples`` next-item draws, the item set."""
+    """``top`` candidates of the heuristic, ``samples`` next-item draws, the item set. The
+    defaults were chosen on 200 RS sequences at 10×10 and 200 non-unit ones at 100×100 that
+    are not test sets (docs/results/heuristics.md)."""
 
-    top: int = 8
-    samples: int = 16
+    top: int = 16
+    samples: int = 64
     items: str = "125"
 
     def __post_init__(self):
