@@ -114,7 +114,6 @@ class FitsLookahead(NextItemDraws, Policy):
         self.items = self.cfg.items
         self.name = f"{getattr(base, 'name', 'heuristic')}+fits:{self.cfg.spec()}"
         self.env = None
-        self.played = 0  # candidates played on a copy of the bin, over all decisions
         self._hints: dict = {}  # item type -> the last placement that stood (judge)
 
     @staticmethod
@@ -156,7 +155,6 @@ class FitsLookahead(NextItemDraws, Policy):
         for a in cand:
             c = b.copy()
             c.place(item, *a, mass=mass, max_load=max_load)  # as the environment does
-            self.played += 1
             v = self.judge(c, draws, rule, self._hints)
             if v > best_v:
                 best, best_v = a, v
