@@ -115,3 +115,22 @@ def test_options_and_bad_names():
     for bad in ("br+fits", "brf+fitsy", "pretrained:rs-10+fits"):
         with pytest.raises(ValueError, match="fits"):
             get_policy(bad)
+
+
+@pytest.mark.parametrize("name", ["brf+fits:top=4,samples=4", "pretrained:rs-10+critic:top=2,brf=2"])
+def test_a_candidate_the_bin_cannot_hold_is_not_played(name):
+    """The planning service's mask can come from a finer twin than the bin it plans on (non-unit
+    cartons on 10 cm cells): a placement the bin cannot hold is skipped, never placed."""
+    from bpp3d.stability.rules import get_rule
+
+    b = Bin()
+    b.place((2, 2, 9), 0, 0, 0)       # a tower: a 3-high box on it rises over the top
+    item = np.array([2, 2, 3])
+    mask = np.zeros((2, 10, 10), np.uint8)
+    mask[:, 0, 0] = 1                 # the finer twin's word: (0, 0) takes it
+    pol = get_policy(name)
+    rule = get_rule("stacking_tree")
+    assert pol.plan(b, item, 12.0, b.heightmap.copy(), mask, rule)[1:] == (0, 0)  # no raise
+    mask[:, 6, 6] = 1                 # and a placement the bin holds too
+    a = pol.plan(b, item, 12.0, b.heightmap.copy(), mask, rule)
+    assert b.fits(item, *a) and mask[a]

@@ -185,10 +185,13 @@ class CriticLookahead(NextItemDraws, Policy):
 
     def plan(self, b, item, volume: float, heightmap: np.ndarray, mask: np.ndarray, rule):
         """The placement of ``item`` (true ``volume``, which is its mass) on bin ``b`` (its
-        ``mask`` under ``rule``) by the critic's score of the bins it leaves."""
-        cand = self.candidates(heightmap, item, mask)
-        if len(cand) == 1:
-            return cand[0][0]
+        ``mask`` under ``rule``) by the critic's score of the bins it leaves. A candidate ``b``
+        cannot hold (a mask from a finer twin than ``b``, as the planning service's with
+        non-unit cartons) is not played; with none left, the first candidate is the answer."""
+        first = cand = self.candidates(heightmap, item, mask)
+        cand = [c for c in cand if b.fits(item, *c[0])]
+        if len(cand) <= 1:
+            return (cand or first)[0][0]
         bins = []
         for (o, x, y), _ in cand:
             c = b.copy()

@@ -144,11 +144,14 @@ class FitsLookahead(NextItemDraws, Policy):
              max_load: float | None = None):
         """The placement of ``item`` (of ``mass``, carrying at most ``max_load``) on bin ``b``
         (its ``mask`` under ``rule``): the heuristic's first candidate that keeps the most
-        next-item volume."""
+        next-item volume. A candidate ``b`` cannot hold (a mask from a finer twin than ``b``,
+        as the planning service's with non-unit cartons) is not played; with none left, the
+        heuristic's own pick is the answer."""
         obs = {"heightmap": heightmap, "boxes": np.asarray(item, np.int32)[None], "mask": mask}
-        cand = self.base.ranked(obs, self.cfg.top)
+        ranked = self.base.ranked(obs, self.cfg.top)
+        cand = [a for a in ranked if b.fits(item, *a)]
         if len(cand) <= 1:
-            return cand[0] if cand else self.base.act(obs)
+            return (cand or ranked or [self.base.act(obs)])[0]
         draws = self.draw((b.L, b.W, b.H), self.cfg.samples)
         full = float(np.prod(draws.astype(np.float64), axis=1).sum())
         best, best_v = cand[0], -1.0
