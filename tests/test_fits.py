@@ -117,12 +117,11 @@ def test_options_and_bad_names():
             get_policy(bad)
 
 
-@pytest.mark.parametrize("name", ["brf+fits:top=4,samples=4", "pretrained:rs-10+critic:top=2,brf=2"])
+@pytest.mark.parametrize("name", ["brf+fits:top=4,samples=4",
+                                  "pretrained:rs-10+critic:top=2,brf=2"])
 def test_a_candidate_the_bin_cannot_hold_is_not_played(name):
-    """The planning service's mask can come from a finer twin than the bin it plans on (non-unit
-    cartons on 10 cm cells): a placement the bin cannot hold is skipped, never placed."""
-    from bpp3d.stability.rules import get_rule
-
+    """The planning service's mask can come from a finer twin than the bin it plans on
+    (non-unit cartons on 10 cm cells): a placement the bin cannot hold is skipped, never placed."""
     b = Bin()
     b.place((2, 2, 9), 0, 0, 0)       # a tower: a 3-high box on it rises over the top
     item = np.array([2, 2, 3])
