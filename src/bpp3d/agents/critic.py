@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from bpp3d.agents.fits import NextItemDraws
+from bpp3d.agents.fits import NextItemDraws, parse_options
 from bpp3d.agents.heuristics import FlatBoundaryRule, Policy
 from bpp3d.agents.networks import state_tensor
 from bpp3d.agents.policy import _lift
@@ -75,18 +75,9 @@ class CriticConfig:
 
 def parse_critic(opts: str) -> CriticConfig:
     """``CriticConfig`` from ``"top=4,samples=16"`` (any subset of the fields; "" = defaults)."""
-    kw: dict = {}
-    for part in filter(None, (p.strip() for p in opts.split(","))):
-        key, eq, val = part.partition("=")
-        if not eq or key not in ("top", "samples", "tau", "items", "value", "brf"):
-            raise ValueError(f"bad critic option {part!r}: use top=N, samples=N, tau=X, "
-                             "items=SET, value=MODEL, brf=N")
-        try:
-            kw[key] = val if key in ("items", "value") else \
-                (float(val) if key == "tau" else int(val))
-        except ValueError:
-            raise ValueError(f"bad critic option {part!r}: {val!r} is not a number") from None
-    return CriticConfig(**kw)
+    kinds = {"top": int, "samples": int, "tau": float, "items": str, "value": str, "brf": int}
+    return CriticConfig(**parse_options(opts, kinds, "critic", "top=N, samples=N, tau=X, "
+                                        "items=SET, value=MODEL, brf=N"))
 
 
 class CriticLookahead(NextItemDraws, Policy):
@@ -188,10 +179,10 @@ class CriticLookahead(NextItemDraws, Policy):
         ``mask`` under ``rule``) by the critic's score of the bins it leaves. A candidate ``b``
         cannot hold (a mask from a finer twin than ``b``, as the planning service's with
         non-unit cartons) is not played; with none left, the first candidate is the answer."""
-        first = cand = self.candidates(heightmap, item, mask)
-        cand = [c for c in cand if b.fits(item, *c[0])]
+        proposed = self.candidates(heightmap, item, mask)
+        cand = [c for c in proposed if b.fits(item, *c[0])]
         if len(cand) <= 1:
-            return (cand or first)[0][0]
+            return (cand or proposed)[0][0]
         bins = []
         for (o, x, y), _ in cand:
             c = b.copy()

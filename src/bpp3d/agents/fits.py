@@ -87,19 +87,28 @@ class FitsConfig:
         return f"top={self.top},samples={self.samples},items={self.items}"
 
 
-def parse_fits(opts: str) -> FitsConfig:
-    """``FitsConfig`` from ``"top=8,samples=16,items=nonunit"`` (any subset; "" = defaults)."""
+def parse_options(opts: str, kinds: dict, what: str, usage: str) -> dict:
+    """``{"top": 8, ...}`` from ``"top=8,items=nonunit"``: each key of ``kinds`` (its type:
+    int, float or str) at most once per part; an unknown key or a bad number is a one-line
+    ``ValueError`` naming ``what`` and the ``usage``. Shared by ``+fits`` and ``+critic``."""
     kw: dict = {}
     for part in filter(None, (p.strip() for p in opts.split(","))):
         key, eq, val = part.partition("=")
-        if not eq or key not in ("top", "samples", "items"):
-            raise ValueError(f"bad fits option {part!r}: use top=N, samples=N, items=SET")
+        if not eq or key not in kinds:
+            raise ValueError(f"bad {what} option {part!r}: use {usage}")
         try:
-            kw[key] = val if key == "items" else int(val)
+            kw[key] = kinds[key](val)
         except ValueError:
-            raise ValueError(f"bad fits option {part!r}: {val!r} is not a whole number") \
+            number = "whole number" if kinds[key] is int else "number"
+            raise ValueError(f"bad {what} option {part!r}: {val!r} is not a {number}") \
                 from None
-    return FitsConfig(**kw)
+    return kw
+
+
+def parse_fits(opts: str) -> FitsConfig:
+    """``FitsConfig`` from ``"top=8,samples=16,items=nonunit"`` (any subset; "" = defaults)."""
+    return FitsConfig(**parse_options(opts, {"top": int, "samples": int, "items": str},
+                                      "fits", "top=N, samples=N, items=SET"))
 
 
 class FitsLookahead(NextItemDraws, Policy):

@@ -452,12 +452,16 @@ def feasible_lp(rule: Rule, bin: Bin, item, mass: float | None = None, tries: in
     when ``rule.mask(bin, item, mass=mass)`` has none (exact). Cheaper than the mask for the
     stacking tree without drift: ``hint`` (an LP that stood on a similar bin) is checked
     first, then the ``tries`` lowest LPs one at a time (most often one of them stands), then
-    the centroid screen (a superset of the mask, as in :func:`lazy_act`) lowest first; after
-    ``tries`` rejections there the full mask answers."""
-    if not isinstance(rule, StackingTreeRule) or rule.drift:
+    the centroid screen (a superset of the mask, as in :func:`lazy_act`) lowest first, less
+    the LPs already checked; after ``tries`` rejections there the full mask answers."""
+
+    def from_mask():
         m = rule.mask(bin, item, mass=mass)
         return tuple(int(v) for v in np.unravel_index(int(np.argmax(m)), m.shape)) \
             if m.any() else None
+
+    if not isinstance(rule, StackingTreeRule) or rule.drift:
+        return from_mask()
     if hint is not None and rule.feasible(bin, item, *hint, mass=mass):
         return tuple(hint)
     l, w, h = int(item[0]), int(item[1]), int(item[2])
@@ -478,25 +482,27 @@ def feasible_lp(rule: Rule, bin: Bin, item, mass: float | None = None, tries: in
     low = np.argpartition(allz, k - 1)[:k]
     low = low[np.argsort(allz[low], kind="stable")]
     offs = np.cumsum([0] + [len(z) for z in zs])
+    checked = set()
     for i in low:
         j = int(np.searchsorted(offs, i, side="right")) - 1
         o, ok, my = where[j]
         x, y = divmod(int(ok[i - offs[j]]), my)
         if rule.feasible(bin, item, o, x, y, mass=mass):
             return (o, x, y)
+        checked.add((o, x, y))
     z = np.empty((2, bin.L, bin.W), dtype=np.int32)
     screen = KernelRule.mask(rule, bin, item, None, z)
+    for o, x, y in checked:  # rejected above (a square item's turn is the same LP)
+        screen[o, x, y] = 0
+        if l == w:
+            screen[1 - o, x, y] = 0
     idx = np.flatnonzero(screen)
     order = idx[np.argsort(z.ravel()[idx], kind="stable")]
     for i in order[:tries]:
         o, x, y = (int(v) for v in np.unravel_index(i, screen.shape))
         if rule.feasible(bin, item, o, x, y, mass=mass):
             return (o, x, y)
-    if len(order) <= tries:
-        return None
-    m = rule.mask(bin, item, mass=mass)
-    return tuple(int(v) for v in np.unravel_index(int(np.argmax(m)), m.shape)) \
-        if m.any() else None
+    return from_mask() if len(order) > tries else None
 
 
 def none_rule() -> Rule:
