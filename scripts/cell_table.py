@@ -17,6 +17,8 @@ for f in sys.argv[1:]:
                          "slide" if c.get("slide") else "",
                          "no corrections" if c.get("corrections", 0) == 0 else "",
                          f"twin: {srv['support']} tops" if srv.get("support", "levels") != "levels"
+                         else "",
+                         f"plan on {srv['plan_on']}" if srv.get("plan_on", "auto") != "auto"
                          else "") if n]
     rows.append((pol, ", ".join(notes), c["cell_cm"], "non-unit" if c["nonunit"] else "unit",
                  f"±{c['drift_cm']:g} cm, p={c['drift_prob']:g}" if c["drift_prob"] else "none",

@@ -274,3 +274,43 @@ def test_fine_planning_stacks_on_a_box_between_grid_levels():
         else:
             assert r["ok"] and r["pos_cm"] == [0.0, 0.0, z]
     assert check_real_poses([[0, 0, 0, 50, 50, 15], [0, 0, 15, 50, 50, 10]]).stable
+
+
+def test_lattice_planning_packs_non_unit_boxes_edge_to_edge_on_10cm_cells():
+    """``plan_on="lattice"``: a pallet opened on 10 cm cells is planned on the fine twin's
+    1 cm lattice, so three 15 cm wide boxes go edge to edge, not 20 cm apart as whole
+    cells round them; ``open`` says so, the placements stand in Bullet, and a server
+    restarted from the journal keeps planning the pallet on that lattice."""
+    from bpp3d.stability.physics import check_real_poses
+
+    rows = {}
+    for mode in ("auto", "lattice"):
+        svc = PlanningService("brf", plan_on=mode)
+        r = svc.handle({"op": "open", "pallet": "p", "bin_cm": BIN, "cell_cm": 10})
+        assert r["ok"] and (r["grid"], r["cell_cm"], r.get("named_cell_cm")) == (
+            ([10] * 3, 10.0, None) if mode == "auto" else ([100] * 3, 1.0, 10.0))
+        poses = []
+        for seq in range(3):
+            r = svc.handle({"op": "plan", "pallet": "p", "items_cm": [[15, 100, 20]]})
+            assert r["ok"], r
+            _place(svc, [15, 100, 20], r["pos_cm"], seq, orientation=r["orientation"])
+            poses.append(r["pos_cm"] + r["size_cm"])
+        rows[mode] = [p[0] for p in poses]
+        assert check_real_poses(poses).stable
+    assert rows == {"auto": [0.0, 20.0, 40.0], "lattice": [0.0, 15.0, 30.0]}
+
+
+def test_lattice_planning_survives_a_restart_from_the_journal(tmp_path):
+    """The pallet's lattice is fixed at ``open`` and journaled: a server restarted with the
+    default ``plan_on`` plans it on the same 1 cm lattice, the same next placement."""
+    db = str(tmp_path / "cell.db")
+    plans = []
+    for mode in ("lattice", "auto"):
+        svc = PlanningService("brf", journal=db, plan_on=mode)
+        if mode == "lattice":
+            assert svc.handle({"op": "open", "pallet": "p", "bin_cm": BIN,
+                               "cell_cm": 10})["ok"]
+            _place(svc, [15, 100, 20], [0, 0, 0], 0)
+        plans.append(svc.handle({"op": "plan", "pallet": "p", "items_cm": [[15, 100, 20]]}))
+        svc.journal.close_db()
+    assert plans[0]["ok"] and plans[0]["pos_cm"] == plans[1]["pos_cm"] == [15.0, 0.0, 0.0]

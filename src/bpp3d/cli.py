@@ -840,13 +840,15 @@ def serve(
                                              "drift=, scaled to each pallet's grid)"),
     plan_on: str = typer.Option("auto", "--plan-on", help="mask from the fine twin (real "
                                 "heights and sizes, ~1 cm) or the grid; auto: fine where it "
-                                "is finer than the pallet's cells"),
+                                "is finer than the pallet's cells; lattice: plan on the fine "
+                                "twin's ~1 cm lattice, whatever cells the client names"),
 ):
     """The planning terminal of a robot cell (section 4.1): NDJSON over TCP (docs/protocol.md)."""
     def go():
         import asyncio
 
-        from bpp3d.service.server import PlanningService, is_loopback, serve as run_serve
+        from bpp3d.service.server import (PLAN_ON, PlanningService, is_loopback,
+                                          serve as run_serve)
 
         if not is_loopback(host) and not token:
             raise UserError(f"refusing to listen on non-loopback address {host} without "
@@ -863,8 +865,8 @@ def serve(
             raise UserError(f"journal {journal} is a directory")
         if support not in ("levels", "rounded"):
             raise UserError(f"unknown --support {support!r}; choose levels or rounded")
-        if plan_on not in ("auto", "grid", "fine"):
-            raise UserError(f"unknown --plan-on {plan_on!r}; choose auto, grid or fine")
+        if plan_on not in PLAN_ON:
+            raise UserError(f"unknown --plan-on {plan_on!r}; choose {', '.join(PLAN_ON)}")
         from bpp3d.service.server import EDGE_CM
 
         svc = PlanningService(policy, stability, str(journal) if journal else None, token,

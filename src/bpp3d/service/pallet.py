@@ -29,6 +29,12 @@ FINE_SHRINK_CM = 0.5  # each side of a box in the fine twin: reports overlap by 
 #                       cartons' give (0.3 cm) plus the detection's size error (~0.3 cm)
 
 
+def fine_factor(grid, cell_cm: float) -> int:
+    """Fine cells per planning cell along each side: the fine twin's cell is about
+    :data:`FINE_CM`, within the largest bin a :class:`Bin` holds (``MAX_SIDE`` cells a side)."""
+    return max(1, min(round(cell_cm / FINE_CM), MAX_SIDE // max(grid)))
+
+
 class PalletError(ValueError):
     """A request the pallet cannot honour; ``code`` is the machine-readable kind. ``extra``:
     fields the error reply carries besides the message (a ``correction`` for a refused
@@ -150,7 +156,7 @@ class Pallet:
         # the fine twin: the reported poses on a ~1 cm grid (k fine cells a planning cell),
         # where the stability verdict on a report is taken — the planning grid's
         # conservative raster cannot say where a drifted box's centroid is
-        k = max(1, min(round(self.spec.cell_cm / FINE_CM), MAX_SIDE // max(L, W, H)))
+        k = fine_factor((L, W, H), self.spec.cell_cm)
         self.fine_cm = self.spec.cell_cm / k
         self.fine = Bin(L * k, W * k, H * k)
 

@@ -8,6 +8,7 @@ of one connection are answered in order. The protocol is documented in docs/prot
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import hmac
 import ipaddress
 import json
@@ -17,7 +18,7 @@ import sys
 from bpp3d._version import __version__
 from bpp3d.service.journal import Journal, JournalError
 from bpp3d.service.pallet import (Pallet, PalletError, PalletSpec, _vec3, check_kg,
-                                  limit_options, parse_limits)
+                                  fine_factor, limit_options, parse_limits)
 from bpp3d.stability.rules import TREE_MARGIN, StackingTreeRule
 
 MAX_LINE = 64 * 1024          # bytes per request line, newline excluded
@@ -26,6 +27,7 @@ EDGE_CM = 10.0 * TREE_MARGIN  # the stacking tree's hull margin as a length (on 
 MAX_CORRECTIONS = 3           # corrections the service issues for one box (0: none)
 MAX_PALLETS_PLAN = 16         # pallets one plan may choose among
 PLAN_CHOICES = ("first_fit", "best_fit")  # how a plan over several pallets picks one
+PLAN_ON = ("auto", "grid", "fine", "lattice")  # where a plan is made (docs/protocol.md)
 OPS = ("hello", "open", "plan", "place", "status", "close", "list")
 
 
@@ -83,8 +85,8 @@ class PlanningService:
         if not (drift_cm >= 0 and math.isfinite(drift_cm)):
             raise ValueError(f"drift_cm must be ≥ 0, got {drift_cm}")
         self.drift_cm = float(drift_cm)
-        if plan_on not in ("auto", "grid", "fine"):
-            raise ValueError(f"plan_on must be auto, grid or fine, got {plan_on!r}")
+        if plan_on not in PLAN_ON:
+            raise ValueError(f"plan_on must be one of {', '.join(PLAN_ON)}, got {plan_on!r}")
         self.plan_on = plan_on
         self._per_cell: dict[tuple, tuple] = {}  # (cell_cm, drift, pallet limits) -> rules
         self.pallets: dict[str, Pallet] = {}
@@ -231,6 +233,12 @@ class PlanningService:
         spec = PalletSpec(pid, bin_cm, float(cell), self.tol_cm, origin, float(yaw),
                           self.support, **limits)
         grid = spec.grid()
+        named = spec.cell_cm
+        if self.plan_on == "lattice":  # plan on the fine twin's lattice, under the named cells
+            k = fine_factor(grid, spec.cell_cm)
+            if k > 1:
+                spec = dataclasses.replace(spec, cell_cm=spec.cell_cm / k)
+                grid = spec.grid()
         if not self._plays(grid):
             raise PalletError("bad_request", f"policy {self.policy_name!r} plans "
                               f"{'×'.join(map(str, self.policy_grid))} grids or integer "
@@ -241,6 +249,8 @@ class PlanningService:
             self.journal.open(spec)
         self.pallets[pid] = p
         out = {"pallet": pid, "grid": list(grid), "cell_cm": spec.cell_cm}
+        if spec.cell_cm != named:
+            out["named_cell_cm"] = named
         if any(v is not None for v in spec.limits):
             out["limits"] = {k: v for k, v in spec.to_dict().items()
                              if k in ("max_kg", "max_height_cm", "com_cm")}
@@ -318,8 +328,6 @@ class PlanningService:
                 raise PalletError("bad_request", "time_budget_ms must be a number of "
                                   f"milliseconds in [0, 60000], got {budget!r}")
             if search is not None:
-                import dataclasses
-
                 search = (search[0], dataclasses.replace(search[1], time_budget=budget / 1e3))
         kgs = req.get("items_kg")
         if kgs is not None and (not isinstance(kgs, list) or not isinstance(
@@ -381,7 +389,7 @@ class PlanningService:
         """(rule on the fine twin's cells, whether the plan's mask comes from it): with
         ``plan_on="fine"`` the planning rule itself there, drift tolerance included; else the
         plain rule that vetoes the grid's picks."""
-        fine = self.plan_on == "fine" or (self.plan_on == "auto" and p.fine_cm < p.c)
+        fine = self.plan_on == "fine" or (self.plan_on != "grid" and p.fine_cm < p.c)
         return self.rules_for(p.fine_cm, drift=fine, spec=p.spec)[0], fine
 
     def _correction(self, p: Pallet, box, rule, seq: int, stable: bool, k: int):
