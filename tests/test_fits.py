@@ -40,7 +40,7 @@ def test_feasible_lp_is_a_placement_of_the_mask(seed, name, tries):
             assert m[lp]
 
 
-def _judge_all(pol, env, draws):
+def _judge_all(pol, env, draws, second=0.0):
     """Each of the heuristic's top candidates' value on ``draws``, in its order."""
     s = env.state
     obs = {"heightmap": s.bin.heightmap, "boxes": s.sequence[s.index][None],
@@ -49,16 +49,17 @@ def _judge_all(pol, env, draws):
     for a in pol.base.ranked(obs, pol.cfg.top):
         c = s.bin.copy()
         c.place(s.sequence[s.index], *a)
-        out.append((a, pol.judge(c, draws, env.rule)))
+        out.append((a, pol.judge(c, draws, env.rule, second=second)))
     return out
 
 
-def test_picks_the_first_candidate_keeping_the_most_volume():
+@pytest.mark.parametrize("second", [0.0, 1.0])
+def test_picks_the_first_candidate_keeping_the_most_volume(second):
     """On every decision of a few episodes: the pick is the first of brf's candidates with
     the largest judged value on the same draws (so brf's own pick when it keeps every draw),
     and it is feasible."""
     seqs = datasets.generate("rs", 3, 10, 5)
-    pol = get_policy("brf+fits:top=6,samples=6")
+    pol = get_policy(f"brf+fits:top=6,samples=6,second={second}")
     env = OnlineBPPEnv(stability="stacking_tree")
     pol.bind(env)
     differs = 0
@@ -72,13 +73,27 @@ def test_picks_the_first_candidate_keeping_the_most_volume():
             a = pol.act(obs)
             pol.rng.bit_generator.state = state
             draws = pol.draw((10, 10, 10), pol.cfg.samples)
-            vals = _judge_all(pol, env, draws)
+            vals = _judge_all(pol, env, draws, second)
             best = max(v for _, v in vals)
             assert a == next(c for c, v in vals if v == best)
             differs += a != vals[0][0]
             assert obs["mask"][a]
             obs, _, done, _, _ = env.step(a)
     assert differs > 0  # the lookahead did overrule brf somewhere
+
+
+def test_second_counts_room_for_two_boxes_of_a_size():
+    """Known answer: a 7×7 patch of floor takes one 5×5×6 box but not two (side by side or
+    stacked), a 10×10 floor takes both; ``second=w`` adds w × its volume only there."""
+    rule = get_rule("stacking_tree")
+    narrow = Bin()
+    narrow.place((3, 10, 10), 0, 7, 0)   # walls to the top along x = 7..9 and y = 7..9
+    narrow.place((7, 3, 10), 0, 0, 7)
+    wide = Bin()
+    draws = np.array([[5, 5, 6]])
+    for b, two in ((narrow, False), (wide, True)):
+        assert FitsLookahead.judge(b, draws, rule) == 150.0
+        assert FitsLookahead.judge(b, draws, rule, second=0.5) == 150.0 * (1.5 if two else 1)
 
 
 def test_top_one_and_unbound_are_the_heuristic():
@@ -109,7 +124,9 @@ def test_nonunit_items_on_a_fine_grid():
 def test_options_and_bad_names():
     assert parse_fits("") == FitsConfig()
     assert parse_fits("top=3,items=nonunit") == FitsConfig(top=3, items="nonunit")
-    for bad in ("top=0", "samples=0", "depth=2", "top=x", "items=nope"):
+    assert parse_fits("second=0.5").second == 0.5
+    for bad in ("top=0", "samples=0", "depth=2", "top=x", "items=nope", "second=-1",
+                "second=inf", "second=x"):
         with pytest.raises(ValueError):
             parse_fits(bad)
     for bad in ("br+fits", "brf+fitsy", "pretrained:rs-10+fits"):

@@ -3,9 +3,12 @@
 The heuristic's ``top`` best placements (its own order, ``ranked``) are each played on a copy
 of the bin, and each resulting bin s'_a is judged by what the next box can still do there:
 
-    Q(a) = E_{next item j} [ vol(j) · 1(j has a feasible placement on s'_a) ]
+    Q(a) = E_{next item j} [ vol(j) · (1(j fits on s'_a) + w · 1(a second j fits on s'_a + j)) ]
 
-the expected volume packed at the next step. The next item is unknown, so the expectation
+the expected volume packed at the next step, and, with weight w (``second``), whether there
+is room for a second box like it once the first stands where the judge found it a place:
+a place that takes one box of a size but not two is a ragged hole, the kind that ends an
+episode a few boxes later. The next item is unknown, so the expectation
 runs over ``samples`` item types drawn uniformly from the item set, the same draws for every
 candidate (common random numbers). The heuristic's order breaks ties, and it is most often a
 tie: when every draw still fits after the heuristic's own pick, that pick is the answer and
@@ -73,18 +76,21 @@ class FitsConfig:
     top: int = 16
     samples: int = 64
     items: str = "125"
+    second: float = 0.0
 
     def __post_init__(self):
         if int(self.top) < 1:
             raise ValueError(f"fits top must be ≥ 1, got {self.top}")
         if int(self.samples) < 1:
             raise ValueError(f"fits samples must be ≥ 1, got {self.samples}")
+        if not 0 <= float(self.second) < float("inf"):
+            raise ValueError(f"fits second must be a number ≥ 0, got {self.second}")
         from bpp3d.core.items import get_spec
 
         get_spec(self.items)  # fails on an unknown set
 
     def spec(self) -> str:
-        return f"top={self.top},samples={self.samples},items={self.items}"
+        return f"top={self.top},samples={self.samples},items={self.items},second={self.second:g}"
 
 
 def parse_options(opts: str, kinds: dict, what: str, usage: str) -> dict:
@@ -106,9 +112,11 @@ def parse_options(opts: str, kinds: dict, what: str, usage: str) -> dict:
 
 
 def parse_fits(opts: str) -> FitsConfig:
-    """``FitsConfig`` from ``"top=8,samples=16,items=nonunit"`` (any subset; "" = defaults)."""
-    return FitsConfig(**parse_options(opts, {"top": int, "samples": int, "items": str},
-                                      "fits", "top=N, samples=N, items=SET"))
+    """``FitsConfig`` from ``"top=8,samples=16,items=nonunit,second=1"`` (any subset; "" =
+    defaults)."""
+    return FitsConfig(**parse_options(opts, {"top": int, "samples": int, "items": str,
+                                             "second": float},
+                                      "fits", "top=N, samples=N, items=SET, second=W"))
 
 
 class FitsLookahead(NextItemDraws, Policy):
@@ -162,12 +170,13 @@ class FitsLookahead(NextItemDraws, Policy):
         if len(cand) <= 1:
             return (cand or ranked or [self.base.act(obs)])[0]
         draws = self.draw((b.L, b.W, b.H), self.cfg.samples)
-        full = float(np.prod(draws.astype(np.float64), axis=1).sum())
+        w = float(self.cfg.second)
+        full = float(np.prod(draws.astype(np.float64), axis=1).sum()) * (1.0 + w)
         best, best_v = cand[0], -1.0
         for a in cand:
             c = b.copy()
             c.place(item, *a, mass=mass, max_load=max_load)  # as the environment does
-            v = self.judge(c, draws, rule, self._hints)
+            v = self.judge(c, draws, rule, self._hints, w)
             if v > best_v:
                 best, best_v = a, v
             if v >= full:  # every draw fits: no later candidate can do better
@@ -175,11 +184,13 @@ class FitsLookahead(NextItemDraws, Policy):
         return best
 
     @staticmethod
-    def judge(b, draws: np.ndarray, rule, hints: dict | None = None) -> float:
+    def judge(b, draws: np.ndarray, rule, hints: dict | None = None,
+              second: float = 0.0) -> float:
         """The volume of the ``draws`` (n, 3) that have a feasible placement on bin ``b``
-        under ``rule``, each weighing its volume (uniform density). ``hints``: item type →
-        the last placement found for it, checked first (it most often still stands on the
-        next candidate's bin); updated."""
+        under ``rule``, each weighing its volume (uniform density); plus ``second`` × the
+        volume of those of them of which a second one fits once the first is placed at the
+        placement found. ``hints``: item type → the last placement found for it, checked
+        first (it most often still stands on the next candidate's bin); updated."""
         from bpp3d.stability.rules import feasible_lp
 
         hints = {} if hints is None else hints
@@ -189,7 +200,15 @@ class FitsLookahead(NextItemDraws, Policy):
             key = tuple(int(s) for s in it)
             v = float(np.prod(it.astype(np.float64)))
             lp = feasible_lp(rule, b, it, mass=v, hint=hints.get(key))
-            if lp is not None:
-                hints[key] = lp
-                out += n * v  # whole numbers: the sum is exact in any order
+            if lp is None:
+                continue
+            hints[key] = lp
+            out += n * v  # whole numbers: the sum is exact in any order
+            if second > 0:
+                c = b.copy()
+                c.place(it, *lp, mass=v)
+                lp2 = feasible_lp(rule, c, it, mass=v, hint=hints.get(key + (2,)))
+                if lp2 is not None:
+                    hints[key + (2,)] = lp2
+                    out += second * n * v
         return float(out)
