@@ -6,7 +6,7 @@ of the bin, and each resulting bin s'_a is judged by what the next box can still
     Q(a) = E_{next item j} [ vol(j) · (1(j fits on s'_a) + w · 1(a second j fits on s'_a + j)) ]
 
 the expected volume packed at the next step, and, with weight w (``second``), whether there
-is room for a second box like it once the first stands where the judge found it a place:
+is room for a second box like it once the first stands where ``feasible_lp`` places it:
 a place that takes one box of a size but not two is a ragged hole, the kind that ends an
 episode a few boxes later. The next item is unknown, so the expectation
 runs over ``samples`` item types drawn uniformly from the item set, the same draws for every
@@ -176,7 +176,7 @@ class FitsLookahead(NextItemDraws, Policy):
         for a in cand:
             c = b.copy()
             c.place(item, *a, mass=mass, max_load=max_load)  # as the environment does
-            v = self.judge(c, draws, rule, self._hints, w)
+            v = self.judge(c, draws, rule, self._hints, w, beat=best_v if best_v >= 0 else None)
             if v > best_v:
                 best, best_v = a, v
             if v >= full:  # every draw fits: no later candidate can do better
@@ -185,21 +185,31 @@ class FitsLookahead(NextItemDraws, Policy):
 
     @staticmethod
     def judge(b, draws: np.ndarray, rule, hints: dict | None = None,
-              second: float = 0.0) -> float:
+              second: float = 0.0, beat: float | None = None) -> float:
         """The volume of the ``draws`` (n, 3) that have a feasible placement on bin ``b``
         under ``rule``, each weighing its volume (uniform density); plus ``second`` × the
         volume of those of them of which a second one fits once the first is placed at the
-        placement found. ``hints``: item type → the last placement found for it, checked
-        first (it most often still stands on the next candidate's bin); updated."""
+        placement :func:`~bpp3d.stability.rules.feasible_lp` finds for it on ``b``.
+        ``hints``: item type → the last placement found for it, checked first (it most often
+        still stands on the next candidate's bin; existence tests only); updated. ``beat``:
+        stop once the value can no longer exceed it (the largest types are judged first);
+        the value returned is then at most ``beat``."""
         from bpp3d.stability.rules import feasible_lp
 
         hints = {} if hints is None else hints
         types, counts = np.unique(np.asarray(draws, np.int32), axis=0, return_counts=True)
+        vols = np.prod(types.astype(np.float64), axis=1)
+        left = float((counts * vols).sum()) * (1.0 + second)  # the most the rest can add
         out = 0.0
-        for it, n in zip(types, counts):  # a type drawn twice is tested once
+        for i in np.argsort(-vols, kind="stable"):  # a type drawn twice is tested once
+            it, n, v = types[i], int(counts[i]), float(vols[i])
+            if beat is not None and out + left < beat - 1e-9 * (1.0 + abs(beat)):
+                return out  # it cannot catch up (ties go to the earlier candidate anyway)
+            left -= n * v * (1.0 + second)
             key = tuple(int(s) for s in it)
-            v = float(np.prod(it.astype(np.float64)))
-            lp = feasible_lp(rule, b, it, mass=v, hint=hints.get(key))
+            # with second > 0 the first box stands where feasible_lp puts it on this bin
+            # alone (no hint: the value must not depend on what was judged before)
+            lp = feasible_lp(rule, b, it, mass=v, hint=None if second > 0 else hints.get(key))
             if lp is None:
                 continue
             hints[key] = lp
