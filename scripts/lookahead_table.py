@@ -1,25 +1,44 @@
 #!/usr/bin/env python
 """Regenerates the k = 1…10 and batched-search tables of docs/results/lookahead.md.
 
-Usage: scripts/lookahead_table.py DIR (the `bpp3d evaluate --json` files in DIR)."""
+Usage: scripts/lookahead_table.py DIR (the `bpp3d evaluate --json` files in DIR). Files
+NAME.cC.json are chunks of one run (e.g. 50 sequences each): their episodes are pooled into
+one row NAME, whose decision time is the range of the chunks' medians and the largest of
+their p99s (the files keep no single decision times)."""
 
 import json
+import math
 import sys
+from collections import defaultdict
 from pathlib import Path
 
-rows = []
+runs = defaultdict(list)
 for f in sorted(Path(sys.argv[1]).glob("*.json")):
-    s = json.loads(f.read_text())
+    runs[f.stem.split(".c")[0]].append(json.loads(f.read_text()))
+
+rows = []
+for name, parts in runs.items():
+    s = parts[0]
     se = s.get("search") or {}
-    rows.append((s.get("lookahead", 1), f.stem, se.get("method", "–"), se.get("simulations", "–"),
-                 se.get("workers", "–"), se.get("node_sampling", "–"), se.get("batch", 1), s))
+    util = [u for p in parts for u in p["utilization_per_episode"]]
+    items = [i for p in parts for i in p["items_per_episode"]]
+    n = len(util)
+    mean = sum(util) / n
+    sd = math.sqrt(sum((u - mean) ** 2 for u in util) / (n - 1)) if n > 1 else 0.0
+    meds = [p["decision_ms_median"] for p in parts]
+    med = (f"{meds[0]:.0f}" if len(parts) == 1
+           else f"{min(meds):.0f}–{max(meds):.0f}")
+    p99 = max(p["decision_ms_p99"] for p in parts)
+    rows.append((s.get("lookahead", 1), name, se.get("method", "–"), se.get("simulations", "–"),
+                 se.get("workers", "–"), se.get("node_sampling", "–"), se.get("batch", 1), s,
+                 mean, sd / math.sqrt(n), sum(items) / n, med, p99, n))
 print("| run | policy | k | search | simulations | workers | batch | node sampling | utilization % "
-      "| items | decision ms (median / p99) | episodes |")
-print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-for k, name, m, sims, w, ns, bt, s in sorted(rows, key=lambda r: (r[0], r[1])):
+      "| ± SE | items | decision ms (median / p99) | episodes |")
+print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+for k, name, m, sims, w, ns, bt, s, mean, sem, items, med, p99, n in sorted(
+        rows, key=lambda r: (r[0], r[1])):
     if m == "brute" or m == "–":
         sims = w = ns = bt = "–"
     pol = "bph (re-ordering)" if s["policy"] == "bph-reorder" else "model"
-    print(f"| {name} | {pol} | {k} | {m} | {sims} | {w} | {bt} | {ns} | {100 * s['utilization_mean']:.1f} "
-          f"| {s['items_mean']:.1f} | {s['decision_ms_median']:.0f} / {s['decision_ms_p99']:.0f} "
-          f"| {s['episodes']} |")
+    print(f"| {name} | {pol} | {k} | {m} | {sims} | {w} | {bt} | {ns} | {100 * mean:.1f} "
+          f"| {100 * sem:.1f} | {items:.1f} | {med} / {p99:.0f} | {n} |")

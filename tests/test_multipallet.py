@@ -153,6 +153,28 @@ def test_network_best_fit_uses_the_critic(stream):
     check_invariants(res, items, vols, 2)
 
 
+def test_lookahead_policy_plans_on_each_pallet(stream, monkeypatch):
+    """``brf+fits`` as the per-pallet policy: every decision is its ``plan`` on that pallet's
+    own bin (not the bare heuristic's ``act``), and the pallets stay feasible."""
+    items, vols = stream
+    pol = get_policy("brf+fits")
+    seen = []
+    plan = pol.plan
+
+    def spy(b, item, mass, heightmap, mask, rule, max_load=None):
+        seen.append((b, mass))
+        assert np.array_equal(heightmap, b.heightmap) and mask.any()
+        return plan(b, item, mass, heightmap, mask, rule, max_load)
+
+    monkeypatch.setattr(pol, "plan", spy)
+    pl = MultiPalletPlanner(pol, 2, "first_fit")
+    res = pack_stream(pl, items[:80], vols[:80])
+    check_invariants(res, items[:80], vols[:80], 2)
+    bins = {id(p.bin) for p in res.pallets}
+    assert len(seen) >= 80 and {id(b) for b, _ in seen} <= bins
+    assert [m for _, m in seen[:3]] == [float(v) for v in vols[:3]]
+
+
 def test_bad_input():
     br = get_policy("br")
     with pytest.raises(ValueError, match="pallets must be an integer"):
@@ -212,6 +234,10 @@ def test_cli_smoke(tmp_path):
                             "--streams", "1", "--json", str(js)])
     assert r.exit_code == 0, r.output
     assert [x["close"] for x in json.loads(js.read_text())["runs"]] == ["space", "fullest"]
+    r = runner.invoke(app, ["pallets", "--policy", "brf+fits", "--stream", "30", "--streams",
+                            "1", "--json", str(js)])
+    assert r.exit_code == 0, r.output
+    assert json.loads(js.read_text())["policy"] == "brf+fits"
 
 
 @pytest.mark.parametrize("args, msg", [

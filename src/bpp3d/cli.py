@@ -373,7 +373,8 @@ def _suite(suite, policies, dataset, episodes, resolution, stability, seed, work
 @app.command(epilog=_example("bpp3d pallets --policy br --pallets 1,4 --streams 1 --stream 300"))
 def pallets(
     policy: str = typer.Option("br", "--policy", help="the per-pallet policy: a heuristic, "
-                               "pretrained:NAME or PATH.pt"),
+                               "pretrained:NAME, PATH.pt or a one-step lookahead "
+                               "(brf+fits)"),
     pallets_: str = typer.Option("2", "--pallets", help="open pallets N (≥ 1); several, "
                                  "comma-separated (1,2,4), run in one process"),
     choice: str = typer.Option("first_fit", "--pallet-choice",

@@ -27,6 +27,9 @@ never got a box are not counted. With N = 1 and ``first_fit`` the first pallet g
 the placements of a plain single-bin episode on the stream (the env's episode ends at the
 first box that does not fit; here that box opens the next pallet).
 
+The per-pallet policy may be a one-step lookahead (``brf+fits``, ``rs-10+critic``): it plays
+its candidates on the pallet's own bin (its ``plan``, as in the planning service).
+
 This sits in the search layer: it decides by trying the policy on several states and
 comparing them, with the critic's judge of :mod:`bpp3d.search.critic`.
 """
@@ -125,9 +128,10 @@ class MultiPalletPlanner:
     def __init__(self, policy: Policy, pallets: int = 2, choice: str = "first_fit",
                  bin_size=(10, 10, 10), rule: str | Rule = "stacking_tree",
                  samples: int = CRITIC_SAMPLES, seed: int = 0, close: str = "space"):
-        if getattr(policy, "reorders", False) or hasattr(policy, "bind"):
+        if getattr(policy, "reorders", False) or (hasattr(policy, "bind")
+                                                   and not hasattr(policy, "plan")):
             raise ValueError(f"policy {getattr(policy, 'name', policy)!r} needs the env bound "
-                             "to it (re-ordering, +critic); give a plain per-pallet policy")
+                             "to it (re-ordering); give a per-pallet policy")
         self.policy = policy
         self.n = check_pallets(pallets)
         self.choice = check_choice(choice)
@@ -182,7 +186,10 @@ class MultiPalletPlanner:
         if not m.any():
             return None
         obs = observation(p.bin, np.asarray(item, np.int32)[None], m)
-        o, x, y = (int(v) for v in self.policy.act(obs))
+        plan = getattr(self.policy, "plan", None)  # a lookahead plays its candidates on p
+        act = (plan(p.bin, item, volume, obs["heightmap"], m, self.rule) if plan is not None
+               else self.policy.act(obs))
+        o, x, y = (int(v) for v in act)
         if not m[o, x, y]:
             raise RuntimeError(f"policy {getattr(self.policy, 'name', '?')!r} chose an "
                                f"infeasible placement {(o, x, y)}")
