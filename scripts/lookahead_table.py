@@ -26,8 +26,8 @@ for name, parts in runs.items():
     mean = sum(util) / n
     sd = math.sqrt(sum((u - mean) ** 2 for u in util) / (n - 1)) if n > 1 else 0.0
     meds = [p["decision_ms_median"] for p in parts]
-    med = (f"{meds[0]:.0f}" if len(parts) == 1
-           else f"{min(meds):.0f}–{max(meds):.0f}")
+    lo, hi = f"{min(meds):.0f}", f"{max(meds):.0f}"
+    med = lo if lo == hi else f"{lo}–{hi}"
     p99 = max(p["decision_ms_p99"] for p in parts)
     rows.append((s.get("lookahead", 1), name, se.get("method", "–"), se.get("simulations", "–"),
                  se.get("workers", "–"), se.get("node_sampling", "–"), se.get("batch", 1), s,
