@@ -8,13 +8,14 @@ their p99s (the files keep no single decision times)."""
 
 import json
 import math
+import re
 import sys
 from collections import defaultdict
 from pathlib import Path
 
 runs = defaultdict(list)
 for f in sorted(Path(sys.argv[1]).glob("*.json")):
-    runs[f.stem.split(".c")[0]].append(json.loads(f.read_text()))
+    runs[re.sub(r"\.c\d+$", "", f.stem)].append(json.loads(f.read_text()))
 
 rows = []
 for name, parts in runs.items():
