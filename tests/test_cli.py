@@ -102,6 +102,11 @@ def test_bench_json(tmp_path):
     assert b["env_steps_per_s"]["10"] > 0
     assert set(b["bin_ops_us"]["10"]) == {"copy", "place_undo", "copy_with_tree",
                                          "place_undo_with_tree"}
+    pm = b["policy_ms"]  # the model's pass, contiguous and channels-last, per batch size
+    assert pm["policy"] == "pretrained:rs-10" and set(pm["nchw"]) == set(pm["nhwc"]) == \
+        {"1", "16", "160"}
+    assert all(v > 0 for f in ("nchw", "nhwc") for v in pm[f].values())
+    assert "greedy pass" in r.output
 
 
 def test_rule_lists_keep_options_with_their_rule():
@@ -193,6 +198,7 @@ def test_train_bad_input(tmp_path, args, msg):
 @pytest.mark.parametrize("args, msg", [
     (["--lookahead", "3", "--plans", "some"], "unknown --plans 'some'"),
     (["--lookahead", "3", "--node-sampling", "zipf"], "unknown node sampling"),
+    (["--lookahead", "3", "--virtual-rule", "physics"], "unknown virtual rule 'physics'"),
 ])
 def test_evaluate_bad_search_options(args, msg):
     r = run("evaluate", "--policy", "br", "--dataset", "rs", "--episodes", "1", *args)
@@ -206,6 +212,7 @@ def test_evaluate_lookahead_batched_and_any_plans(tmp_path):
     assert r.exit_code == 0, r.output
     s = json.loads(out.read_text())
     assert s["search"]["batch"] == 4 and s["search"]["buildable"] is False
+    assert s["search"]["virtual_rule"] == "same"
     assert 0 < s["simulations_median"] <= 8
 
 

@@ -23,7 +23,7 @@ MODULES = {
     "bpp3d.io": 0,         # atomic file writes: used by core.datasets
     "bpp3d.extras": 0,     # optional-dependency messages: used by agents.registry
     "bpp3d.workers": 0,    # spawned pipe workers: used by agents.vec, search.parallel
-    "bpp3d.bench": 3,      # kernel benchmarks: core, stability, env, agents.heuristics
+    "bpp3d.bench": 3,      # benchmarks: core, stability, env, agents (heuristics, a model)
     "bpp3d.evaluate": 4,   # agents.evaluation with the lookahead search on top
     "bpp3d.audit": 4,      # the stability audit: evaluate, stability.physics
     "bpp3d.demo": 4,       # evaluate, env.viewer

@@ -409,3 +409,72 @@ def test_root_parallel_time_budget_runs_each_workers_first_batch_only():
 def test_time_budget_must_be_a_finite_non_negative_number(bad):
     with pytest.raises(ValueError, match="time_budget"):
         SearchConfig(time_budget=bad)
+
+
+def test_sampling_weights_are_cached_read_only():
+    w = sampling_weights("normal", 6)
+    assert sampling_weights("normal", 6) is w
+    with pytest.raises(ValueError):
+        w[0] = 1.0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_tree_virtual_rule_accepts_only_what_the_same_rule_accepts(seed):
+    """``virtual="tree"`` judges virtual items by the plain tree (lp=0): a subset of the LPs
+    the default rule's rescue accepts, on the same bin, with the virtual mass; the real item
+    keeps the real rule."""
+    b, items = _state(seed + 30, n=14)
+    same = Planner(get_policy("dblf"), "stacking_tree")
+    tree = Planner(get_policy("dblf"), "stacking_tree", virtual="tree")
+    assert tree.rule_virtual.lp == 0 and tree.rule_virtual.mass_coef == same.rule_virtual.mass_coef
+    assert tree.rule_real.lp == same.rule_real.lp == 2
+    for it in items:
+        m_same = same.rule_virtual.mask(b, it).astype(bool)
+        m_tree = tree.rule_virtual.mask(b, it).astype(bool)
+        assert not (m_tree & ~m_same).any()
+    arrival = np.arange(len(items))
+    for p in (same, tree):  # the real item: the real rule's mask, whatever the virtual rule
+        c = b.copy()
+        assert p._mask(c, items, arrival, (), 0).tolist() == \
+            get_rule("stacking_tree").mask(b, items[0]).astype(bool).tolist()
+
+
+def test_tree_virtual_rule_search_places_only_feasible_items():
+    ss = datasets.test_set("rs", 10)
+    r = evaluate("br", ss, rule="stacking_tree", episodes=2, lookahead=4,
+                 search={"method": "mcts", "simulations": 24, "virtual_rule": "tree"})
+    assert 0 < r["summary"]["utilization_mean"] <= 1  # run_episode raises on any infeasible
+    with pytest.raises(ValueError, match="virtual rule"):
+        SearchConfig(virtual_rule="physics")
+    with pytest.raises(ValueError, match="virtual rule"):
+        Planner(get_policy("br"), "stacking_tree", virtual="physics")
+
+
+def test_loaded_model_is_channels_last_and_agrees_with_the_contiguous_one():
+    """``NetPolicy.load`` keeps the weights and states NHWC (speed only): the same greedy
+    placements and values as the contiguous model on real search states."""
+    import torch
+
+    from bpp3d.agents.policy import NetPolicy
+    from bpp3d.agents.registry import get_policy as gp
+
+    fast = gp("pretrained:rs-10")
+    assert fast.channels_last
+    assert fast.model.trunk[0][0].weight.is_contiguous(memory_format=torch.channels_last)
+    slow = NetPolicy(type(fast.model)(fast.model.cfg))
+    slow.model.load_state_dict(fast.model.state_dict())
+    slow.model.to(memory_format=torch.contiguous_format)
+    rule = get_rule("stacking_tree")
+    obs, hms, masks = [], [], []
+    for seed in range(20):
+        b, items = _state(seed, n=6 + seed % 8)
+        m = rule.mask(b, items[0])
+        if m.any():
+            obs.append({"heightmap": b.heightmap, "boxes": items[:1].astype(np.int32),
+                        "mask": m})
+            hms.append(b.heightmap)
+            masks.append(np.stack([rule.mask(b, it) for it in items]))
+    assert len(obs) >= 10
+    assert fast.act_batch(obs) == slow.act_batch(obs)
+    assert fast.values(hms, items, masks) == pytest.approx(slow.values(hms, items, masks),
+                                                           rel=1e-4, abs=1e-5)

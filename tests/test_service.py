@@ -316,6 +316,13 @@ def test_non_loopback_without_token_is_refused():
     assert "Traceback" not in r.stderr
 
 
+def test_bad_virtual_rule_is_one_line():
+    r = subprocess.run(BPP3D + ["serve", "--port", "0", "--virtual-rule", "physics"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "unknown virtual rule 'physics'" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
 def test_port_in_use_is_one_line():
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))

@@ -1,8 +1,9 @@
-"""``bpp3d bench``: mask time per rule and env steps per second (medians, one core).
+"""``bpp3d bench``: mask time per rule, env steps per second and a shipped model's forward
+pass (medians, one core).
 
 Each figure comes with a baseline measured in the same run: the plain-Python reference mask
 (:mod:`bpp3d.stability.reference`, one LP at a time) for the mask; ``--quick`` times it at
-10×10 only.
+10×10 only. The model's channels-last pass against its contiguous one.
 """
 
 from __future__ import annotations
@@ -117,6 +118,40 @@ def env_steps_per_s(resolution: int, seconds: float = 2.0, stability="centroid")
     return steps / (time.perf_counter() - t0)
 
 
+def policy_ms(name: str = "pretrained:rs-10", batches=(1, 16, 160), repeats: int = 20) -> dict:
+    """ms (median) for one greedy pass of a shipped model over B states on its own grid (random
+    height maps and masks), one thread: ``nchw`` with contiguous weights and states, ``nhwc``
+    channels-last, as :meth:`bpp3d.agents.policy.NetPolicy.load` keeps them. ``{}`` without
+    torch. The lookahead search's batches are 10–20 states, the critic's ~150."""
+    try:
+        import torch
+    except ImportError:
+        return {}
+    from bpp3d.agents.registry import get_policy
+
+    pol = get_policy(name)
+    model, cfg = pol.model, pol.model.cfg
+    rng = np.random.default_rng(0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    out: dict = {"policy": name, "nchw": {}, "nhwc": {}}
+    try:
+        for fmt in ("nchw", "nhwc"):
+            mf = torch.channels_last if fmt == "nhwc" else torch.contiguous_format
+            model.to(memory_format=mf)
+            for B in batches:
+                s = torch.rand(B, 6, cfg.L, cfg.W, generator=torch.Generator().manual_seed(0))
+                s = s.contiguous(memory_format=mf)
+                m = torch.as_tensor(rng.random((B, 2, cfg.L, cfg.W)) < 0.3)
+                with torch.no_grad():
+                    out[fmt][str(B)] = 1e3 * _median_time(lambda: model.greedy(s, m), repeats)
+    finally:
+        model.to(memory_format=torch.channels_last if pol.channels_last
+                 else torch.contiguous_format)
+        torch.set_num_threads(threads)
+    return out
+
+
 DEFAULT_RULES = ("none", "heuristic", "centroid", "stacking_tree:lp=0", "stacking_tree",
                  "stacking_tree:drift=5cm")
 
@@ -126,6 +161,7 @@ def run(quick: bool = False, rules=DEFAULT_RULES) -> dict:
     secs = 0.5 if quick else 2.0
     res["env_steps_per_s"] = {str(R): env_steps_per_s(R, secs) for R in (10, 100)}
     res["bin_ops_us"] = bin_ops_us()
+    res["policy_ms"] = policy_ms(repeats=5 if quick else 20)
     res["speedup_vs_reference"] = {
         rule: {R: res["reference_mask_ms"][rule][R] / v for R, v in d.items()
                if R in res["reference_mask_ms"][rule]}

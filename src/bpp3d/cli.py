@@ -225,6 +225,9 @@ def evaluate(
                                  "policy decides)"),
     node_sampling: str = typer.Option("normal", "--node-sampling",
                                       help="normal | random | 1/x | 5^x | (1/5)^x | fixed"),
+    virtual_rule: str = typer.Option("same", "--virtual-rule", help="the rule of the "
+                                     "search's virtual items: same (as --stability) or tree "
+                                     "(the plain stacking tree, no LP rescue; faster)"),
     reorder: bool = typer.Option(False, "--reorder", help="with --policy bph: place any of the "
                                  "k visible items (BPP-k with re-ordering)"),
     nonunit: bool = typer.Option(False, "--nonunit"),
@@ -283,7 +286,7 @@ def evaluate(
             spec = {"method": search or "mcts", "simulations": simulations,
                     "workers": search_workers, "node_sampling": node_sampling,
                     "batch": search_batch, "partial": partial,
-                    "time_budget": time_budget / 1000.0}
+                    "time_budget": time_budget / 1000.0, "virtual_rule": virtual_rule}
             if plans == "any":
                 spec["buildable"] = False
             SearchConfig(**spec)  # bad options: one line
@@ -464,7 +467,8 @@ def bench(
                               show_default="none, heuristic, centroid, stacking_tree:lp=0, "
                               "stacking_tree, stacking_tree:drift=5cm"),
 ):
-    """Mask time per rule (10×10, 100×100, ~30 items) and env steps/s; medians, one core."""
+    """Mask time per rule (10×10, 100×100, ~30 items), env steps/s and a model's forward
+    pass; medians, one core."""
     def go():
         from rich.console import Console
         from rich.table import Table
@@ -496,6 +500,11 @@ def bench(
             f"{R}×{R}: {d['copy']:.1f} / {d['place_undo']:.1f} "
             f"(with tree {d['copy_with_tree']:.1f} / {d['place_undo_with_tree']:.1f})"
             for R, d in r["bin_ops_us"].items()))
+        pm = r["policy_ms"]
+        if pm:
+            c.print(f"{pm['policy']} greedy pass, ms (contiguous → channels-last): " + "; ".join(
+                f"{B} states {pm['nchw'][B]:.2f} → {pm['nhwc'][B]:.2f} "
+                f"(×{pm['nchw'][B] / pm['nhwc'][B]:.2f})" for B in pm["nchw"]))
         if json_out is not None:
             from bpp3d.evaluate import write_atomic
 
@@ -825,6 +834,9 @@ def serve(
     time_budget: float = typer.Option(0.0, "--time-budget", min=0.0,
                                       help="MCTS milliseconds per decision (0: none); "
                                       "--simulations still caps the search"),
+    virtual_rule: str = typer.Option("same", "--virtual-rule", help="the rule of the "
+                                     "search's virtual items: same (as --stability) or tree "
+                                     "(the plain stacking tree, no LP rescue; faster)"),
     tol_cm: float = typer.Option(1.0, "--tol-cm", min=0.0, help="pose and size tolerance"),
     support: str = typer.Option("levels", "--support", help="twin: a box top between grid "
                                 "levels carries nothing (levels) or carries at the rounded-up "
@@ -861,7 +873,7 @@ def serve(
             from bpp3d.search.lookahead import SearchConfig
 
             cfg = SearchConfig(method=search, simulations=simulations, batch=search_batch,
-                               time_budget=time_budget / 1000.0)
+                               time_budget=time_budget / 1000.0, virtual_rule=virtual_rule)
         if journal is not None and journal.is_dir():
             raise UserError(f"journal {journal} is a directory")
         if support not in ("levels", "rounded"):

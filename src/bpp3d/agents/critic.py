@@ -35,7 +35,6 @@ import torch
 
 from bpp3d.agents.fits import NextItemDraws, parse_options
 from bpp3d.agents.heuristics import FlatBoundaryRule, Policy
-from bpp3d.agents.networks import state_tensor
 from bpp3d.agents.policy import _lift
 
 
@@ -137,7 +136,7 @@ class CriticLookahead(NextItemDraws, Policy):
         base = self.base
         hm, it, mk = heightmap[None], np.asarray(item, np.int32)[None, None], mask[None]
         f, hm_c, it_c, mk_c = base._view(hm, it, mk)
-        s = state_tensor(hm_c, it_c, mk_c, base.H)
+        s = base.state(hm_c, it_c, mk_c)
         lp = base.model.joint_logp(s, torch.as_tensor(mk_c, dtype=torch.bool))[0].flatten()
         n = int(torch.isfinite(lp).sum())
         if n == 0:  # nothing on the lattice: the network's own fallback (first fine LP)
@@ -171,7 +170,7 @@ class CriticLookahead(NextItemDraws, Policy):
         crit = self.critic
         _, hm_c, it_c, mk_c = crit._view(np.stack(hms), np.stack(its), np.stack(mks))
         with torch.no_grad():
-            v = crit.model.value(state_tensor(hm_c, it_c, mk_c, crit.H)).numpy()
+            v = crit.model.value(crit.state(hm_c, it_c, mk_c)).numpy()
         return np.where(alive, v, 0.0).reshape(len(bins), len(items)).mean(1)
 
     def plan(self, b, item, volume: float, heightmap: np.ndarray, mask: np.ndarray, rule):

@@ -45,6 +45,17 @@ class Policy:
         raise NotImplementedError
 
 
+def decide(policy, b, item, mass: float, obs, rule) -> tuple[int, int, int]:
+    """The policy's placement of ``item`` on bin ``b``, whose observation is ``obs``: a
+    one-step lookahead (``+critic``, ``brf+fits``: it has ``plan``) simulates its candidates
+    on ``b`` itself under ``rule``; any other policy acts on ``obs``. Outside an env (the
+    planning service, several pallets) this is how a policy is asked."""
+    plan = getattr(policy, "plan", None)
+    if plan is None:
+        return policy.act(obs)
+    return plan(b, item, mass, np.asarray(obs["heightmap"]), np.asarray(obs["mask"]), rule)
+
+
 def _candidates(obs):
     """Feasible LPs of the current item per orientation: list of (o, a, b, c, xs, ys, z)."""
     hm = obs["heightmap"]

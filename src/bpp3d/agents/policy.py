@@ -25,15 +25,24 @@ class NetPolicy(Policy):
         self.model = model.eval()
         self.H = H or model.cfg.H
         self.greedy = greedy
+        self.channels_last = False
 
     @classmethod
     def load(cls, path) -> "NetPolicy":
+        """A checkpoint for inference. Its weights are kept channels-last (NHWC), as are the
+        states fed to it: oneDNN's convolutions run about 10–30% faster so on a CPU
+        (``bpp3d bench``); the values agree to float rounding."""
         ck = torch.load(path, map_location="cpu", weights_only=True)
         model = ActorCritic(NetConfig(**ck["net"]))
         model.load_state_dict(ck["model"])
-        p = cls(model)
+        p = cls(model.to(memory_format=torch.channels_last))
+        p.channels_last = True
         p.name = str(path)
         return p
+
+    def state(self, hm, it, mk) -> torch.Tensor:
+        s = state_tensor(hm, it, mk, self.H)
+        return s.contiguous(memory_format=torch.channels_last) if self.channels_last else s
 
     def factor(self, bin_size) -> int:
         """The lattice factor f of a bin for this model (1: its own grid). ``ValueError`` when
@@ -55,7 +64,7 @@ class NetPolicy(Policy):
         it = np.stack([np.asarray(visible(o)) for o in obs_list])
         mk = np.stack([np.asarray(o["mask"]) for o in obs_list])
         f, hm, it, mk_c = self._view(hm, it, mk)
-        s = state_tensor(hm, it, mk_c, self.H)
+        s = self.state(hm, it, mk_c)
         m = torch.as_tensor(mk_c, dtype=torch.bool)
         with torch.no_grad():
             a = (self.model.greedy(s, m) if self.greedy
@@ -81,7 +90,7 @@ class NetPolicy(Policy):
         hm = np.repeat(np.stack([np.asarray(h) for h in heightmaps]), K, axis=0)
         it = np.tile(np.asarray(items)[:, None, :], (n, 1, 1))
         _, hm, it, mk = self._view(hm, it, np.concatenate([np.asarray(m) for m in masks]))
-        s = state_tensor(hm, it, mk, self.H)
+        s = self.state(hm, it, mk)
         with torch.no_grad():
             return self.model.value(s).view(n, K).mean(1).numpy()
 

@@ -14,13 +14,13 @@ from bpp3d.agents.heuristics import Policy
 from bpp3d.core.bin import Bin
 from bpp3d.env.types import visible
 from bpp3d.search.parallel import root_parallel
-from bpp3d.search.planner import (MCTS, SAMPLINGS, TIE_BREAK, Node, Planner, SearchConfig,
-                                  brute_force, deadline, order_value, partial_value,
-                                  sampling_weights)
+from bpp3d.search.planner import (MCTS, SAMPLINGS, TIE_BREAK, VIRTUAL_RULES, Node, Planner,
+                                  SearchConfig, brute_force, deadline, order_value,
+                                  partial_value, sampling_weights)
 from bpp3d.stability.rules import Rule
 
-__all__ = ["MCTS", "SAMPLINGS", "TIE_BREAK", "LookaheadPolicy", "Node", "Planner", "SearchConfig",
-           "brute_force", "deadline", "order_value", "partial_value", "sampling_weights",
+__all__ = ["MCTS", "SAMPLINGS", "TIE_BREAK", "VIRTUAL_RULES", "LookaheadPolicy", "Node",
+           "Planner", "SearchConfig", "brute_force", "deadline", "order_value", "partial_value", "sampling_weights",
            "search"]
 
 
@@ -51,7 +51,7 @@ class LookaheadPolicy(Policy):
 
     def __init__(self, base, cfg: SearchConfig | None = None, rule: str | Rule = "stacking_tree"):
         self.base, self.cfg = base, cfg or SearchConfig()
-        self.planner = Planner(base, rule, self.cfg.mass_coef)
+        self.planner = Planner(base, rule, self.cfg.mass_coef, virtual=self.cfg.virtual_rule)
         self.name = f"{getattr(base, 'name', 'policy')}+{self.cfg.method}"
         self.env = None
         self.seed, self.t = self.cfg.seed, 0

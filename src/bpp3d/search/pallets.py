@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bpp3d.agents.heuristics import Policy
+from bpp3d.agents.heuristics import Policy, decide
 from bpp3d.core.bin import Bin, check_bin_size, oriented
 from bpp3d.env.env import item_mask, observation
 from bpp3d.env.pallets import check_close, close_key
@@ -186,10 +186,7 @@ class MultiPalletPlanner:
         if not m.any():
             return None
         obs = observation(p.bin, np.asarray(item, np.int32)[None], m)
-        plan = getattr(self.policy, "plan", None)  # a lookahead plays its candidates on p
-        act = (plan(p.bin, item, volume, obs["heightmap"], m, self.rule) if plan is not None
-               else self.policy.act(obs))
-        o, x, y = (int(v) for v in act)
+        o, x, y = (int(v) for v in decide(self.policy, p.bin, item, volume, obs, self.rule))
         if not m[o, x, y]:
             raise RuntimeError(f"policy {getattr(self.policy, 'name', '?')!r} chose an "
                                f"infeasible placement {(o, x, y)}")

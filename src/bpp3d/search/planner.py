@@ -39,6 +39,7 @@ twice the time of one, so a decision costs less than half (docs/results/lookahea
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -50,6 +51,7 @@ from bpp3d.core.bin import Bin
 from bpp3d.stability.rules import Rule, get_rule
 
 SAMPLINGS = ("normal", "random", "1/x", "5^x", "(1/5)^x", "fixed")
+VIRTUAL_RULES = ("same", "tree")
 
 
 @dataclass
@@ -68,6 +70,8 @@ class SearchConfig:
                                   # the first that fails (False: the plain policy decides)
     time_budget: float = 0.0      # seconds of search per decision (0: none); ``simulations``
                                   # still caps it. A batch, once begun, is finished.
+    virtual_rule: str = "same"    # the rule of the virtual items and the critic's masks:
+                                  # "same" (the real rule's) | "tree" (the plain stacking tree)
     seed: int = 0
 
     def __post_init__(self):
@@ -82,10 +86,15 @@ class SearchConfig:
             raise ValueError("mass_coef must be in (0, 1]")
         if not (self.time_budget >= 0 and math.isfinite(self.time_budget)):
             raise ValueError("time_budget must be ≥ 0 seconds")
+        if self.virtual_rule not in VIRTUAL_RULES:
+            raise ValueError(f"unknown virtual rule {self.virtual_rule!r}; "
+                             f"choose {' or '.join(VIRTUAL_RULES)}")
 
 
+@functools.lru_cache(maxsize=None)
 def sampling_weights(kind: str, n: int) -> np.ndarray:
-    """Weights of sorted arrival indices x = 0..n−1 (the node-sampling table of section 5.5)."""
+    """Weights of sorted arrival indices x = 0..n−1 (the node-sampling table of section 5.5).
+    Cached: the array is shared, read-only."""
     x = np.arange(n, dtype=float)
     if kind == "normal":
         w = np.exp(-0.5 * x * x)
@@ -101,7 +110,9 @@ def sampling_weights(kind: str, n: int) -> np.ndarray:
         w = (x == 0).astype(float)
     else:
         raise ValueError(f"unknown node sampling {kind!r}")
-    return w / w.sum() if n else w
+    w = w / w.sum() if n else w
+    w.flags.writeable = False
+    return w
 
 
 # ---------------------------------------------------------------------------------------------
@@ -124,19 +135,31 @@ class Planner:
 
     ``policy.act(obs)`` picks a placement; ``policy.value(obs)`` (optional) is the critic.
     Without a critic an order's value is its accumulated reward alone.
+
+    The current item is judged by the real rule. The virtual items (and the masks the critic
+    sees at an end state) by the same stacking-tree rule with the virtual mass coefficient,
+    or with ``virtual="tree"`` by the plain tree (``lp=0``: no equilibrium-LP rescue). The
+    plain tree accepts a subset of what the rescue accepts, so a plan stays buildable under
+    the real rule; it is the rule the shipped models were trained under, and it saves the
+    virtual items' equilibrium LPs (their cost: docs/results/lookahead.md).
     """
 
     def __init__(self, policy, rule: str | Rule = "stacking_tree", mass_coef: float = 1e-6,
-                 reward_alpha: float = 10.0):
+                 reward_alpha: float = 10.0, virtual: str = "same"):
+        if virtual not in VIRTUAL_RULES:
+            raise ValueError(f"unknown virtual rule {virtual!r}; choose "
+                             f"{' or '.join(VIRTUAL_RULES)}")
         self.policy = policy
         base = get_rule(rule)
         self.rule_real = base
+        self.virtual = virtual
         if hasattr(base, "mass_coef"):
             from bpp3d.stability.rules import StackingTreeRule
 
+            lp = base.lp if virtual == "same" else 0
             self.rule_virtual = StackingTreeRule(mass_coef=mass_coef, margin=base.margin,
                                                  tilt_deg=base.tilt_deg, cop=base.cop,
-                                                 lp=base.lp, mu=base.mu)
+                                                 lp=lp, mu=base.mu if lp == 2 else 0.0)
         else:
             self.rule_virtual = base
         self.mass_coef = float(mass_coef)

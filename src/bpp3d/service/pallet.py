@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from bpp3d.agents.heuristics import decide
 from bpp3d.core.bin import MAX_SIDE, Bin, check_bin_size, mass_unit_kg, oriented
 
 
@@ -361,10 +362,8 @@ class Pallet:
             action, info = run_search(planner, self.bin.copy(), grid, cfg, seed=seed)
             if action is not None and not mask[action]:
                 action = None
-        if action is None:
-            plan = getattr(policy, "plan", None)  # a search policy simulates on the pallet
-            action = (plan(self.bin, first, mass, obs["heightmap"], mask, rule)
-                      if plan is not None else policy.act(obs))
+        if action is None:  # a one-step lookahead simulates on the pallet itself
+            action = decide(policy, self.bin, first, mass, obs, rule)
         o, x, y = (int(v) for v in action)
         if not (0 <= o < 2 and 0 <= x < self.bin.L and 0 <= y < self.bin.W) or \
                 (mask is not None and not mask[o, x, y]):
