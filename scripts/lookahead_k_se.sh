@@ -4,7 +4,8 @@
 # sequences at 10×10 under the default rule, in chunks of 50 (NAME.cC.json; a stopped script
 # resumes at the first chunk not done). Two evaluation processes (one search each) use the
 # two cores. CHUNKS (default "0 1": the first 100 sequences; "0 1 2 3": 200) and KS (the k
-# searched, default "2 3 4 5 6 10") choose the runs.
+# searched, default "2 3 4 5 6 10") choose the runs; VIRTUAL=tree judges the virtual items by
+# the plain tree (--virtual-rule tree; runs named mcts-kK-vtree).
 # Usage: scripts/lookahead_k_se.sh [OUTDIR]   then   scripts/lookahead_table.py OUTDIR
 set -euo pipefail
 out=${1:-runs/lookahead-k-se}
@@ -26,6 +27,8 @@ ev() {  # ev NAME [evaluate options]: each chunk
   done
 }
 ev k1
+virtual=${VIRTUAL:-same}
+suffix=$([ "$virtual" = same ] || echo "-v$virtual")
 for k in ${KS-2 3 4 5 6 10}; do
-  ev "mcts-k$k" --lookahead "$k" --search mcts --simulations 150
+  ev "mcts-k$k$suffix" --lookahead "$k" --search mcts --simulations 150 --virtual-rule "$virtual"
 done

@@ -31,15 +31,18 @@ for name, parts in runs.items():
     med = lo if lo == hi else f"{lo}–{hi}"
     p99 = max(p["decision_ms_p99"] for p in parts)
     rows.append((s.get("lookahead", 1), name, se.get("method", "–"), se.get("simulations", "–"),
-                 se.get("workers", "–"), se.get("node_sampling", "–"), se.get("batch", 1), s,
-                 mean, sd / math.sqrt(n), sum(items) / n, med, p99, n))
-print("| run | policy | k | search | simulations | workers | batch | node sampling | utilization % "
-      "| ± SE | items | decision ms (median / p99) | episodes |")
-print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-for k, name, m, sims, w, ns, bt, s, mean, sem, items, med, p99, n in sorted(
+                 se.get("workers", "–"), se.get("node_sampling", "–"), se.get("batch", 1),
+                 se.get("virtual_rule", "same"), s, mean, sd / math.sqrt(n), sum(items) / n,
+                 med, p99, n))
+print("| run | policy | k | search | simulations | workers | batch | node sampling | virtual rule "
+      "| utilization % | ± SE | items | decision ms (median / p99) | episodes |")
+print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+for k, name, m, sims, w, ns, bt, vr, s, mean, sem, items, med, p99, n in sorted(
         rows, key=lambda r: (r[0], r[1])):
-    if m == "brute" or m == "–":
+    if m == "–":
+        sims = w = ns = bt = vr = "–"
+    elif m == "brute":
         sims = w = ns = bt = "–"
     pol = "bph (re-ordering)" if s["policy"] == "bph-reorder" else "model"
-    print(f"| {name} | {pol} | {k} | {m} | {sims} | {w} | {bt} | {ns} | {100 * mean:.1f} "
+    print(f"| {name} | {pol} | {k} | {m} | {sims} | {w} | {bt} | {ns} | {vr} | {100 * mean:.1f} "
           f"| {100 * sem:.1f} | {items:.1f} | {med} / {p99:.0f} | {n} |")

@@ -259,3 +259,18 @@ def test_missing_extra_only_for_optional_modules():
         with requires("x"):
             raise ModuleNotFoundError("No module named 'bpp3d.nope'", name="bpp3d.nope")
     assert not isinstance(e.value, MissingExtra)
+
+
+def test_evaluate_threads_are_recorded_and_change_no_result(tmp_path):
+    """``--threads`` sets torch's intra-op threads in each process: a speed knob only."""
+    outs = []
+    for t in ("1", "2"):
+        out = tmp_path / f"t{t}.json"
+        r = run("evaluate", "--policy", "pretrained:rs-10", "--dataset", "rs", "--episodes", "3",
+                "--threads", t, "--json", str(out))
+        assert r.exit_code == 0, r.output
+        outs.append(json.loads(out.read_text()))
+    assert [o["threads"] for o in outs] == [1, 2]
+    assert outs[0]["utilization_per_episode"] == outs[1]["utilization_per_episode"]
+    r = run("evaluate", "--policy", "br", "--dataset", "rs", "--episodes", "1", "--threads", "0")
+    assert r.exit_code == 2 and "Traceback" not in r.output

@@ -202,6 +202,9 @@ def evaluate(
     episodes: Optional[int] = typer.Option(None, "--episodes", min=1),
     seed: int = typer.Option(0, "--seed"),
     workers: int = typer.Option(1, "--workers", min=1),
+    threads: int = typer.Option(1, "--threads", min=1, max=256, help="torch threads in each "
+                                "process (a model; more pay for a batched search with cores "
+                                "to spare)"),
     ray: Optional[str] = typer.Option(None, "--ray", help="Ray address: episodes as cluster "
                                       "tasks, or with --search-workers > 1 the search workers "
                                       "as actors; 'local' starts one on 127.0.0.1"),
@@ -301,6 +304,7 @@ def evaluate(
                            lookahead=lookahead, search=spec, reorder=reorder,
                            drift_cm=drift_cm, drift_prob=drift_prob,
                            density=dens, fragile=frag,
+                           threads=threads,
                            progress=lambda k: prog.advance(task, k))
         s = res["summary"]
         s["dataset"] = dataset or "rs"

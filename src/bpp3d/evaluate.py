@@ -52,7 +52,7 @@ def evaluate(policy: str, seqset, *, rule: str = "stacking_tree", episodes: int 
              ray_address: str | None = None, lookahead: int = 1,
              search: dict | None = None, reorder: bool = False,
              warm: bool = True, drift_cm: float = 0.0, drift_prob: float = 0.0,
-             density=None, fragile=None) -> dict:
+             density=None, fragile=None, threads: int = 1) -> dict:
     """Evaluate ``policy`` on the first ``episodes`` sequences of ``seqset``: in this process,
     in ``workers`` local processes, or as tasks on the Ray cluster at ``ray_address`` (with a
     root-parallel search, the episodes run here and the search workers are Ray actors).
@@ -64,13 +64,14 @@ def evaluate(policy: str, seqset, *, rule: str = "stacking_tree", episodes: int 
     (:class:`~bpp3d.env.drift.DriftModel`, episode i's draws seeded by ``seed + i``).
     ``density`` ((lo, hi)) and ``fragile`` ((p, lo, hi)): per-box masses and load limits
     the env draws (:class:`~bpp3d.core.items.Density`, :class:`~bpp3d.core.items.Fragile`;
-    seeded as the drift), recorded in the placements."""
+    seeded as the drift), recorded in the placements. ``threads``: torch's intra-op threads
+    in each process (a model policy)."""
     return _evaluation.run(_run_chunk, _run_chunk_ray, policy, seqset, rule=rule,
                            episodes=episodes, seed=seed, workers=workers, record=record,
                            progress=progress, ray_address=ray_address, lookahead=lookahead,
                            search=search, check_search=_check_search, reorder=reorder,
                            warm=warm, drift_cm=drift_cm, drift_prob=drift_prob,
-                           density=density, fragile=fragile)
+                           density=density, fragile=fragile, threads=threads)
 
 
 #: Named suites of data kinds (:mod:`bpp3d.core.datasets`): ``transfer`` holds distributions

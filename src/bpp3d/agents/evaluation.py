@@ -128,7 +128,7 @@ def run_chunk(args, make_policy, play_episode, warm_policy) -> list[EpisodeResul
     per process and policy before the first timed decision, ``play_episode``
     (:func:`run_episode`) plays each episode."""
     (policy_name, seqset, indices, bin_size, rule, seed, record, lookahead, search,
-     warm, drift) = args
+     warm, drift, threads) = args
     env = OnlineBPPEnv(bin_size=bin_size, stability=rule, lookahead=lookahead, **drift)
     from bpp3d.env.generator import sequence_with_volumes
 
@@ -141,7 +141,8 @@ def run_chunk(args, make_policy, play_episode, warm_policy) -> list[EpisodeResul
     import sys
 
     if "torch" in sys.modules:  # a model policy: one tiny forward pass a decision, so
-        sys.modules["torch"].set_num_threads(1)  # intra-op threads only contend
+        sys.modules["torch"].set_num_threads(threads)  # intra-op threads only contend
+        # (default 1; a batched search on an otherwise idle machine may use more)
     out = []
     for i in indices:
         policy = make_policy(policy_name, seed + i, rule, search)
@@ -163,7 +164,7 @@ def evaluate(policy: str, seqset, *, rule: str = "stacking_tree", episodes: int 
              seed: int = 0, workers: int = 1, record: bool = False, progress=None,
              ray_address: str | None = None, lookahead: int = 1, reorder: bool = False,
              warm: bool = True, drift_cm: float = 0.0, drift_prob: float = 0.0,
-             density=None, fragile=None) -> dict:
+             density=None, fragile=None, threads: int = 1) -> dict:
     """Evaluate ``policy`` (a name or a policy) on the first ``episodes`` sequences of
     ``seqset``: in this process, in ``workers`` local processes, or as tasks on the Ray cluster
     at ``ray_address``. ``lookahead`` k > 1 shows the policy the next k items; ``reorder`` lets
@@ -173,13 +174,14 @@ def evaluate(policy: str, seqset, *, rule: str = "stacking_tree", episodes: int 
     (:class:`~bpp3d.env.drift.DriftModel`, episode i's draws seeded by ``seed + i``).
     ``density`` ((lo, hi)) and ``fragile`` ((p, lo, hi)): per-box masses and load limits
     the env draws (:class:`~bpp3d.core.items.Density`, :class:`~bpp3d.core.items.Fragile`;
-    seeded as the drift), recorded in the placements.
+    seeded as the drift), recorded in the placements. ``threads``: torch's intra-op threads
+    in each process (a model policy).
     With a lookahead search: :func:`bpp3d.evaluate.evaluate`."""
     return run(_run_chunk, _run_chunk_ray, policy, seqset, rule=rule, episodes=episodes,
                seed=seed, workers=workers, record=record, progress=progress,
                ray_address=ray_address, lookahead=lookahead, reorder=reorder, warm=warm,
                drift_cm=drift_cm, drift_prob=drift_prob,
-               density=density, fragile=fragile)
+               density=density, fragile=fragile, threads=threads)
 
 
 def run(run_job, run_job_ray, policy, seqset, *, rule: str = "stacking_tree",
@@ -187,7 +189,7 @@ def run(run_job, run_job_ray, policy, seqset, *, rule: str = "stacking_tree",
         progress=None, ray_address: str | None = None, lookahead: int = 1,
         search: dict | None = None, check_search=None, reorder: bool = False,
         warm: bool = True, drift_cm: float = 0.0, drift_prob: float = 0.0,
-             density=None, fragile=None) -> dict:
+        density=None, fragile=None, threads: int = 1) -> dict:
     """:func:`evaluate`, its jobs (chunks of episodes) run by ``run_job(job)`` (here, or in a
     local process: a module-level function) or ``run_job_ray(policy, seqset, *rest)`` (a Ray
     task).
@@ -197,6 +199,8 @@ def run(run_job, run_job_ray, policy, seqset, *, rule: str = "stacking_tree",
     actors)."""
     from bpp3d.env.drift import DriftModel
 
+    if not 1 <= int(threads) <= 256:
+        raise ValueError(f"threads must be in [1, 256], got {threads}")
     dm = DriftModel(drift_cm, drift_prob)  # fail early on bad values
     drift = {"drift_cm": dm.drift_cm, "drift_prob": dm.drift_prob} if dm.active else {}
     from bpp3d.core.items import Density, Fragile
@@ -230,7 +234,8 @@ def run(run_job, run_job_ray, policy, seqset, *, rule: str = "stacking_tree",
     if ray_search:
         search = dict(search, ray=True)
     jobs = [(policy, seqset, list(range(s, min(n, s + chunk))), bin_size, rule, seed, record,
-             int(lookahead), search, bool(warm), drift) for s in range(0, n, chunk)]
+             int(lookahead), search, bool(warm), drift, int(threads))
+            for s in range(0, n, chunk)]
     results: list[EpisodeResult] = []
     if ray_address:
         from bpp3d.agents.vec import ray_init
@@ -274,6 +279,7 @@ def run(run_job, run_job_ray, policy, seqset, *, rule: str = "stacking_tree",
         "lookahead": int(lookahead),
         "search": search or None,
         "episodes": n,
+        "threads": int(threads),
         "seed": seed,
         "drift_cm": dm.drift_cm,
         "drift_prob": dm.drift_prob,
