@@ -203,8 +203,8 @@ def evaluate(
     seed: int = typer.Option(0, "--seed"),
     workers: int = typer.Option(1, "--workers", min=1),
     threads: int = typer.Option(1, "--threads", min=1, max=256, help="torch threads in each "
-                                "process (a model; more pay for a batched search with cores "
-                                "to spare)"),
+                                "process, for a model policy (more help a batched search "
+                                "when cores are idle)"),
     ray: Optional[str] = typer.Option(None, "--ray", help="Ray address: episodes as cluster "
                                       "tasks, or with --search-workers > 1 the search workers "
                                       "as actors; 'local' starts one on 127.0.0.1"),
@@ -506,9 +506,9 @@ def bench(
             for R, d in r["bin_ops_us"].items()))
         pm = r["policy_ms"]
         if pm:
-            c.print(f"{pm['policy']} greedy pass, ms (contiguous → channels-last): " + "; ".join(
-                f"{B} states {pm['nchw'][B]:.2f} → {pm['nhwc'][B]:.2f} "
-                f"(×{pm['nchw'][B] / pm['nhwc'][B]:.2f})" for B in pm["nchw"]))
+            c.print(f"{pm['policy']} greedy pass, ms (contiguous → channels-last): "
+                    + "; ".join(f"{B} states {pm['nchw'][B]:.2f} → {pm['nhwc'][B]:.2f} "
+                                f"(×{pm['nchw'][B] / pm['nhwc'][B]:.2f})" for B in pm["nchw"]))
         if json_out is not None:
             from bpp3d.evaluate import write_atomic
 

@@ -30,8 +30,8 @@ class NetPolicy(Policy):
     @classmethod
     def load(cls, path) -> "NetPolicy":
         """A checkpoint for inference. Its weights are kept channels-last (NHWC), as are the
-        states fed to it: oneDNN's convolutions run about 10–30% faster so on a CPU
-        (``bpp3d bench``); the values agree to float rounding."""
+        states fed to it: oneDNN's convolutions run faster so on a CPU (``bpp3d bench`` times
+        both); the values agree to float rounding."""
         ck = torch.load(path, map_location="cpu", weights_only=True)
         model = ActorCritic(NetConfig(**ck["net"]))
         model.load_state_dict(ck["model"])

@@ -20,8 +20,8 @@ from bpp3d.search.planner import (MCTS, SAMPLINGS, TIE_BREAK, VIRTUAL_RULES, Nod
 from bpp3d.stability.rules import Rule
 
 __all__ = ["MCTS", "SAMPLINGS", "TIE_BREAK", "VIRTUAL_RULES", "LookaheadPolicy", "Node",
-           "Planner", "SearchConfig", "brute_force", "deadline", "order_value", "partial_value", "sampling_weights",
-           "search"]
+           "Planner", "SearchConfig", "brute_force", "deadline", "order_value",
+           "partial_value", "sampling_weights", "search"]
 
 
 def search(planner: Planner, b: Bin, items: np.ndarray, cfg: SearchConfig, seed: int = 0):
