@@ -340,6 +340,7 @@ class MCTS:
         self.p, self.items, self.cfg = planner, np.asarray(items), cfg
         self.k = len(items)
         self.arrival = np.arange(self.k)
+        self._arrival = self.arrival.tolist()
         # what the placements see: without the buildability rule no item counts as later
         self.arrival_rule = self.arrival if cfg.buildable else np.zeros(self.k, dtype=int)
         self.rng = np.random.default_rng(seed)
@@ -381,12 +382,17 @@ class MCTS:
     def _sample(self, candidates: list[int], unselected: list[int]) -> int:
         """An item of ``candidates`` by the node-sampling weights of its sorted arrival index
         among ``unselected``."""
-        rank = {j: r for r, j in enumerate(sorted(unselected, key=lambda j: self.arrival[j]))}
+        arrival = self._arrival
+        rank = {j: r for r, j in enumerate(sorted(unselected, key=arrival.__getitem__))}
         w = sampling_weights(self.cfg.node_sampling, len(unselected))
         cw = np.array([w[rank[j]] for j in candidates])
-        if cw.sum() <= 0:  # e.g. "fixed" once the earliest is taken: the earliest candidate
+        total = cw.sum()
+        if total <= 0:  # e.g. "fixed" once the earliest is taken: the earliest candidate
             return min(candidates, key=lambda j: rank[j])
-        return candidates[int(self.rng.choice(len(candidates), p=cw / cw.sum()))]
+        # rng.choice(len(candidates), p=cw / total) without its checks: the same draw
+        cdf = (cw / total).cumsum()
+        cdf /= cdf[-1]
+        return candidates[int(cdf.searchsorted(self.rng.random(), side="right"))]
 
     def _descend(self):
         """UCT descent from the root to a leaf, expanding one untried child on the way.
