@@ -478,3 +478,24 @@ def test_loaded_model_is_channels_last_and_agrees_with_the_contiguous_one():
     assert fast.act_batch(obs) == slow.act_batch(obs)
     assert fast.values(hms, items, masks) == pytest.approx(slow.values(hms, items, masks),
                                                            rel=1e-4, abs=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["normal", "random", "1/x", "5^x", "(1/5)^x"])
+def test_node_sampling_draws_what_rng_choice_draws(kind):
+    """``MCTS._sample`` is ``rng.choice`` over the candidates' node-sampling weights (without
+    its per-call checks): the same item from the same generator state, and the same state
+    after it."""
+    b, items = _state(0)
+    items = np.resize(items, (8, 3))
+    t = MCTS(Planner(get_policy("br"), "stacking_tree"), b, items,
+             SearchConfig(node_sampling=kind), seed=5)
+    ref = np.random.default_rng(5)
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        uns = sorted(rng.choice(8, size=int(rng.integers(1, 9)), replace=False).tolist())
+        cand = [j for j in uns if rng.random() < 0.6] or uns[:1]
+        rank = {j: r for r, j in enumerate(uns)}
+        w = sampling_weights(kind, len(uns))
+        cw = np.array([w[rank[j]] for j in cand])
+        assert t._sample(cand, uns) == cand[int(ref.choice(len(cand), p=cw / cw.sum()))]
+    assert t.rng.random() == ref.random()
