@@ -140,7 +140,7 @@ class Planner:
     sees at an end state) by the same stacking-tree rule with the virtual mass coefficient,
     or with ``virtual="tree"`` by the plain tree (``lp=0``: no equilibrium-LP rescue). The
     plain tree accepts a subset of what the rescue accepts, so a plan stays buildable under
-    the real rule; it is the rule the shipped models were trained under, and it saves the
+    the real rule; the shipped models were trained under a plain tree, and it saves the
     virtual items' equilibrium LPs (their cost: docs/results/lookahead.md).
     """
 
