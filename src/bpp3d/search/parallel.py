@@ -23,12 +23,12 @@ _POOLS: dict = {}
 class _Worker:
     """One root-parallel worker: its own planner and tree (a local process or a Ray actor)."""
 
-    def __init__(self, policy, rule, mass_coef, alpha, virtual):
+    def __init__(self, planner: Planner):
         import sys
 
         if "torch" in sys.modules:  # W workers on W cores: intra-op threads would oversubscribe
             sys.modules["torch"].set_num_threads(1)
-        self.planner = Planner(policy, rule, mass_coef, alpha, virtual)
+        self.planner = planner  # a copy: pickled to the worker with its policy and rules
         self.tree, self.base = None, {}
 
     def root(self, b, items, cfg, seed) -> bool:
@@ -50,8 +50,8 @@ class _Worker:
         return delta, tree.best, tree.lo, tree.hi, tree.simulations, tree.legal
 
 
-def _serve(conn, policy, rule, mass_coef, alpha, virtual) -> None:
-    w = _Worker(policy, rule, mass_coef, alpha, virtual)
+def _serve(conn, planner) -> None:
+    w = _Worker(planner)
     try:
         while True:
             msg = conn.recv()
@@ -65,12 +65,10 @@ def _serve(conn, policy, rule, mass_coef, alpha, virtual) -> None:
 class _Pool:
     """Worker processes on this machine; ``call`` sends, the returned function receives."""
 
-    def __init__(self, workers: int, policy, rule, mass_coef: float, alpha: float,
-                 virtual: str):
+    def __init__(self, workers: int, planner: Planner):
         from bpp3d import workers as W
 
-        self.conns, self.procs = W.spawn(_serve, [(policy, rule, mass_coef, alpha,
-                                                   virtual)] * workers)
+        self.conns, self.procs = W.spawn(_serve, [(planner,)] * workers)
 
     def call(self, i: int, method: str, *args):
         self.conns[i].send((method, *args))
@@ -85,14 +83,13 @@ class _Pool:
 class _RayPool:
     """Worker actors on the Ray cluster this process is connected to (one CPU each)."""
 
-    def __init__(self, workers: int, policy, rule, mass_coef: float, alpha: float,
-                 virtual: str):
+    def __init__(self, workers: int, planner: Planner):
         import ray
 
         actor = ray.remote(num_cpus=1)(_Worker)
-        pol = ray.put(policy)
+        ref = ray.put(planner)
         self.ray = ray
-        self.actors = [actor.remote(pol, rule, mass_coef, alpha, virtual) for _ in range(workers)]
+        self.actors = [actor.remote(ref) for _ in range(workers)]
 
     def call(self, i: int, method: str, *args):
         ref = getattr(self.actors[i], method).remote(*args)
@@ -109,8 +106,7 @@ def _pool(planner, workers: int, on_ray: bool = False):
     pool = _POOLS.get(key)
     if pool is None:
         cls = _RayPool if on_ray else _Pool
-        pool = _POOLS[key] = cls(workers, planner.policy, planner.rule_real, planner.mass_coef,
-                                 planner.alpha, planner.virtual)
+        pool = _POOLS[key] = cls(workers, planner)
     return pool
 
 

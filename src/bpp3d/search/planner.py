@@ -340,7 +340,6 @@ class MCTS:
         self.p, self.items, self.cfg = planner, np.asarray(items), cfg
         self.k = len(items)
         self.arrival = np.arange(self.k)
-        self._arrival = self.arrival.tolist()
         # what the placements see: without the buildability rule no item counts as later
         self.arrival_rule = self.arrival if cfg.buildable else np.zeros(self.k, dtype=int)
         self.rng = np.random.default_rng(seed)
@@ -382,8 +381,7 @@ class MCTS:
     def _sample(self, candidates: list[int], unselected: list[int]) -> int:
         """An item of ``candidates`` by the node-sampling weights of its sorted arrival index
         among ``unselected``."""
-        arrival = self._arrival
-        rank = {j: r for r, j in enumerate(sorted(unselected, key=arrival.__getitem__))}
+        rank = {j: r for r, j in enumerate(sorted(unselected))}  # item j arrives j-th
         w = sampling_weights(self.cfg.node_sampling, len(unselected))
         cw = np.array([w[rank[j]] for j in candidates])
         total = cw.sum()
