@@ -51,7 +51,7 @@ class LookaheadPolicy(Policy):
 
     def __init__(self, base, cfg: SearchConfig | None = None, rule: str | Rule = "stacking_tree"):
         self.base, self.cfg = base, cfg or SearchConfig()
-        self.planner = Planner(base, rule, self.cfg.mass_coef, virtual=self.cfg.virtual_rule)
+        self.planner = Planner.from_config(base, rule, self.cfg)
         self.name = f"{getattr(base, 'name', 'policy')}+{self.cfg.method}"
         self.env = None
         self.seed, self.t = self.cfg.seed, 0

@@ -167,6 +167,11 @@ class Planner:
         self.has_value = hasattr(policy, "value")
         self.calls = 0
 
+    @classmethod
+    def from_config(cls, policy, rule: str | Rule, cfg: SearchConfig) -> "Planner":
+        """The planner a search under ``cfg`` uses: its virtual mass coefficient and rule."""
+        return cls(policy, rule, cfg.mass_coef, virtual=cfg.virtual_rule)
+
     def _mask(self, b: Bin, items: np.ndarray, arrival: np.ndarray, order: tuple, j: int):
         """Feasible and order-legal LPs of item ``j`` on ``b`` (which holds the items of
         ``order``, placed in that order, last on top of the bin's stack)."""

@@ -148,8 +148,7 @@ class PlanningService:
                 # a +critic policy decides one-item requests; its network places the
                 # virtual orders of k > 1 and values their end states
                 base = self.policy.base if hasattr(self.policy, "plan") else self.policy
-                search = (Planner(base, rule, self.search_cfg.mass_coef,
-                                   virtual=self.search_cfg.virtual_rule), self.search_cfg)
+                search = (Planner.from_config(base, rule, self.search_cfg), self.search_cfg)
             self._per_cell[key] = (rule, search)
         return self._per_cell[key]
 
