@@ -11,9 +11,12 @@
 # scripts/kfac_cost.py 50 1).
 # STABILITY: the rule (default stacking_tree:lp=0,margin=0.05, the plain tree with the
 # 0.05-cell margin its tables ran under; plain stacking_tree is the default rule, the tree
-# with the LP rescue, lp=2)
+# with the LP rescue, lp=2). SEED: the training seed (default 0); one OUTDIR per seed, pooled by
+# ablation_table.py DIR_SEED0 DIR_SEED1 ... THREADS: torch threads per run (default 1).
 set -euo pipefail
 rule=${STABILITY:-stacking_tree:lp=0,margin=0.05}
+seed=${SEED:-0}
+threads=${THREADS:-1}
 steps=${1:-150000}
 out=${2:-runs/ablation}
 shift 2 || true
@@ -42,6 +45,7 @@ for v in $variants; do
     [ -f "$out/$v/checkpoint.pt" ] && resume="--resume"
     # shellcheck disable=SC2086
     "$bpp3d" train --algo acktr --stability "$rule" --steps "$steps" --eval-every $((steps / 3)) $flags $resume \
+      --seed "$seed" --threads "$threads" \
       --out "$out/$v" >> "$out/$v.log" 2>&1
     touch "$out/$v.done"
     rmdir "$out/$v.lock"

@@ -259,6 +259,21 @@ def test_drift_tolerance_plans_only_drift_robust_placements():
         _place(svc, [30, 20, 10], r["pos_cm"], len(p.boxes), orientation=r["orientation"])
 
 
+def test_drift_tolerance_without_corrections_judges_drifts_onto_a_neighbour():
+    """With ``--corrections 0`` nobody re-places a box that drifts onto a taller neighbour,
+    so the planning rule judges those offsets too (``landing=1``); with corrections it
+    leaves them to the corrections. A 30 cm box planned beside a 40 cm tall stack: never
+    within 5 cm of it without corrections."""
+    assert not _svc(drift_cm=5.0).rules_for(10.0)[0].landing
+    svc = _svc(drift_cm=5.0, max_corrections=0)
+    assert svc.rules_for(10.0)[0].landing and not svc.rules_for(1.0, drift=False)[0].drift
+    _place(svc, [40, 40, 40], [0, 0, 0], 0)
+    r = svc.handle({"op": "plan", "pallet": "p", "items_cm": [[30, 30, 10]]})
+    assert r["ok"]
+    x, y = r["pos_cm"][:2]
+    assert x >= 45 or y >= 45 or r["pos_cm"][2] >= 40, r
+
+
 def test_fine_planning_stacks_on_a_box_between_grid_levels():
     """A 15 cm tall box on 10 cm cells: the grid's levels model lets it carry nothing; the
     fine twin's mask, with real heights, puts a box on it at 15 cm — and Bullet agrees."""

@@ -35,6 +35,25 @@ def test_the_floor_and_the_walls_do_not_count_as_drift():
     assert m[:, :8, :8].all()  # on the floor every placement stands, against a wall too
 
 
+def test_landing_judges_a_drift_onto_a_taller_neighbour_where_the_box_comes_down():
+    """A 3-cell box on the floor beside a 4-cell-tall stack. Drifted half a cell towards the
+    stack it comes down on the stack's edge: ``drift`` alone leaves that offset to the
+    corrections, ``landing=1`` judges it there and rejects the placement."""
+    b = Bin(10, 10, 10)
+    b.place((4, 4, 4), 0, 0, 0)
+    item = (3, 3, 1)
+    assert get_rule("stacking_tree:drift=0.5").mask(b, item)[0, 4, 0] == 1
+    assert get_rule("stacking_tree:drift=0.5,landing=1").mask(b, item)[0, 4, 0] == 0
+    assert not get_rule("stacking_tree:drift=0.5,landing=1").feasible(b, item, 0, 4, 0)
+    assert get_rule("stacking_tree:drift=0.5,landing=1").mask(b, item)[0, 5, 0] == 1
+    assert get_rule("stacking_tree:landing=1").mask(b, item)[0, 4, 0] == 1  # no drift: no-op
+    from bpp3d.stability.physics import check_real_poses
+
+    stack = [0, 0, 0, 40, 40, 40]
+    assert check_real_poses([stack, [40, 0, 0, 30, 30, 10]]).stable
+    assert check_real_poses([stack, [35, 0, 40, 30, 30, 10]]).moved_item == 1
+
+
 def _scene(seed: int, steps: int) -> tuple[Bin, tuple[int, int, int]]:
     rng = np.random.default_rng(seed)
     rule = get_rule("stacking_tree")
@@ -78,6 +97,30 @@ def test_robust_mask_holds_at_every_offset_of_its_lattice(seed, steps, drift):
                 if fine.z_at(X, Y, a * k, bb * k) != z0:
                     continue
                 assert fine_rule.feasible(fine, fitem, int(o), X, Y), (o, x, y, jx, jy)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10_000), st.integers(2, 14))
+def test_landing_mask_holds_at_every_offset_whatever_the_height(seed, steps):
+    """With ``landing=1`` every accepted LP is feasible, under the plain rule, at every
+    offset of the lattice inside the bin, at the height where the box comes down there."""
+    b, item = _scene(seed, steps)
+    rule = get_rule("stacking_tree:drift=0.5,landing=1")
+    m = rule.mask(b, item)
+    assert (m <= get_rule("stacking_tree:drift=0.5").mask(b, item)).all()
+    k, J = rule.drift_lattice()
+    fine = b.refined(k)
+    fine_rule = StackingTreeRule(margin=get_rule("stacking_tree").margin * k)
+    fitem = tuple(v * k for v in item)
+    rng = np.random.default_rng(seed)
+    acc = np.argwhere(m)
+    for o, x, y in acc[rng.permutation(len(acc))[:6]]:
+        a, bb = (item[0], item[1]) if o == 0 else (item[1], item[0])
+        for jx in range(-J, J + 1):
+            for jy in range(-J, J + 1):
+                X, Y = k * x + jx, k * y + jy
+                if 0 <= X <= fine.L - a * k and 0 <= Y <= fine.W - bb * k:
+                    assert fine_rule.feasible(fine, fitem, int(o), X, Y), (o, x, y, jx, jy)
 
 
 def test_drift_rule_in_env_and_evaluate():

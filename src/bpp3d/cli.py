@@ -854,7 +854,8 @@ def serve(
     drift_tolerance_cm: float = typer.Option(0.0, "--drift-tolerance-cm", min=0.0,
                                              help="plan only placements that stay stable "
                                              "for any drift within ± this (stacking_tree "
-                                             "drift=, scaled to each pallet's grid)"),
+                                             "drift=, scaled to each pallet's grid; with "
+                                             "--corrections 0 also landing=1)"),
     plan_on: str = typer.Option("auto", "--plan-on", help="mask from the fine twin (real "
                                 "heights and sizes, ~1 cm) or the grid; auto: fine where it "
                                 "is finer than the pallet's cells; lattice: plan on the fine "

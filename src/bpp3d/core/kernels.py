@@ -300,11 +300,12 @@ def full_mask(
 
 @nb.njit(cache=True)
 def drift_lattice_and(out: np.ndarray, fine_mask: np.ndarray, fine_z: np.ndarray, k: int,
-                      J: int, hx: int, hy: int) -> None:
+                      J: int, hx: int, hy: int, landing: bool = False) -> None:
     """Drift-robust feasibility (``stacking_tree:drift=D``), one orientation, in place: LP
     ``(x, y)`` of ``out`` stays feasible only if ``fine_mask`` (the plain mask on the grid
     ``k``× finer) holds at every fine LP ``(kx + jx, ky + jy)``, ``|jx|, |jy| ≤ J``, that
-    lies inside the bin (``≤ hx, hy``) and where the box comes down at the same height."""
+    lies inside the bin (``≤ hx, hy``) and where the box comes down at the same height
+    (``landing``: at whatever height it comes down there)."""
     L, W = out.shape
     for x in range(L):
         for y in range(W):
@@ -323,7 +324,7 @@ def drift_lattice_and(out: np.ndarray, fine_mask: np.ndarray, fine_z: np.ndarray
                     Y = fy + jy
                     if Y < 0 or Y > hy:
                         continue
-                    if fine_z[X, Y] == z0 and fine_mask[X, Y] == 0:
+                    if fine_mask[X, Y] == 0 and (landing or fine_z[X, Y] == z0):
                         ok = False
                         break
                 if not ok:

@@ -122,7 +122,9 @@ class PlanningService:
         a length, ``edge_cm`` (default 6 mm: a carton's 5 mm rounded edge and 1 mm for the
         drop, 0.06 cell at 10 cm), so unless the rule name sets it, it is scaled to the grid:
         0.6 cell at 1 cm. So is ``drift_cm``, the drift-robust feasibility of the planning
-        rule (``drift=False``: the rule without it, for verdicts on poses already reached).
+        rule (``drift=False``: the rule without it, for verdicts on poses already reached);
+        without corrections (``max_corrections=0``) it counts the drifts that land the box at
+        another height too (``landing=1``), since no correction will put such a box back.
         ``spec``: a pallet whose limits (``open``'s ``limits``) become the rule's options."""
         from bpp3d.stability.rules import get_rule
 
@@ -136,6 +138,8 @@ class PlanningService:
                     opts.append(f"margin={self.edge_cm / key[0]:.6g}")
                 if drift and self.drift_cm > 0 and "drift=" not in self.rule_name:
                     opts.append(f"drift={self.drift_cm / key[0]:.6g}")
+                    if not self.max_corrections and "landing=" not in self.rule_name:
+                        opts.append("landing=1")  # nobody re-places a box that lands high
                 if not drift and rule.drift > 0:
                     opts.append("drift=0")
                 if opts:

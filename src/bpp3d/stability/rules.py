@@ -127,7 +127,11 @@ class StackingTreeRule(KernelRule):
     2.5 cm (checked on the bin refined ``k``×). Offsets beyond a wall are left out (the wall
     stops the box there), and so are offsets at which the box would come down at another
     height than planned: that is a different placement, on a neighbour it should not touch,
-    which the robot's report shows and the planning service corrects. It is **exact on the
+    which the robot's report shows and the planning service corrects. ``landing=1`` is for a
+    cell that cannot correct: those offsets count too, each judged at the height where the box
+    comes down there (on the neighbour's top, or not at all where it would rise above ``H``),
+    so a box goes beside a taller neighbour only where it would also stand drifted onto it
+    (no effect without ``drift``). It is **exact on the
     lattice, not a bound between its points**: the tree's verdict is not monotone in the
     offset (a shift can move the centroid towards one support edge while adding contact at
     another), so no finite set of offsets proves the continuum; the lattice step is what
@@ -157,7 +161,8 @@ class StackingTreeRule(KernelRule):
 
     def __init__(self, mass_coef: float = 1.0, margin: float = TREE_MARGIN,
                  tilt_deg: float = 0.0, cop: bool = True, lp: int = 2, mu: float = 0.0,
-                 drift: float = 0.0, load_limits: bool = True, load_factor: float = 1.0,
+                 drift: float = 0.0, landing: bool = False, load_limits: bool = True,
+                 load_factor: float = 1.0,
                  load_bound: bool = True, max_weight: float = math.inf,
                  max_height: float = math.inf,
                  com_x0: float = -math.inf, com_x1: float = math.inf,
@@ -188,6 +193,7 @@ class StackingTreeRule(KernelRule):
         self.lp = int(lp)
         self.mu = float(mu)
         self.drift = float(drift)
+        self.landing = bool(landing)
         self.load_limits = bool(load_limits)
         self.load_factor = float(load_factor)
         self.load_bound = bool(load_bound)
@@ -220,7 +226,8 @@ class StackingTreeRule(KernelRule):
                 out[1] = out[0]
                 break
             a, b = ((l, w) if o == 0 else (w, l))
-            K.drift_lattice_and(out[o], Mk[o], Zk[o], k, J, fine.L - a * k, fine.W - b * k)
+            K.drift_lattice_and(out[o], Mk[o], Zk[o], k, J, fine.L - a * k, fine.W - b * k,
+                                self.landing)
 
     def _limits(self, bin: Bin) -> np.ndarray:
         """The load limits the tree checks: ``load_factor`` × each box's ``max_load``."""
