@@ -13,8 +13,11 @@
 # 0.05-cell margin its tables ran under; plain stacking_tree is the default rule, the tree
 # with the LP rescue, lp=2). SEED: the training seed (default 0); one OUTDIR per seed, pooled by
 # ablation_table.py DIR_SEED0 DIR_SEED1 ... THREADS: torch threads per run (default 1).
+# TEST_STABILITY: the rule of the test-set evaluation (default: STABILITY's); the shipped
+# networks' tables train under the plain tree and test under the default rule (stacking_tree).
 set -euo pipefail
 rule=${STABILITY:-stacking_tree:lp=0,margin=0.05}
+test_rule=${TEST_STABILITY:-$rule}
 seed=${SEED:-0}
 threads=${THREADS:-1}
 steps=${1:-150000}
@@ -53,6 +56,6 @@ for v in $variants; do
   # the best checkpoint (by held-out utilization) on the 2000 RS test sequences
   if [ -f "$out/$v.done" ] && [ ! -f "$out/$v.test.json" ]; then
     "$bpp3d" evaluate --policy "$out/$v/best.pt" --dataset rs --resolution "$res" \
-      --stability "$rule" --json "$out/$v.test.json" > /dev/null
+      --stability "$test_rule" --json "$out/$v.test.json" > /dev/null
   fi
 done

@@ -1,27 +1,33 @@
 #!/usr/bin/env python
 """Regenerates the ablation and resolution tables of docs/results/agent.md.
 
-Usage: scripts/ablation_table.py DIR (the runs of scripts/ablation.sh).
+Usage: scripts/ablation_table.py DIR [DIR ...] (the runs of scripts/ablation.sh; one DIR per
+training seed).
 
 Per run: held-out utilization (100 RS sequences, greedy, the training rule) at each
 evaluation, the best, the network's parameters and the measured seconds per update
 (rollout + update of 16 envs × 5 steps, from the run's own wall time), and the best
-checkpoint's utilization on the 2000 RS test sequences (DIR/VARIANT.test.json) when there."""
+checkpoint's utilization on the 2000 RS test sequences (DIR/VARIANT.test.json) when there.
+With several DIRs, one row a variant: each seed's test figure, their mean and its standard
+error over the seeds, and the paired standard error over the 2000 test sequences of the
+variant's seed-mean against ``full``'s."""
 
 import json
+import math
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from bpp3d.agents.actor_critic.train import TrainConfig
 from bpp3d.agents.networks import ActorCritic
 
-rows = []
-for d in sorted(Path(sys.argv[1]).iterdir()):
+
+def run(d: Path):
     ck = d / "checkpoint.pt"
     if not ck.exists():
-        continue
+        return None
     c = torch.load(ck, weights_only=True)
     cfg = TrainConfig(**{k: v for k, v in c["config"].items() if k in TrainConfig.__annotations__})
     h = c["state"]["history"]
@@ -36,17 +42,53 @@ for d in sorted(Path(sys.argv[1]).iterdir()):
         last = r["minutes"]
     minutes += last
     s_per_upd = 60 * minutes / (h[-1]["step"] / upd) if h else float("nan")
-    curve = " → ".join(f"{100 * r['eval_utilization']:.1f}" for r in h)
     t = d.parent / f"{d.name}.test.json"
-    test = "–"
+    test = None
     if t.exists():
         s = json.loads(t.read_text())
-        s = s.get("summary", s)
-        test = f"{100 * s['utilization_mean']:.1f} ({s['items_mean']:.1f})"
-    rows.append((d.name, curve, 100 * c["state"]["best"], h[-1]["step"] if h else 0, n_par,
-                 s_per_upd, test))
-print("| variant | held-out utilization % per evaluation | best % | test % (items) | steps "
-      "| parameters | s per update |")
+        test = s.get("summary", s)
+    return dict(curve=[100 * r["eval_utilization"] for r in h], best=100 * c["state"]["best"],
+                steps=h[-1]["step"] if h else 0, n_par=n_par, spu=s_per_upd, test=test)
+
+
+dirs = [Path(a) for a in sys.argv[1:]]
+names = sorted({d.name for D in dirs for d in D.iterdir() if (d / "checkpoint.pt").exists()})
+if len(dirs) == 1:
+    print("| variant | held-out utilization % per evaluation | best % | test % (items) | steps "
+          "| parameters | s per update |")
+    print("|---|---|---|---|---|---|---|")
+    for name in names:
+        r = run(dirs[0] / name)
+        test = "–" if r["test"] is None else \
+            f"{100 * r['test']['utilization_mean']:.1f} ({r['test']['items_mean']:.1f})"
+        curve = " → ".join(f"{v:.1f}" for v in r["curve"])
+        print(f"| {name} | {curve} | {r['best']:.1f} | {test} | {r['steps']:,} | {r['n_par']:,} "
+              f"| {r['spu']:.3f} |")
+    sys.exit()
+
+
+def per_episode(r):
+    return None if r is None or r["test"] is None else \
+        np.asarray(r["test"]["utilization_per_episode"], dtype=float)
+
+
+runs = {n: [run(D / n) for D in dirs] for n in names}
+ref = [per_episode(r) for r in runs.get("full", [])]
+ref = np.mean(ref, axis=0) if ref and all(e is not None for e in ref) else None
+print("| variant | test % per seed | test % mean ± SE (seeds) | Δ vs full ± paired SE "
+      "| best held-out % per seed | steps | parameters |")
 print("|---|---|---|---|---|---|---|")
-for name, curve, best, steps, n_par, spu, test in rows:
-    print(f"| {name} | {curve} | {best:.1f} | {test} | {steps:,} | {n_par:,} | {spu:.3f} |")
+for name, rs in runs.items():
+    done = [r for r in rs if r is not None and r["test"] is not None]
+    tests = [100 * r["test"]["utilization_mean"] for r in done]
+    per = " / ".join(f"{v:.1f}" for v in tests) + ("" if len(done) == len(rs) else " (…)")
+    m = float(np.mean(tests)) if tests else math.nan
+    se = float(np.std(tests, ddof=1) / math.sqrt(len(tests))) if len(tests) > 1 else math.nan
+    delta = "–"
+    if ref is not None and name != "full" and len(done) == len(rs):
+        d = 100 * (np.mean([per_episode(r) for r in done], axis=0) - ref)
+        delta = f"{d.mean():+.2f} ± {d.std(ddof=1) / math.sqrt(len(d)):.2f}"
+    best = " / ".join(f"{r['best']:.1f}" for r in rs if r is not None)
+    steps = max((r["steps"] for r in rs if r is not None), default=0)
+    n_par = next((r["n_par"] for r in rs if r is not None), 0)
+    print(f"| {name} | {per} | {m:.1f} ± {se:.1f} | {delta} | {best} | {steps:,} | {n_par:,} |")
