@@ -13,7 +13,9 @@ for f in sys.argv[1:]:
     pol = srv["policy"]
     tag = os.path.basename(f)
     robust = srv.get("drift_tolerance_cm") or ("-robust-" in tag and 5)
+    rule = srv.get("stability", "stacking_tree")
     notes = [n for n in (f"drift tolerance {robust:g} cm" if robust else "",
+                         f"rule {rule}" if rule != "stacking_tree" else "",
                          "slide" if c.get("slide") else "",
                          "no corrections" if c.get("corrections", 0) == 0 else "",
                          f"twin: {srv['support']} tops" if srv.get("support", "levels") != "levels"
