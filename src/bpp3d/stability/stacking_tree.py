@@ -49,6 +49,13 @@ _TINY = 1e-12
 # numba kernels
 # ---------------------------------------------------------------------------------------------
 @nb.njit(cache=True)
+def _over_limit(load, limit):
+    """A box's load past its limit, with a relative and an absolute tolerance for float sums
+    (the one comparison of ``propagate`` and the load bound of ``tree_mask_one``)."""
+    return load > limit * (1.0 + 1e-9) + 1e-12
+
+
+@nb.njit(cache=True)
 def distribute(gx: float, gy: float, G: float, px: np.ndarray, py: np.ndarray, k: int,
                out: np.ndarray) -> None:
     """Split a group of mass ``G`` at ``(gx, gy)`` among ``k`` supports at ``(px, py)``."""
@@ -230,7 +237,7 @@ def propagate(n_items, boxes, mass, load, moment, e_start, e_cnt, e_dst, e_rect,
         dL[s] = 0.0
         dQ[s, 0] = 0.0
         dQ[s, 1] = 0.0
-        if lim and newL > max_load[s] * (1.0 + 1e-9) + 1e-12:
+        if lim and _over_limit(newL, max_load[s]):
             over[0] = 1
             if not commit:
                 _clear_below(s, dirty, dL, dQ)
@@ -347,7 +354,7 @@ def tree_mask_one(hm, boxes, n, a, b, h, H, m_new, mask, zout, robust, mass, loa
                 crushed = False
                 for j in range(nb_):
                     d = under[j]
-                    if upper[d] + m_new > max_load[d] * (1.0 + 1e-9) + 1e-12:
+                    if _over_limit(upper[d] + m_new, max_load[d]):
                         crushed = True
                         break
                 if crushed:
