@@ -7,7 +7,8 @@ training seed).
 Per run: held-out utilization (100 RS sequences, greedy, the training rule) at each
 evaluation, the best, the network's parameters and the measured seconds per update
 (rollout + update of 16 envs × 5 steps, from the run's own wall time), and the best
-checkpoint's utilization on the 2000 RS test sequences (DIR/VARIANT.test.json) when there.
+checkpoint's utilization on the 2000 RS test sequences (DIR/VARIANT.test.json) when there,
+and its difference from ``full``'s, paired over those sequences.
 With several DIRs, one row a variant: each seed's test figure, their mean and its standard
 error over the seeds, and the paired standard error over the 2000 test sequences of the
 variant's seed-mean against ``full``'s."""
@@ -51,25 +52,34 @@ def run(d: Path):
                 steps=h[-1]["step"] if h else 0, n_par=n_par, spu=s_per_upd, test=test)
 
 
-dirs = [Path(a) for a in sys.argv[1:]]
-names = sorted({d.name for D in dirs for d in D.iterdir() if (d / "checkpoint.pt").exists()})
-if len(dirs) == 1:
-    print("| variant | held-out utilization % per evaluation | best % | test % (items) | steps "
-          "| parameters | s per update |")
-    print("|---|---|---|---|---|---|---|")
-    for name in names:
-        r = run(dirs[0] / name)
-        test = "–" if r["test"] is None else \
-            f"{100 * r['test']['utilization_mean']:.1f} ({r['test']['items_mean']:.1f})"
-        curve = " → ".join(f"{v:.1f}" for v in r["curve"])
-        print(f"| {name} | {curve} | {r['best']:.1f} | {test} | {r['steps']:,} | {r['n_par']:,} "
-              f"| {r['spu']:.3f} |")
-    sys.exit()
-
-
 def per_episode(r):
     return None if r is None or r["test"] is None else \
         np.asarray(r["test"]["utilization_per_episode"], dtype=float)
+
+
+def paired(a, b) -> str:
+    """a − b over the same test sequences, in points, ± its standard error."""
+    d = 100 * (a - b)
+    return f"{d.mean():+.2f} ± {d.std(ddof=1) / math.sqrt(len(d)):.2f}"
+
+
+dirs = [Path(a) for a in sys.argv[1:]]
+names = sorted({d.name for D in dirs for d in D.iterdir() if (d / "checkpoint.pt").exists()})
+if len(dirs) == 1:
+    rs = {name: run(dirs[0] / name) for name in names}
+    ref = per_episode(rs.get("full"))
+    print("| variant | held-out utilization % per evaluation | best % | test % (items) "
+          "| Δ vs full ± paired SE | steps | parameters | s per update |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, r in rs.items():
+        test = "–" if r["test"] is None else \
+            f"{100 * r['test']['utilization_mean']:.1f} ({r['test']['items_mean']:.1f})"
+        e = per_episode(r)
+        delta = "–" if name == "full" or e is None or ref is None else paired(e, ref)
+        curve = " → ".join(f"{v:.1f}" for v in r["curve"])
+        print(f"| {name} | {curve} | {r['best']:.1f} | {test} | {delta} | {r['steps']:,} "
+              f"| {r['n_par']:,} | {r['spu']:.3f} |")
+    sys.exit()
 
 
 runs = {n: [run(D / n) for D in dirs] for n in names}
@@ -82,13 +92,14 @@ for name, rs in runs.items():
     done = [r for r in rs if r is not None and r["test"] is not None]
     tests = [100 * r["test"]["utilization_mean"] for r in done]
     per = " / ".join(f"{v:.1f}" for v in tests) + ("" if len(done) == len(rs) else " (…)")
+    per = per.strip()
     m = float(np.mean(tests)) if tests else math.nan
     se = float(np.std(tests, ddof=1) / math.sqrt(len(tests))) if len(tests) > 1 else math.nan
     delta = "–"
     if ref is not None and name != "full" and len(done) == len(rs):
-        d = 100 * (np.mean([per_episode(r) for r in done], axis=0) - ref)
-        delta = f"{d.mean():+.2f} ± {d.std(ddof=1) / math.sqrt(len(d)):.2f}"
+        delta = paired(np.mean([per_episode(r) for r in done], axis=0), ref)
     best = " / ".join(f"{r['best']:.1f}" for r in rs if r is not None)
     steps = max((r["steps"] for r in rs if r is not None), default=0)
     n_par = next((r["n_par"] for r in rs if r is not None), 0)
-    print(f"| {name} | {per} | {m:.1f} ± {se:.1f} | {delta} | {best} | {steps:,} | {n_par:,} |")
+    ms = "–" if not tests else f"{m:.1f}" if math.isnan(se) else f"{m:.1f} ± {se:.1f}"
+    print(f"| {name} | {per or '–'} | {ms} | {delta} | {best} | {steps:,} | {n_par:,} |")
