@@ -392,6 +392,13 @@ def test_lp_option_is_0_1_or_2():
         get_rule("stacking_tree:lp=3")
 
 
+@pytest.mark.parametrize("flag", ["cop", "landing", "load_limits", "load_bound"])
+def test_flag_options_are_0_or_1(flag):
+    with pytest.raises(ValueError, match=f"{flag} must be 0 or 1, got 2"):
+        get_rule(f"stacking_tree:{flag}=2")
+    assert getattr(get_rule(f"stacking_tree:{flag}=0"), flag) is False
+
+
 # seed 3 of the audit, candidate 147: a 1×5×3 box (index 8) stands on a support under its far
 # end only; the candidate bridges it and a corner post. No vertical force distribution keeps
 # box 8 up (its loaded centroid is 0.45 cell off its support), yet physics holds everything

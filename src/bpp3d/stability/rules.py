@@ -181,6 +181,10 @@ class StackingTreeRule(KernelRule):
             raise ValueError(f"drift must be in [0, 50] cells, got {drift}")
         if not 0 < load_factor <= 1:
             raise ValueError(f"load_factor must be in (0, 1], got {load_factor}")
+        for flag, v in (("cop", cop), ("landing", landing), ("load_limits", load_limits),
+                        ("load_bound", load_bound)):
+            if v not in (0, 1):  # True and False included
+                raise ValueError(f"{flag} must be 0 or 1, got {v:g}")
         super().__init__(K.RULE_CENTROID, np.array([margin, 0.0, 0.0]), "stacking_tree")
         self.mass_coef = float(mass_coef)
         self.margin = float(margin)
