@@ -229,7 +229,11 @@ def test_cli_smoke(tmp_path):
             assert k in x
     r = runner.invoke(app, ["pallets", "--stream", "30", "--streams", "1", "--json", str(js)])
     assert r.exit_code == 0 and json.loads(js.read_text())["pallets"] == 2
-    assert json.loads(js.read_text())["close"] == "space"
+    s = json.loads(js.read_text())
+    assert s["close"] == "space"
+    # not a terminal: the table keeps every cell whole, none cut to an ellipsis
+    assert "…" not in r.stdout and "first_fit" in r.stdout
+    assert f"{s['ratio_mean']:.3f}±{s['ratio_se']:.3f}" in r.stdout
     r = runner.invoke(app, ["pallets", "--close", "space,fullest", "--stream", "60",
                             "--streams", "1", "--json", str(js)])
     assert r.exit_code == 0, r.output

@@ -133,6 +133,22 @@ def _dataset(name: str, resolution: Optional[int], nonunit: bool = False):
     return datasets.load(p, bin_size=None if resolution is None else (resolution,) * 3)
 
 
+
+def _print_table(t: Table) -> None:
+    """Print a results table whole on stdout. Into a pipe or a file it takes the width it
+    needs (rich would cut it to 80 columns, ending cells in an ellipsis); in a narrower
+    terminal a cell too wide folds onto the next line instead of losing its end."""
+    from rich.console import Console
+
+    for c in t.columns:
+        c.overflow = "fold"
+    con = Console()
+    if not con.is_terminal:
+        wide = con.measure(t, options=con.options.update_width(1000)).maximum
+        con = Console(width=max(con.width, wide))
+    con.print(t)
+
+
 def _run(fn):
     """Run ``fn`` turning expected errors into one line and exit code 2 (a missing optional
     dependency too: the line names the extra to install)."""
@@ -321,7 +337,7 @@ def evaluate(
         t.add_row(f"{100 * s['utilization_mean']:.1f}% ± {100 * s['utilization_std']:.1f}",
                   f"{s['items_mean']:.1f} ± {s['items_std']:.1f}",
                   f"{s['decision_ms_median']:.3f}", f"{s['decision_ms_p99']:.3f}")
-        Console().print(t)
+        _print_table(t)
         if save_placements is not None:
             write_atomic(str(save_placements), placements_jsonl(res["episodes"], s["bin"]))
         if json_out is not None:
@@ -372,7 +388,7 @@ def _suite(suite, policies, dataset, episodes, resolution, stability, seed, work
                   "—" if base else f"{100 * r['diff_vs_baseline']:+.1f} ± "
                   f"{100 * r['diff_se']:.1f}",
                   f"below {out['baseline']}" if r["below"] else "")
-    Console().print(t)
+    _print_table(t)
     if json_out is not None:
         write_atomic(str(json_out), json.dumps(out, indent=2) + "\n")
 
@@ -450,7 +466,7 @@ def pallets(
                       f"{100 * s['utilization_full_mean']:.1f}±"
                       f"{100 * s['utilization_full_se']:.1f}",
                       f"{s['decision_ms_median']:.3f}", f"{s['decision_ms_p99']:.3f}")
-        Console().print(t)
+        _print_table(t)
         if any(s["unplaced"] for s in rows):
             typer.echo(f"boxes not placed (fit no empty pallet): "
                        f"{', '.join(str(s['unplaced']) for s in rows)}", err=True)
@@ -741,7 +757,7 @@ def physics_check(
                 cells[4:4] = [str(r["limited"]), str(len(r["over_limit"])),
                               str(len(r["over_limit_tol"]))]
             t.add_row(*cells)
-        Console().print(t)
+        _print_table(t)
         stable = sum(r["first_unstable"] is None for r in rows)
         typer.echo(f"{stable} of {len(rows)} bins stable")
         if limits:
