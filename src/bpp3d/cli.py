@@ -511,8 +511,8 @@ def bench(
             sp = r["speedup_vs_reference"].get(rule, {})
             t.add_row(rule, *(f"{d[R]:.4f}" + (f" (×{sp[R]:.0f})" if R in sp else "")
                               for R in ("10", "100")))
+        _print_table(t)
         c = Console()
-        c.print(t)
         c.print(f"scene items: {r['scene_items']}")
         c.print("env steps/s (random feasible actions): "
                 + ", ".join(f"{R}×{R}: {v:,.0f}" for R, v in r["env_steps_per_s"].items()))
@@ -823,8 +823,8 @@ def audit_stability(
                       f"{100 * a['agreement']:.2f}%" if a else "-",
                       f"{100 * a['false_stable_rate']:.2f}%" if a else "-",
                       f"{100 * a['false_unstable_rate']:.2f}%" if a else "-")
+        _print_table(t)
         c = Console()
-        c.print(t)
         c.print(f"physics: {res['physics_ms_per_check']:.1f} ms per placement check"
                 + (f", {res['physics_ms_per_label']:.1f} ms per candidate label on "
                    f"{res['accuracy'][names[0]]['samples']} samples" if samples else ""))
