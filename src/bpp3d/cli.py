@@ -133,7 +133,6 @@ def _dataset(name: str, resolution: Optional[int], nonunit: bool = False):
     return datasets.load(p, bin_size=None if resolution is None else (resolution,) * 3)
 
 
-
 def _print_table(t: Table) -> None:
     """Print a results table whole on stdout. Into a pipe or a file it takes the width it
     needs (rich would cut it to 80 columns, ending cells in an ellipsis); in a narrower

@@ -184,7 +184,7 @@ class StackingTreeRule(KernelRule):
         for flag, v in (("cop", cop), ("landing", landing), ("load_limits", load_limits),
                         ("load_bound", load_bound)):
             if v not in (0, 1):  # True and False included
-                raise ValueError(f"{flag} must be 0 or 1, got {v:g}")
+                raise ValueError(f"{flag} must be 0 or 1, got {v}")
         super().__init__(K.RULE_CENTROID, np.array([margin, 0.0, 0.0]), "stacking_tree")
         self.mass_coef = float(mass_coef)
         self.margin = float(margin)
