@@ -98,8 +98,8 @@ for name, rs in runs.items():
     delta = "–"
     if ref is not None and name != "full" and len(done) == len(rs):
         delta = paired(np.mean([per_episode(r) for r in done], axis=0), ref)
-    best = " / ".join(f"{r['best']:.1f}" for r in rs if r is not None)
-    steps = max((r["steps"] for r in rs if r is not None), default=0)
+    best = " / ".join(f"{r['best']:.1f}" for r in done)  # runs still training: left out
+    steps = max((r["steps"] for r in done), default=0)
     n_par = next((r["n_par"] for r in rs if r is not None), 0)
     ms = "–" if not tests else f"{m:.1f}" if math.isnan(se) else f"{m:.1f} ± {se:.1f}"
     print(f"| {name} | {per or '–'} | {ms} | {delta} | {best} | {steps:,} | {n_par:,} |")
