@@ -23,6 +23,7 @@ import torch
 
 from bpp3d.agents.actor_critic.train import TrainConfig
 from bpp3d.agents.networks import ActorCritic
+from bpp3d.evaluate import _paired  # the transfer suite's paired difference and its SE
 
 
 def run(d: Path):
@@ -59,8 +60,8 @@ def per_episode(r):
 
 def paired(a, b) -> str:
     """a − b over the same test sequences, in points, ± its standard error."""
-    d = 100 * (a - b)
-    return f"{d.mean():+.2f} ± {d.std(ddof=1) / math.sqrt(len(d)):.2f}"
+    mean, se = _paired(a, b)
+    return f"{100 * mean:+.2f} ± {100 * se:.2f}"
 
 
 dirs = [Path(a) for a in sys.argv[1:]]
