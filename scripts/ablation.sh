@@ -2,7 +2,8 @@
 # Regenerates the ablation, action-space and resolution tables of docs/results/agent.md.
 # Runs at a fixed, short budget.
 # Usage: scripts/ablation.sh [STEPS] [OUTDIR] [VARIANT ...]   then   scripts/ablation_table.py OUTDIR
-# Several instances may share OUTDIR (one per core): a variant is claimed by OUTDIR/VARIANT.lock;
+# Several instances may share OUTDIR (one per core): a variant is claimed by OUTDIR/VARIANT.lock
+# (its test run by VARIANT.test.lock);
 # after a crash, remove the stale .lock folders and rerun to resume.
 # Resolution variants (the resolution table): rR (decomposed heads at R×R, e.g. r30) and
 # rR-unified; they are evaluated on the test sequences at their own resolution. From R = 50 on
@@ -54,8 +55,11 @@ for v in $variants; do
     rmdir "$out/$v.lock"
   fi
   # the best checkpoint (by held-out utilization) on the 2000 RS test sequences
-  if [ -f "$out/$v.done" ] && [ ! -f "$out/$v.test.json" ]; then
+  # (claimed by OUTDIR/VARIANT.test.lock, so two instances do not both evaluate it)
+  if [ -f "$out/$v.done" ] && [ ! -f "$out/$v.test.json" ] \
+      && mkdir "$out/$v.test.lock" 2> /dev/null; then
     "$bpp3d" evaluate --policy "$out/$v/best.pt" --dataset rs --resolution "$res" \
       --stability "$test_rule" --json "$out/$v.test.json" > /dev/null
+    rmdir "$out/$v.test.lock"
   fi
 done
