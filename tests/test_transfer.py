@@ -161,3 +161,40 @@ def test_default_suite_policies_are_br_and_the_shipped_grid_models():
     assert ten == ["pretrained:cut1-10", "pretrained:rs-10", "pretrained:rs-10-acktr"]
     assert suite_policies(10) == ["br", *ten]
     assert pretrained_for((100, 100, 100)) == ["pretrained:rs-100"]
+
+
+def test_mix_draws_each_sequence_from_one_kind():
+    """Known answer: sequence i is generate(kind, 1, b, seed) for the kind and seed drawn from
+    its own stream; every kind of MIX_KINDS turns up; independent of count; seeded."""
+    ss = D.generate("mix", 60, 10, 11)
+    assert ss.kind == "mix" and len(ss) == 60 and ss.true_sizes is None
+    D.validate_items(ss)
+    kinds = []
+    for seq, s in zip(ss.sequences, np.random.SeedSequence(11).spawn(60)):
+        rng = np.random.default_rng(s)
+        kind = D.MIX_KINDS[int(rng.integers(len(D.MIX_KINDS)))]
+        want = D.generate(kind, 1, 10, int(rng.integers(2**63 - 1))).sequences[0]
+        assert np.array_equal(seq, want)
+        kinds.append(kind)
+    assert set(kinds) == set(D.MIX_KINDS)
+    assert same(D.generate("mix", 7, 10, 11).sequences, ss.sequences[:7])
+    assert not same(D.generate("mix", 7, 10, 12).sequences, ss.sequences[:7])
+    big = D.generate("mix", 7, 100, 11)  # the same physical sequences at 100×100
+    assert same([s // 10 for s in big.sequences], ss.sequences[:7])
+    with pytest.raises(ValueError, match="fixes its item set"):
+        D.generate("mix", 2, 10, 0, nonunit=True)
+
+
+def test_env_and_train_take_mix(tmp_path):
+    from bpp3d.env.env import OnlineBPPEnv
+
+    env = OnlineBPPEnv(sequences="mix")
+    obs, _ = env.reset(seed=3)
+    assert obs["mask"].any()
+    r = runner.invoke(app, ["train", "--dataset", "mix", "--algo", "a2c", "--steps", "160",
+                            "--envs", "2", "--eval-every", "160", "--eval-episodes", "2",
+                            "--out", str(tmp_path / "r")])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "r" / "best.pt").exists() and "mix-10" in r.output
+    r = runner.invoke(app, ["train", "--dataset", "rs64", "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "rs, cut1, cut2, mix" in r.output

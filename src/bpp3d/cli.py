@@ -174,7 +174,7 @@ def _run(fn):
 @app.command(epilog=_example("bpp3d generate --kind rs --count 100 -o rs.npz"))
 def generate(
     kind: str = typer.Option(..., "--kind", help="rs | cut1 | cut2 | rs64 | rs-skew | "
-                             "guillotine"),
+                             "guillotine | mix (each sequence one of the six)"),
     count: int = typer.Option(2000, "--count", min=1),
     resolution: int = typer.Option(10, "--resolution", help="bin R×R×R"),
     seed: int = typer.Option(0, "--seed"),
@@ -572,7 +572,8 @@ def bench_service(
 @app.command(epilog=_example(
     "bpp3d train --algo a2c --steps 2000 --eval-episodes 10 --out run1"))
 def train(
-    dataset: str = typer.Option("rs", "--dataset", help="rs | cut1 | cut2"),
+    dataset: str = typer.Option("rs", "--dataset", help="rs | cut1 | cut2 | mix (each "
+                                "sequence one of rs, cut1, cut2, rs64, rs-skew, guillotine)"),
     resolution: int = typer.Option(10, "--resolution"),
     algo: str = typer.Option("acktr", "--algo", help="acktr | a2c | ppo"),
     n_steps: int = typer.Option(5, "--n-steps", min=1, help="rollout length (PPO: e.g. 32)"),
@@ -639,8 +640,9 @@ def train(
         from bpp3d.core import datasets
         from bpp3d.stability.rules import get_rule
 
-        if dataset not in datasets.KINDS:
-            raise UserError(f"unknown dataset {dataset!r}; choose from {', '.join(datasets.KINDS)}")
+        if dataset not in datasets.TRAIN_KINDS:
+            raise UserError(f"unknown dataset {dataset!r}; choose from "
+                            f"{', '.join(datasets.TRAIN_KINDS)}")
         if algo not in ("acktr", "a2c", "ppo"):
             raise UserError(f"unknown algorithm {algo!r}; choose acktr, a2c or ppo")
         if action_space not in ("decomposed", "unified", "continuous"):

@@ -20,6 +20,11 @@ Transfer kinds (:data:`TRANSFER_KINDS`, distributions no shipped model was train
 drawn with probability proportional to ``volume(t) ** -1`` (small boxes much more likely),
 and **guillotine** cuts the bin to a target piece count by splitting the largest piece at a
 random position (sides up to the whole bin), in CUT-2 (stacking-dependency) order.
+
+**mix** (:data:`MIX_KINDS`) is for training on several distributions at once (domain
+randomization): each sequence comes from one of the six kinds above, drawn uniformly from
+its own stream. A model trained on it has seen the transfer kinds, so on their test sets it
+is no longer a transfer measurement, only a held-out one.
 """
 
 from __future__ import annotations
@@ -42,6 +47,8 @@ __all__ = [
     "GENERATOR_VERSION",
     "KINDS",
     "ALL_KINDS",
+    "MIX_KINDS",
+    "TRAIN_KINDS",
     "TRANSFER_KINDS",
     "SequenceSet",
     "TEST_SET_COUNT",
@@ -63,6 +70,11 @@ KINDS = ("rs", "cut1", "cut2")
 #: Distributions no shipped model was trained on (``bpp3d evaluate --suite transfer``).
 TRANSFER_KINDS = ("rs64", "rs-skew", "guillotine")
 ALL_KINDS = KINDS + TRANSFER_KINDS
+#: The kinds a ``mix`` sequence is drawn from, uniformly.
+MIX_KINDS = ALL_KINDS
+#: What ``bpp3d train`` draws from: the three of the paper, or their mixture with the transfer
+#: kinds (``mix``).
+TRAIN_KINDS = KINDS + ("mix",)
 #: rs-skew: P(type) proportional to volume ** -RS_SKEW_ALPHA.
 RS_SKEW_ALPHA = 1.0
 #: guillotine: the piece count of a sequence is uniform in this range (inclusive).
@@ -450,8 +462,10 @@ def generate(
     (bin R x R x R) or a bin size (L, W, H). The transfer kinds fix their item
     set and take no ``nonunit``."""
     b = (int(size),) * 3 if np.isscalar(size) else tuple(size)
-    if kind in TRANSFER_KINDS and (nonunit or item_set != "125"):
+    if kind in TRANSFER_KINDS + ("mix",) and (nonunit or item_set != "125"):
         raise ValueError(f"data kind {kind!r} fixes its item set (no nonunit or item_set)")
+    if kind == "mix":
+        return generate_mix(count, b, seed)
     if kind == "rs":
         return generate_rs(count, b, seed, item_set=item_set, nonunit=nonunit)
     if kind in ("cut1", "cut2"):
@@ -463,9 +477,24 @@ def generate(
     elif kind == "guillotine":
         ss = generate_cut(count, b, seed, order="cut2", pieces=GUILLOTINE_PIECES)
     else:
-        raise ValueError(f"unknown data kind {kind!r} (expected one of: {', '.join(ALL_KINDS)})")
+        raise ValueError(f"unknown data kind {kind!r} (expected one of: "
+                         f"{', '.join(ALL_KINDS + ('mix',))})")
     ss.kind = kind
     return ss
+
+
+def generate_mix(count: int, size, seed: int | None) -> SequenceSet:
+    """``count`` sequences, each of a kind of :data:`MIX_KINDS` drawn uniformly, and then
+    generated, from the sequence's own stream (so sequence ``i`` does not depend on
+    ``count``). ``size`` as for :func:`generate`."""
+    b = (int(size),) * 3 if np.isscalar(size) else tuple(size)
+    seqs = []
+    for rng in _streams(seed, count):
+        kind = MIX_KINDS[int(rng.integers(len(MIX_KINDS)))]
+        seqs.append(generate(kind, 1, b, int(rng.integers(2**63 - 1))).sequences[0])
+    if not seqs:
+        generate_rs(0, b, seed)  # still validates the bin
+    return SequenceSet(b, seqs, None, "mix", seed)
 
 
 # --------------------------------------------------------------------------- IO

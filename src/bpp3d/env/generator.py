@@ -13,7 +13,8 @@ import numpy as np
 
 @dataclass
 class SequenceGenerator:
-    """Draw sequences of kind ``rs``/``cut1``/``cut2`` or cycle/sample a :class:`SequenceSet`."""
+    """Draw fresh sequences of a kind (``rs``, ``cut1``, ``cut2``, a transfer kind or ``mix``)
+    or cycle/sample a :class:`SequenceSet` (or a file of one)."""
 
     source: object = "rs"
     bin_size: tuple[int, int, int] = (10, 10, 10)
@@ -34,7 +35,7 @@ class SequenceGenerator:
         self._next = 0
         if isinstance(self.source, datasets.SequenceSet):
             self._set = self.source
-        elif isinstance(self.source, str) and self.source not in datasets.KINDS:
+        elif isinstance(self.source, str) and self.source not in datasets.ALL_KINDS + ("mix",):
             self._set = datasets.load(self.source, bin_size=self.bin_size)
         if self._set is None:  # fail now, not at the first reset, on a bin the set cannot fill
             datasets.generate(self.source, 1, self.bin_size, 0, nonunit=self.nonunit,

@@ -25,7 +25,7 @@ from bpp3d.io import atomic_write
 
 @dataclass
 class TrainConfig:
-    dataset: str = "rs"            # rs | cut1 | cut2: sequences drawn fresh every episode
+    dataset: str = "rs"            # rs | cut1 | cut2 | mix: sequences drawn fresh every episode
     nonunit: bool = False          # the non-unit item sizes (section 5.4): fine grids only
     resolution: int = 10
     stability: str = "stacking_tree"
