@@ -691,6 +691,105 @@ def train(
     _run(go)
 
 
+@app.command("fit-after", epilog=_example(
+    "bpp3d fit-after --episodes 20 --epochs 2 --out a.pt",
+    "then --policy \"pretrained:rs-10+critic:top=2,brf=2,after=a.pt\""))
+def fit_after(
+    policy: str = typer.Option("pretrained:rs-10+critic:top=4,brf=4", "--policy",
+                               help="the critic lookahead whose judge is learned "
+                               "(MODEL+critic:OPTIONS)"),
+    dataset: str = typer.Option("rs", "--dataset", help="the sequences played: a generator "
+                                "kind (fresh sequences from --seed) or a sequence file"),
+    resolution: int = typer.Option(10, "--resolution"),
+    episodes: int = typer.Option(800, "--episodes", min=1),
+    samples: int = typer.Option(32, "--samples", min=1, help="next-item draws per candidate "
+                                "in the judge's targets"),
+    explore: float = typer.Option(0.1, "--explore", min=0.0, max=1.0,
+                                  help="share of decisions that take a random candidate"),
+    seed: int = typer.Option(9001, "--seed", help="of the generated sequences and the draws; "
+                             "keep it off the test and held-out seeds"),
+    stability: str = typer.Option("stacking_tree", "--stability"),
+    epochs: int = typer.Option(12, "--epochs", min=1),
+    lr: float = typer.Option(1e-3, "--lr", min=0.0),
+    rank_weight: float = typer.Option(1.0, "--rank-weight", min=0.0,
+                                      help="weight of the within-decision ranking loss"),
+    data: Optional[list[Path]] = typer.Option(None, "--data", help="after-states (.npz): "
+                                              "read if the file exists, else collected and "
+                                              "written there; repeat it to fit on several"),
+    out: Path = typer.Option(..., "--out", help="the after-state network (.pt)"),
+):
+    """Fit an after-state network to a critic lookahead's judge (one pass, no masks)."""
+    def go():
+        from bpp3d.extras import requires
+
+        import numpy as np
+
+        with requires("bpp3d fit-after", extra="train"):
+            import torch
+
+            from bpp3d.agents import afterstate
+        from bpp3d.agents.critic import CriticLookahead
+        from bpp3d.agents.registry import get_policy
+        from bpp3d.core import datasets
+        from bpp3d.stability.rules import get_rule
+
+        _out(out)
+        torch.set_num_threads(1)
+        files = list(data or [])
+        if len(files) > 1 or (files and files[0].is_file()):
+            parts = []
+            for f in files:
+                try:
+                    with np.load(f) as z:
+                        parts.append({k: z[k] for k in ("hm", "v", "g")})
+                except Exception as e:
+                    raise UserError(f"--data {f}: not an after-state file ("
+                                    f"{str(e).splitlines()[0] if str(e) else type(e).__name__})")
+            d = afterstate.concat(parts)
+            typer.echo(f"read {len(d['v'])} after-states ({int(d['g'].max()) + 1} decisions) "
+                       f"from {len(files)} file(s)", err=True)
+            bin_size = (resolution,) * 3
+            if d["hm"].shape[1:] != bin_size[:2]:
+                raise UserError(f"--data: height maps of {d['hm'].shape[1:]} cells, not the "
+                                f"{resolution}×{resolution} of --resolution")
+        else:
+            if files:
+                _out(files[0])
+            la = get_policy(policy)
+            if not isinstance(la, CriticLookahead):
+                raise UserError(f"--policy {policy!r} is not a critic lookahead "
+                                "(MODEL+critic:OPTIONS)")
+            get_rule(stability)
+            if dataset in datasets.ALL_KINDS + ("mix",):
+                seqs = datasets.generate(dataset, episodes, resolution, seed)
+            else:
+                seqs = _dataset(dataset, resolution)
+            bin_size = seqs.bin_size
+            la.base.factor(bin_size)
+
+            def tick(i, n, k):
+                if i % 50 == 0 or i == n:
+                    typer.echo(f"{i}/{n} episodes, {k} after-states", err=True)
+            d = afterstate.collect(la, seqs, rule=stability, episodes=episodes,
+                                   samples=samples, explore=explore, seed=seed, progress=tick)
+            if files:
+                from bpp3d.io import atomic_write
+
+                atomic_write(files[0], lambda f: np.savez_compressed(f, **d))
+        net, hist = afterstate.fit(
+            d, bin_size, epochs=epochs, lr=lr, rank_weight=rank_weight, seed=seed,
+            progress=lambda r: typer.echo(
+                f"epoch {r['epoch']}: loss {r['loss']:.3f}, held-out mse "
+                f"{r.get('val_mse', float('nan')):.4f}, best candidate agreed "
+                f"{100 * r.get('val_agreement', float('nan')):.1f}%", err=True))
+        net.save(out, {"policy": policy, "dataset": dataset, "episodes": episodes,
+                       "samples": samples, "explore": explore, "seed": seed,
+                       "stability": stability, "history": hist})
+        typer.echo(f"wrote {out}: {len(d['v'])} after-states, held-out agreement "
+                   f"{100 * hist[-1].get('val_agreement', float('nan')):.1f}%")
+    _run(go)
+
+
 @app.command("physics-check",
              epilog=_example("bpp3d physics-check p.jsonl --index 0", _PLACEMENTS))
 def physics_check(

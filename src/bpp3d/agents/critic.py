@@ -35,7 +35,7 @@ import torch
 
 from bpp3d.agents.fits import NextItemDraws, parse_options
 from bpp3d.agents.heuristics import FlatBoundaryRule, Policy
-from bpp3d.agents.policy import _lift
+from bpp3d.agents.policy import _lift, coarse_view
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,9 @@ class CriticConfig:
     ``value``: another model whose critic scores (default: the proposing network's own);
     ``brf``: also the heuristic ``brf``'s best placements, this many (those the network
     does not already propose; in the τ term their log π, or 0 where the network plays a
-    coarser grid than the bin's)."""
+    coarser grid than the bin's); ``after``: an after-state network's file
+    (:mod:`bpp3d.agents.afterstate`) scores the candidates instead of the critic over
+    ``samples`` draws: one pass, no masks."""
 
     top: int = 4
     samples: int = 16
@@ -52,6 +54,7 @@ class CriticConfig:
     items: str = "125"
     value: str = ""
     brf: int = 0
+    after: str = ""
 
     def __post_init__(self):
         if int(self.top) < 1:
@@ -60,6 +63,8 @@ class CriticConfig:
             raise ValueError(f"critic samples must be ≥ 1, got {self.samples}")
         if int(self.brf) < 0:
             raise ValueError(f"critic brf must be ≥ 0, got {self.brf}")
+        if self.after and self.value:
+            raise ValueError("critic after= and value= are two judges; name one")
         if not math.isfinite(float(self.tau)):
             raise ValueError(f"critic tau must be finite, got {self.tau}")
         from bpp3d.core.items import get_spec
@@ -69,24 +74,27 @@ class CriticConfig:
     def spec(self) -> str:
         v = f",value={self.value}" if self.value else ""
         v += f",brf={self.brf}" if self.brf else ""
+        v += f",after={self.after}" if self.after else ""
         return f"top={self.top},samples={self.samples},tau={self.tau:g},items={self.items}{v}"
 
 
 def parse_critic(opts: str) -> CriticConfig:
     """``CriticConfig`` from ``"top=4,samples=16"`` (any subset of the fields; "" = defaults)."""
-    kinds = {"top": int, "samples": int, "tau": float, "items": str, "value": str, "brf": int}
+    kinds = {"top": int, "samples": int, "tau": float, "items": str, "value": str, "brf": int,
+             "after": str}
     return CriticConfig(**parse_options(opts, kinds, "critic", "top=N, samples=N, tau=X, "
-                                        "items=SET, value=MODEL, brf=N"))
+                                        "items=SET, value=MODEL, brf=N, after=FILE"))
 
 
 class CriticLookahead(NextItemDraws, Policy):
     """A network policy (``NetPolicy``) that picks among its ``top`` placements by the critic
     (module docstring). Named ``BASE+critic[:OPTIONS]``, e.g. ``pretrained:rs-10+critic``."""
 
-    def __init__(self, base, cfg: CriticConfig | None = None, critic=None):
+    def __init__(self, base, cfg: CriticConfig | None = None, critic=None, after=None):
         """``critic``: the policy whose critic scores, the one ``cfg.value`` names (the
         registry resolves the name: ``get_policy("BASE+critic:value=MODEL")``); default
-        ``base``'s own."""
+        ``base``'s own. ``after``: the after-state network ``cfg.after`` names (default: the
+        file ``cfg.after`` loaded; the registry resolves ``after=pretrained:NAME``)."""
         self.check_base(base)
         NextItemDraws.__init__(self)
         self.base, self.cfg = base, cfg or CriticConfig()
@@ -102,6 +110,17 @@ class CriticLookahead(NextItemDraws, Policy):
                     (base.model.cfg.L, base.model.cfg.W, base.H):
                 raise ValueError(f"critic value={self.cfg.value!r} must be a network on the "
                                  f"proposing network's grid")
+        self.after = after
+        if self.cfg.after:
+            if after is None:
+                from bpp3d.agents.afterstate import AfterstateNet
+
+                self.after = AfterstateNet.load(self.cfg.after)
+            c = self.after.cfg
+            if (c.L, c.W, c.H) != (base.model.cfg.L, base.model.cfg.W, base.H):
+                raise ValueError(f"critic after={self.cfg.after!r} values {c.L}×{c.W}×{c.H} "
+                                 f"bins, not the network's {base.model.cfg.L}×"
+                                 f"{base.model.cfg.W}×{base.H}")
         self.name = f"{getattr(base, 'name', 'net')}+critic:{self.cfg.spec()}"
         self.env = None
 
@@ -187,6 +206,14 @@ class CriticLookahead(NextItemDraws, Policy):
             c = b.copy()
             c.place(item, o, x, y, volume=volume)  # as the environment places it
             bins.append(c)
-        v = self.judge(bins, self.draw((b.L, b.W, b.H), self.cfg.samples), rule)
+        if self.after is not None:  # the after-state network: one pass, no draws
+            hms = np.stack([c.heightmap for c in bins])
+            f = b.L // self.after.cfg.L
+            if f > 1:  # a bin f× the network's grid: its heights on the coarse lattice
+                hms = coarse_view(hms, np.zeros((len(bins), 1, 3)),
+                                  np.zeros((len(bins), 2, b.L, b.W)), f)[0]
+            v = self.after.values(hms)
+        else:
+            v = self.judge(bins, self.draw((b.L, b.W, b.H), self.cfg.samples), rule)
         score = v + self.cfg.tau * np.array([lp for _, lp in cand])
         return cand[int(np.argmax(score))][0]

@@ -84,13 +84,28 @@ def get_policy(name: str | Policy, seed: int | None = 0) -> Policy:
             from bpp3d.agents.critic import CriticLookahead, parse_critic
 
         cfg = parse_critic(opts[1:])
-        if not cfg.value and base.startswith("pretrained:"):  # the model's judge, if it names one
+        if not cfg.value and not cfg.after and base.startswith("pretrained:"):
+            # the model's judge, if it names one
             judge = _critics().get(base.split(":", 1)[1])
             if judge:
                 cfg = dataclasses.replace(cfg, value=f"pretrained:{judge}")
         proposer = get_policy(base, seed=seed)
         CriticLookahead.check_base(proposer)  # before loading another model as the judge
-        p = CriticLookahead(proposer, cfg, get_policy(cfg.value) if cfg.value else None)
+        after = None
+        if cfg.after.startswith("pretrained:"):  # a shipped after-state network
+            from bpp3d.agents.afterstate import AfterstateNet
+
+            f = _models_dir() / "after" / f"{cfg.after.split(':', 1)[1]}.pt"
+            if not f.is_file():
+                names = sorted(g.name[:-3] for g in (_models_dir() / "after").iterdir()
+                               if g.name.endswith(".pt")) \
+                    if (_models_dir() / "after").is_dir() else []
+                raise ValueError(f"critic after={cfg.after!r}: no such after-state network "
+                                 f"ships; choose from "
+                                 f"{', '.join('pretrained:' + n for n in names) or 'none'}")
+            after = AfterstateNet.load(f)
+        p = CriticLookahead(proposer, cfg, get_policy(cfg.value) if cfg.value else None,
+                            after=after)
         p.name = name
         return p
     if name in HEURISTICS:

@@ -1,0 +1,132 @@
+"""After-state networks for the critic lookahead (bpp3d.agents.afterstate, +critic:after=)."""
+
+import numpy as np
+import pytest
+import torch
+
+from bpp3d.agents.afterstate import AfterConfig, AfterstateNet, agreement, collect, concat, fit
+from bpp3d.agents.critic import CriticConfig, CriticLookahead
+from bpp3d.agents.networks import ActorCritic, NetConfig
+from bpp3d.agents.policy import NetPolicy
+from bpp3d.agents.registry import get_policy
+from bpp3d.core import datasets
+from bpp3d.env.env import OnlineBPPEnv
+from bpp3d.evaluate import evaluate
+
+
+def _lookahead(**cfg):
+    torch.manual_seed(0)
+    return CriticLookahead(NetPolicy(ActorCritic(NetConfig())),
+                           CriticConfig(**{"top": 3, "samples": 2, **cfg}))
+
+
+@pytest.fixture(scope="module")
+def data():
+    return collect(_lookahead(), datasets.generate("rs", 2, 10, 3), samples=2, explore=0.5,
+                   seed=1)
+
+
+def test_collect_records_every_decisions_candidates_and_the_judges_values(data):
+    hm, v, g = data["hm"], data["v"], data["g"]
+    assert hm.shape[1:] == (10, 10) and hm.dtype == np.int8 and len(hm) == len(v) == len(g)
+    assert (np.diff(g) >= 0).all() and (np.diff(np.unique(g)) == 1).all()
+    assert np.isfinite(v).all()
+    # the first decision's after-states are the empty bin with the first item placed
+    first = hm[g == 0]
+    seq = datasets.generate("rs", 2, 10, 3).sequences[0]
+    assert all(int(m.sum()) == int(np.prod(seq[0])) for m in first)
+    again = collect(_lookahead(), datasets.generate("rs", 2, 10, 3), samples=2, explore=0.5,
+                    seed=1)
+    assert all(np.array_equal(data[k], again[k]) for k in data)  # seeded
+
+
+def test_fit_save_load_round_trip(tmp_path, data):
+    net, hist = fit(data, epochs=2, seed=0)
+    assert [r["epoch"] for r in hist] == [1, 2]
+    assert all(np.isfinite(r["loss"]) for r in hist)
+    f = tmp_path / "a.pt"
+    net.save(f, {"note": "test"})
+    back = AfterstateNet.load(f)
+    assert np.allclose(back.values(data["hm"]), net.values(data["hm"]))
+    assert 0.0 <= agreement(back, data) <= 1.0
+
+
+def test_concat_renumbers_decisions(data):
+    both = concat([data, data])
+    n = int(data["g"].max()) + 1
+    assert len(both["v"]) == 2 * len(data["v"])
+    assert np.array_equal(both["g"][len(data["g"]):], data["g"] + n)
+
+
+def test_load_refuses_a_foreign_file(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_text("not a model")
+    with pytest.raises(ValueError, match="cannot load after-state model"):
+        AfterstateNet.load(bad)
+    with pytest.raises(ValueError, match="no after-state model file"):
+        AfterstateNet.load(tmp_path / "none.pt")
+
+
+def test_the_after_state_network_decides_among_the_candidates(monkeypatch):
+    """With an after-state network that values a low bin (−max height), the lookahead
+    takes the candidate whose bin is lowest, and draws no next items (no masks)."""
+    pol = _lookahead(top=200)
+    pol.after = AfterstateNet()
+    monkeypatch.setattr(pol.after, "values",
+                        lambda hm: -np.asarray(hm).reshape(len(hm), -1).max(1).astype(float))
+    monkeypatch.setattr(pol, "judge", lambda *a: pytest.fail("the critic judged"))
+    env = OnlineBPPEnv(bin_size=(10, 10, 10))
+    pol.bind(env)
+    obs, _ = env.reset(options={"sequence": [[5, 5, 2], [2, 2, 5], [1, 1, 1]]})
+    obs, *_ = env.step(pol.act(obs))
+    a = pol.act(obs)  # the 2×2×5 column goes on the floor, never on the slab
+    b = env.state.bin.copy()
+    b.place(env.state.sequence[1], *a)
+    assert b.heightmap.max() == 5
+
+
+def test_named_after_state_network_plays_valid_episodes(tmp_path, data):
+    net, _ = fit(data, epochs=1)
+    f = tmp_path / "a.pt"
+    net.save(f)
+    name = f"pretrained:rs-10+critic:top=2,brf=1,after={f}"
+    r = evaluate(name, datasets.generate("rs", 2, 10, 4))
+    assert r["summary"]["policy"] == name and 0 < r["summary"]["utilization_mean"] <= 1
+    # cut1-10's default judge (rs-10's critic) gives way to the after-state network
+    p = get_policy(f"pretrained:cut1-10+critic:after={f}")
+    assert p.after is not None and p.critic is p.base
+
+
+def test_bad_after_options():
+    with pytest.raises(ValueError, match="no after-state model file"):
+        get_policy("pretrained:rs-10+critic:after=/nonexistent.pt")
+    with pytest.raises(ValueError, match="no such after-state network ships"):
+        get_policy("pretrained:rs-10+critic:after=pretrained:nothing")
+    torch.manual_seed(0)
+    with pytest.raises(ValueError, match="two judges"):
+        get_policy("pretrained:rs-10+critic:after=x.pt,value=pretrained:rs-10")
+    with pytest.raises(ValueError, match="values 5×5×5 bins"):
+        CriticLookahead(NetPolicy(ActorCritic(NetConfig())), CriticConfig(after="x.pt"),
+                        after=AfterstateNet(AfterConfig(5, 5, 5)))
+
+
+def test_cli_fit_after_and_bad_data(tmp_path):
+    from typer.testing import CliRunner
+
+    from bpp3d.cli import app
+
+    d, out = tmp_path / "d.npz", tmp_path / "a.pt"
+    r = CliRunner().invoke(app, ["fit-after", "--policy", "pretrained:rs-10+critic:top=2",
+                                 "--episodes", "1", "--samples", "2", "--epochs", "1",
+                                 "--data", str(d), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert d.is_file() and AfterstateNet.load(out).cfg.L == 10
+    r = CliRunner().invoke(app, ["fit-after", "--data", str(d), "--data", str(d), "--epochs",
+                                 "1", "--out", str(out)])  # refit on the file, twice over
+    assert r.exit_code == 0, r.output
+    bad = tmp_path / "bad.npz"
+    bad.write_text("junk")
+    for args in (["--data", str(bad)], ["--policy", "br"]):
+        r = CliRunner().invoke(app, ["fit-after", *args, "--out", str(tmp_path / "b.pt")])
+        assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+        assert not (tmp_path / "b.pt").exists()
