@@ -14,10 +14,10 @@ from bpp3d.env.env import OnlineBPPEnv
 from bpp3d.evaluate import evaluate
 
 
-def _lookahead(**cfg):
+def _lookahead(net=None, **cfg):
     torch.manual_seed(0)
     return CriticLookahead(NetPolicy(ActorCritic(NetConfig())),
-                           CriticConfig(**{"top": 3, "samples": 2, **cfg}))
+                           CriticConfig(**{"top": 3, "samples": 2, **cfg}), after=net)
 
 
 @pytest.fixture(scope="module")
@@ -85,6 +85,31 @@ def test_the_after_state_network_decides_among_the_candidates(monkeypatch):
     assert b.heightmap.max() == 5
 
 
+def test_keep_sends_the_after_state_networks_best_to_the_critic(monkeypatch):
+    """``keep=2``: the critic judges exactly the two candidates the after-state network
+    ranks best (floor places for the column, never the slab), and picks among them."""
+    pol = _lookahead(AfterstateNet(), top=200, after="x.pt", keep=2)
+    monkeypatch.setattr(pol.after, "values",
+                        lambda hm: -np.asarray(hm).reshape(len(hm), -1).max(1).astype(float))
+    seen = []
+
+    def judge(bins, items, rule):
+        seen.append([c.heightmap.copy() for c in bins])
+        return np.array([0.0, 1.0])  # the second kept candidate
+    monkeypatch.setattr(pol, "judge", judge)
+    env = OnlineBPPEnv(bin_size=(10, 10, 10))
+    pol.bind(env)
+    obs, _ = env.reset(options={"sequence": [[5, 5, 2], [2, 2, 5], [1, 1, 1]]})
+    obs, *_ = env.step(pol.act(obs))
+    seen.clear()
+    a = pol.act(obs)
+    assert len(seen) == 1 and len(seen[0]) == 2
+    assert all(hm.max() == 5 for hm in seen[0])  # both on the floor
+    b = env.state.bin.copy()
+    b.place(env.state.sequence[1], *a)
+    assert np.array_equal(b.heightmap, seen[0][1])
+
+
 def test_named_after_state_network_plays_valid_episodes(tmp_path, data):
     net, _ = fit(data, epochs=1)
     f = tmp_path / "a.pt"
@@ -105,6 +130,9 @@ def test_bad_after_options():
     torch.manual_seed(0)
     with pytest.raises(ValueError, match="two judges"):
         get_policy("pretrained:rs-10+critic:after=x.pt,value=pretrained:rs-10")
+    for bad in ("keep=2", "after=x.pt,keep=-1"):
+        with pytest.raises(ValueError, match="keep="):
+            get_policy(f"pretrained:rs-10+critic:{bad}")
     with pytest.raises(ValueError, match="values 5×5×5 bins"):
         CriticLookahead(NetPolicy(ActorCritic(NetConfig())), CriticConfig(after="x.pt"),
                         after=AfterstateNet(AfterConfig(5, 5, 5)))

@@ -46,7 +46,8 @@ class CriticConfig:
     does not already propose; in the τ term their log π, or 0 where the network plays a
     coarser grid than the bin's); ``after``: an after-state network's file
     (:mod:`bpp3d.agents.afterstate`) scores the candidates instead of the critic over
-    ``samples`` draws: one pass, no masks."""
+    ``samples`` draws: one pass, no masks; ``keep``: with ``after``, its ``keep`` best
+    candidates go on to the critic, which picks among them (0: the network decides)."""
 
     top: int = 4
     samples: int = 16
@@ -55,6 +56,7 @@ class CriticConfig:
     value: str = ""
     brf: int = 0
     after: str = ""
+    keep: int = 0
 
     def __post_init__(self):
         if int(self.top) < 1:
@@ -65,6 +67,9 @@ class CriticConfig:
             raise ValueError(f"critic brf must be ≥ 0, got {self.brf}")
         if self.after and self.value:
             raise ValueError("critic after= and value= are two judges; name one")
+        if int(self.keep) < 0 or (self.keep and not self.after):
+            raise ValueError(f"critic keep={self.keep}: the after-state network's best N "
+                             "for the critic to judge, N ≥ 1, with after=")
         if not math.isfinite(float(self.tau)):
             raise ValueError(f"critic tau must be finite, got {self.tau}")
         from bpp3d.core.items import get_spec
@@ -75,15 +80,17 @@ class CriticConfig:
         v = f",value={self.value}" if self.value else ""
         v += f",brf={self.brf}" if self.brf else ""
         v += f",after={self.after}" if self.after else ""
+        v += f",keep={self.keep}" if self.keep else ""
         return f"top={self.top},samples={self.samples},tau={self.tau:g},items={self.items}{v}"
 
 
 def parse_critic(opts: str) -> CriticConfig:
     """``CriticConfig`` from ``"top=4,samples=16"`` (any subset of the fields; "" = defaults)."""
     kinds = {"top": int, "samples": int, "tau": float, "items": str, "value": str, "brf": int,
-             "after": str}
+             "after": str, "keep": int}
     return CriticConfig(**parse_options(opts, kinds, "critic", "top=N, samples=N, tau=X, "
-                                        "items=SET, value=MODEL, brf=N, after=FILE"))
+                                        "items=SET, value=MODEL, brf=N, after=FILE, "
+                                        "keep=N"))
 
 
 class CriticLookahead(NextItemDraws, Policy):
@@ -206,14 +213,18 @@ class CriticLookahead(NextItemDraws, Policy):
             c = b.copy()
             c.place(item, o, x, y, volume=volume)  # as the environment places it
             bins.append(c)
+        lp = self.cfg.tau * np.array([lp for _, lp in cand])
         if self.after is not None:  # the after-state network: one pass, no draws
             hms = np.stack([c.heightmap for c in bins])
             f = b.L // self.after.cfg.L
             if f > 1:  # a bin f× the network's grid: its heights on the coarse lattice
                 hms = coarse_view(hms, np.zeros((len(bins), 1, 3)),
                                   np.zeros((len(bins), 2, b.L, b.W)), f)[0]
-            v = self.after.values(hms)
-        else:
-            v = self.judge(bins, self.draw((b.L, b.W, b.H), self.cfg.samples), rule)
-        score = v + self.cfg.tau * np.array([lp for _, lp in cand])
-        return cand[int(np.argmax(score))][0]
+            score = self.after.values(hms) + lp
+            if not self.cfg.keep or len(cand) <= 1:
+                return cand[int(np.argmax(score))][0]
+            # its `keep` best go on to the critic's judgement (stable: ties keep their order)
+            kept = np.argsort(-score, kind="stable")[:self.cfg.keep]
+            cand, bins, lp = [cand[i] for i in kept], [bins[i] for i in kept], lp[kept]
+        v = self.judge(bins, self.draw((b.L, b.W, b.H), self.cfg.samples), rule)
+        return cand[int(np.argmax(v + lp))][0]
