@@ -120,6 +120,9 @@ def test_named_after_state_network_plays_valid_episodes(tmp_path, data):
     # cut1-10's default judge (rs-10's critic) gives way to the after-state network
     p = get_policy(f"pretrained:cut1-10+critic:after={f}")
     assert p.after is not None and p.critic is p.base
+    # ... unless it judges the after-state network's best (keep=N)
+    p = get_policy(f"pretrained:cut1-10+critic:after={f},keep=2")
+    assert p.after is not None and p.critic is not p.base and p.cfg.value == "pretrained:rs-10"
 
 
 def test_bad_after_options():

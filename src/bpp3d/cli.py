@@ -736,7 +736,8 @@ def fit_after(
         _out(out)
         torch.set_num_threads(1)
         files = list(data or [])
-        if len(files) > 1 or (files and files[0].is_file()):
+        read = bool(len(files) > 1 or (files and files[0].is_file()))
+        if read:
             parts = []
             for f in files:
                 try:
@@ -782,9 +783,11 @@ def fit_after(
                 f"epoch {r['epoch']}: loss {r['loss']:.3f}, held-out mse "
                 f"{r.get('val_mse', float('nan')):.4f}, best candidate agreed "
                 f"{100 * r.get('val_agreement', float('nan')):.1f}%", err=True))
-        net.save(out, {"policy": policy, "dataset": dataset, "episodes": episodes,
-                       "samples": samples, "explore": explore, "seed": seed,
-                       "stability": stability, "history": hist})
+        meta = {"data": [str(f) for f in files], "seed": seed, "history": hist}
+        if not read:  # read files keep the settings they were collected with unsaid
+            meta.update(policy=policy, dataset=dataset, episodes=episodes, samples=samples,
+                        explore=explore, stability=stability)
+        net.save(out, meta)
         typer.echo(f"wrote {out}: {len(d['v'])} after-states, held-out agreement "
                    f"{100 * hist[-1].get('val_agreement', float('nan')):.1f}%")
     _run(go)

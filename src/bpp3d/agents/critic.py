@@ -65,8 +65,9 @@ class CriticConfig:
             raise ValueError(f"critic samples must be ≥ 1, got {self.samples}")
         if int(self.brf) < 0:
             raise ValueError(f"critic brf must be ≥ 0, got {self.brf}")
-        if self.after and self.value:
-            raise ValueError("critic after= and value= are two judges; name one")
+        if self.after and self.value and not self.keep:
+            raise ValueError("critic after= and value= are two judges; name one (or keep=N: "
+                             "the after-state network's N best go on to value='s critic)")
         if int(self.keep) < 0 or (self.keep and not self.after):
             raise ValueError(f"critic keep={self.keep}: the after-state network's best N "
                              "for the critic to judge, N ≥ 1, with after=")

@@ -84,8 +84,8 @@ def get_policy(name: str | Policy, seed: int | None = 0) -> Policy:
             from bpp3d.agents.critic import CriticLookahead, parse_critic
 
         cfg = parse_critic(opts[1:])
-        if not cfg.value and not cfg.after and base.startswith("pretrained:"):
-            # the model's judge, if it names one
+        if not cfg.value and (cfg.keep or not cfg.after) and base.startswith("pretrained:"):
+            # the model's judge, if it names one (with after= and keep=N, it judges the N)
             judge = _critics().get(base.split(":", 1)[1])
             if judge:
                 cfg = dataclasses.replace(cfg, value=f"pretrained:{judge}")
