@@ -109,11 +109,7 @@ def collect(lookahead, seqset, *, rule: str = "stacking_tree", episodes: int | N
             cand = [c for c, _ in lookahead.candidates(np.asarray(obs["heightmap"]), item,
                                                        np.asarray(obs["mask"]))
                     if b.fits(item, *c)]
-            bins = []
-            for o, x, y in cand:
-                c = b.copy()
-                c.place(item, o, x, y, volume=volume)
-                bins.append(c)
+            bins = lookahead.play(b, item, volume, cand)
             val = lookahead.judge(bins, lookahead.draw((b.L, b.W, b.H), samples), env.rule)
             k = len(v) and (g[-1] + 1)
             for c, x in zip(bins, val):

@@ -17,6 +17,10 @@ rule; the service calls ``plan`` with its pallet's bin instead. Unbound, ``act``
 the network's greedy choice (so an order search, which places virtual items through ``act``,
 would silently run the plain network: ``evaluate`` refuses that combination).
 
+With ``after=`` an after-state network (:mod:`bpp3d.agents.afterstate`), fitted to this
+judge's own values, scores the candidates in one pass instead, without draws or masks; with
+``keep=N`` its N best go on to the critic's judgement.
+
 This is decision-time search with the learned value, as in the lookahead of section 3.4, but
 over placements of one item instead of orders of k items; it uses no knowledge of the sequence
 beyond the current item.
@@ -200,6 +204,17 @@ class CriticLookahead(NextItemDraws, Policy):
             v = crit.model.value(crit.state(hm_c, it_c, mk_c)).numpy()
         return np.where(alive, v, 0.0).reshape(len(bins), len(items)).mean(1)
 
+    @staticmethod
+    def play(b, item, volume: float, placements: list) -> list:
+        """A copy of bin ``b`` for each (o, x, y) of ``placements``, with ``item`` placed
+        there as the environment places it (its true ``volume`` is its mass)."""
+        bins = []
+        for o, x, y in placements:
+            c = b.copy()
+            c.place(item, o, x, y, volume=volume)
+            bins.append(c)
+        return bins
+
     def plan(self, b, item, volume: float, heightmap: np.ndarray, mask: np.ndarray, rule):
         """The placement of ``item`` (true ``volume``, which is its mass) on bin ``b`` (its
         ``mask`` under ``rule``) by the critic's score of the bins it leaves. A candidate ``b``
@@ -209,11 +224,7 @@ class CriticLookahead(NextItemDraws, Policy):
         cand = [c for c in proposed if b.fits(item, *c[0])]
         if len(cand) <= 1:
             return (cand or proposed)[0][0]
-        bins = []
-        for (o, x, y), _ in cand:
-            c = b.copy()
-            c.place(item, o, x, y, volume=volume)  # as the environment places it
-            bins.append(c)
+        bins = self.play(b, item, volume, [a for a, _ in cand])
         lp = self.cfg.tau * np.array([lp for _, lp in cand])
         if self.after is not None:  # the after-state network: one pass, no draws
             hms = np.stack([c.heightmap for c in bins])
