@@ -87,15 +87,17 @@ def collect(lookahead, seqset, *, rule: str = "stacking_tree", episodes: int | N
             samples: int = 32, explore: float = 0.1, seed: int = 0, progress=None) -> dict:
     """Play ``lookahead`` (a ``CriticLookahead``) on the first ``episodes`` sequences of
     ``seqset`` and record every decision's feasible candidates: their after-state height maps
-    ``hm`` (int8), the judge's value ``v`` over ``samples`` next-item draws, and the decision
-    index ``g``. The episode goes on with the best-valued candidate, or with a random one in
-    an ``explore`` share of the decisions (seeded by ``seed``)."""
+    ``hm`` (int8; int16 for bins over 127 cells high), the judge's value ``v`` over
+    ``samples`` next-item draws, and the decision index ``g``. The episode goes on with the
+    best-valued candidate, or with a random one in an ``explore`` share of the decisions
+    (seeded by ``seed``)."""
     from bpp3d.env.env import OnlineBPPEnv
     from bpp3d.env.generator import sequence_with_volumes
 
     env = OnlineBPPEnv(bin_size=seqset.bin_size, stability=rule)
     lookahead.bind(env)
     rng = np.random.default_rng(seed)
+    dtype = np.int8 if seqset.bin_size[2] <= 127 else np.int16  # the heights, in cells
     hm, v, g = [], [], []
     n = len(seqset) if episodes is None else min(int(episodes), len(seqset))
     for i in range(n):
@@ -106,14 +108,18 @@ def collect(lookahead, seqset, *, rule: str = "stacking_tree", episodes: int | N
         while not done:
             s = env.state
             b, item, volume = s.bin, s.sequence[s.index], float(s.volumes[s.index])
-            cand = [c for c, _ in lookahead.candidates(np.asarray(obs["heightmap"]), item,
-                                                       np.asarray(obs["mask"]))
-                    if b.fits(item, *c)]
+            proposed = [c for c, _ in lookahead.candidates(np.asarray(obs["heightmap"]), item,
+                                                           np.asarray(obs["mask"]))]
+            cand = [c for c in proposed if b.fits(item, *c)]
+            if not cand:  # nothing the bin holds: the lookahead's own fallback, unrecorded
+                obs, _, done, trunc, _ = env.step(proposed[0])
+                done = done or trunc
+                continue
             bins = lookahead.play(b, item, volume, cand)
             val = lookahead.judge(bins, lookahead.draw((b.L, b.W, b.H), samples), env.rule)
             k = len(v) and (g[-1] + 1)
             for c, x in zip(bins, val):
-                hm.append(c.heightmap.astype(np.int8))
+                hm.append(c.heightmap.astype(dtype))
                 v.append(float(x))
                 g.append(k)
             j = int(rng.integers(len(cand))) if rng.random() < explore else int(np.argmax(val))
@@ -122,7 +128,7 @@ def collect(lookahead, seqset, *, rule: str = "stacking_tree", episodes: int | N
         if progress:
             progress(i + 1, n, len(v))
     L, W = seqset.bin_size[:2]
-    return {"hm": np.stack(hm) if hm else np.zeros((0, L, W), np.int8),
+    return {"hm": np.stack(hm) if hm else np.zeros((0, L, W), dtype),
             "v": np.asarray(v, np.float32), "g": np.asarray(g, np.int64)}
 
 
