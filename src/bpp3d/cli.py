@@ -724,7 +724,7 @@ def fit_after(
 
         import numpy as np
 
-        with requires("bpp3d fit-after", extra="train"):
+        with requires("bpp3d fit-after"):
             import torch
 
             from bpp3d.agents import afterstate
