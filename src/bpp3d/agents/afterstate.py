@@ -79,7 +79,8 @@ class AfterstateNet(nn.Module):
             raise ValueError(f"no after-state model file {str(path)!r}") from None
         except Exception as e:  # a broken or foreign file
             msg = (str(e).strip() or type(e).__name__).splitlines()[0]
-            raise ValueError(f"cannot load after-state model {str(path)!r}: {msg}") from None
+            raise ValueError(f"cannot load after-state model {str(path)!r}: not a file "
+                             f"bpp3d fit-after writes ({msg})") from None
         return net.eval()
 
 
