@@ -761,7 +761,7 @@ def fit_after(
                 raise UserError(f"--policy {policy!r} is not a critic lookahead "
                                 "(MODEL+critic:OPTIONS)")
             get_rule(stability)
-            if dataset in datasets.ALL_KINDS + ("mix",):
+            if dataset in datasets.GENERATED_KINDS:
                 seqs = datasets.generate(dataset, episodes, resolution, seed)
             else:
                 seqs = _dataset(dataset, resolution)

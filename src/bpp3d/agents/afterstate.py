@@ -100,6 +100,7 @@ def collect(lookahead, seqset, *, rule: str = "stacking_tree", episodes: int | N
     rng = np.random.default_rng(seed)
     dtype = np.int8 if seqset.bin_size[2] <= 127 else np.int16  # the heights, in cells
     hm, v, g = [], [], []
+    decision = 0
     n = len(seqset) if episodes is None else min(int(episodes), len(seqset))
     for i in range(n):
         seq, vol = sequence_with_volumes(seqset, i)
@@ -118,11 +119,11 @@ def collect(lookahead, seqset, *, rule: str = "stacking_tree", episodes: int | N
                 continue
             bins = lookahead.play(b, item, volume, cand)
             val = lookahead.judge(bins, lookahead.draw((b.L, b.W, b.H), samples), env.rule)
-            k = len(v) and (g[-1] + 1)
             for c, x in zip(bins, val):
                 hm.append(c.heightmap.astype(dtype))
                 v.append(float(x))
-                g.append(k)
+                g.append(decision)
+            decision += 1
             j = int(rng.integers(len(cand))) if rng.random() < explore else int(np.argmax(val))
             obs, _, done, trunc, _ = env.step(cand[j])
             done = done or trunc

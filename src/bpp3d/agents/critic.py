@@ -39,7 +39,7 @@ import torch
 
 from bpp3d.agents.fits import NextItemDraws, parse_options
 from bpp3d.agents.heuristics import FlatBoundaryRule, Policy
-from bpp3d.agents.policy import _lift, coarse_view
+from bpp3d.agents.policy import _lift, coarse_heights
 
 
 @dataclass(frozen=True)
@@ -230,10 +230,9 @@ class CriticLookahead(NextItemDraws, Policy):
             hms = np.stack([c.heightmap for c in bins])
             f = b.L // self.after.cfg.L
             if f > 1:  # a bin f× the network's grid: its heights on the coarse lattice
-                hms = coarse_view(hms, np.zeros((len(bins), 1, 3)),
-                                  np.zeros((len(bins), 2, b.L, b.W)), f)[0]
+                hms = coarse_heights(hms, f)
             score = self.after.values(hms) + lp
-            if not self.cfg.keep or len(cand) <= 1:
+            if not self.cfg.keep:
                 return cand[int(np.argmax(score))][0]
             # its `keep` best go on to the critic's judgement (stable: ties keep their order)
             kept = np.argsort(-score, kind="stable")[:self.cfg.keep]

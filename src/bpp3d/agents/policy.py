@@ -104,11 +104,15 @@ def coarse_view(hm: np.ndarray, items: np.ndarray, mask: np.ndarray, f: int):
     """Batched observations (B×L×W height maps, B×k×3 items, B×2×L×W masks) on the lattice of
     factor f: block maxima of the heights ÷ f and the item sides ÷ f, both rounded up, and the
     mask at the lattice points (L, W multiples of f)."""
+    it_c = -(-np.asarray(items).astype(np.int64) // f)
+    return coarse_heights(hm, f), it_c, np.asarray(mask)[:, :, ::f, ::f]
+
+
+def coarse_heights(hm: np.ndarray, f: int) -> np.ndarray:
+    """Batched height maps (B×L×W) on the lattice of factor f: block maxima ÷ f, rounded up."""
     B, L, W = hm.shape
     blocks = np.asarray(hm).reshape(B, L // f, f, W // f, f).max(axis=(2, 4))
-    hm_c = -(-blocks.astype(np.int64) // f)
-    it_c = -(-np.asarray(items).astype(np.int64) // f)
-    return hm_c, it_c, np.asarray(mask)[:, :, ::f, ::f]
+    return -(-blocks.astype(np.int64) // f)
 
 
 def _lift(a: tuple[int, int, int], mask: np.ndarray, mask_c: np.ndarray, f: int):

@@ -95,11 +95,11 @@ def get_policy(name: str | Policy, seed: int | None = 0) -> Policy:
         if cfg.after.startswith("pretrained:"):  # a shipped after-state network
             from bpp3d.agents.afterstate import AfterstateNet
 
-            f = _models_dir() / "after" / f"{cfg.after.split(':', 1)[1]}.pt"
+            shipped = _models_dir() / "after"
+            f = shipped / f"{cfg.after.split(':', 1)[1]}.pt"
             if not f.is_file():
-                names = sorted(g.name[:-3] for g in (_models_dir() / "after").iterdir()
-                               if g.name.endswith(".pt")) \
-                    if (_models_dir() / "after").is_dir() else []
+                names = sorted(g.name[:-3] for g in shipped.iterdir()
+                               if g.name.endswith(".pt")) if shipped.is_dir() else []
                 raise ValueError(f"critic after={cfg.after!r}: no such after-state network "
                                  f"ships; choose from "
                                  f"{', '.join('pretrained:' + n for n in names) or 'none'}")

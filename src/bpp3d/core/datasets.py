@@ -48,6 +48,7 @@ __all__ = [
     "KINDS",
     "ALL_KINDS",
     "MIX_KINDS",
+    "GENERATED_KINDS",
     "TRAIN_KINDS",
     "TRANSFER_KINDS",
     "SequenceSet",
@@ -72,6 +73,8 @@ TRANSFER_KINDS = ("rs64", "rs-skew", "guillotine")
 ALL_KINDS = KINDS + TRANSFER_KINDS
 #: The kinds a ``mix`` sequence is drawn from, uniformly.
 MIX_KINDS = ALL_KINDS
+#: Every kind :func:`generate` draws: the six, and their mixture.
+GENERATED_KINDS = ALL_KINDS + ("mix",)
 #: What ``bpp3d train`` draws from: the three of the paper, or their mixture with the transfer
 #: kinds (``mix``).
 TRAIN_KINDS = KINDS + ("mix",)
@@ -478,7 +481,7 @@ def generate(
         ss = generate_cut(count, b, seed, order="cut2", pieces=GUILLOTINE_PIECES)
     else:
         raise ValueError(f"unknown data kind {kind!r} (expected one of: "
-                         f"{', '.join(ALL_KINDS + ('mix',))})")
+                         f"{', '.join(GENERATED_KINDS)})")
     ss.kind = kind
     return ss
 

@@ -35,7 +35,7 @@ class SequenceGenerator:
         self._next = 0
         if isinstance(self.source, datasets.SequenceSet):
             self._set = self.source
-        elif isinstance(self.source, str) and self.source not in datasets.ALL_KINDS + ("mix",):
+        elif isinstance(self.source, str) and self.source not in datasets.GENERATED_KINDS:
             self._set = datasets.load(self.source, bin_size=self.bin_size)
         if self._set is None:  # fail now, not at the first reset, on a bin the set cannot fill
             datasets.generate(self.source, 1, self.bin_size, 0, nonunit=self.nonunit,
