@@ -99,7 +99,12 @@ def collect(lookahead, seqset, *, rule: str = "stacking_tree", episodes: int | N
     lookahead.bind(env)
     rng = np.random.default_rng(seed)
     dtype = np.int8 if seqset.bin_size[2] <= 127 else np.int16  # the heights, in cells
-    hm, v, g = [], [], []
+    L, W = seqset.bin_size[:2]
+    # the height maps go into chunks of 4096, not one small array each: tens of thousands of
+    # small long-lived buffers among the judge's large short-lived ones fragment the heap
+    # (the process grew by ~6 MB an episode that way)
+    chunks, fill = [np.empty((4096, L, W), dtype)], 0
+    v, g = [], []
     decision = 0
     n = len(seqset) if episodes is None else min(int(episodes), len(seqset))
     for i in range(n):
@@ -120,7 +125,11 @@ def collect(lookahead, seqset, *, rule: str = "stacking_tree", episodes: int | N
             bins = lookahead.play(b, item, volume, cand)
             val = lookahead.judge(bins, lookahead.draw((b.L, b.W, b.H), samples), env.rule)
             for c, x in zip(bins, val):
-                hm.append(c.heightmap.astype(dtype))
+                if fill == len(chunks[-1]):
+                    chunks.append(np.empty_like(chunks[-1]))
+                    fill = 0
+                chunks[-1][fill] = c.heightmap
+                fill += 1
                 v.append(float(x))
                 g.append(decision)
             decision += 1
@@ -129,8 +138,8 @@ def collect(lookahead, seqset, *, rule: str = "stacking_tree", episodes: int | N
             done = done or trunc
         if progress:
             progress(i + 1, n, len(v))
-    L, W = seqset.bin_size[:2]
-    return {"hm": np.stack(hm) if hm else np.zeros((0, L, W), dtype),
+    chunks[-1] = chunks[-1][:fill]
+    return {"hm": np.concatenate(chunks),
             "v": np.asarray(v, np.float32), "g": np.asarray(g, np.int64)}
 
 
