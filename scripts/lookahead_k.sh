@@ -4,14 +4,13 @@
 # brute force while it finishes (k ≤ 5), serial MCTS (150 simulations, two evaluation
 # processes, one search each) and root-parallel MCTS (2 workers, 300 simulations in all,
 # one evaluation), on the first N RS test sequences; and OnlineBPH allowed to place any of
-# the k boxes. Under $STABILITY, here the default rule unless set. Nothing else should run
+# the k boxes. Under $STABILITY (_ev.sh: the default rule unless set). Nothing else should run
 # meanwhile.
 # Usage: scripts/lookahead_k.sh [EPISODES] [OUTDIR]   then   scripts/lookahead_table.py OUTDIR
 set -euo pipefail
 n=${1:-20}
 out=${2:-runs/lookahead-k}
 mkdir -p "$out"
-STABILITY=${STABILITY:-stacking_tree}
 source "$(dirname "$0")/_ev.sh"
 M=(--policy pretrained:rs-10 --search-batch 16)
 ev k1 "${M[@]}" --workers 2
