@@ -8,7 +8,8 @@ Per run: held-out utilization (100 RS sequences, greedy, the training rule) at e
 evaluation, the best, the network's parameters and the measured seconds per update
 (rollout + update of 16 envs × 5 steps, from the run's own wall time), and the best
 checkpoint's utilization on the 2000 RS test sequences (DIR/VARIANT.test.json) when there,
-and its difference from ``full``'s, paired over those sequences.
+its standard error over them, and its difference from ``full``'s (a resolution variant
+``rR-unified``: from ``rR``'s), paired over those sequences.
 With several DIRs, one row a variant: each seed's test figure, their mean and its standard
 error over the seeds, and the paired standard error over the 2000 test sequences of the
 variant's seed-mean against ``full``'s."""
@@ -68,15 +69,19 @@ dirs = [Path(a) for a in sys.argv[1:]]
 names = sorted({d.name for D in dirs for d in D.iterdir() if (d / "checkpoint.pt").exists()})
 if len(dirs) == 1:
     rs = {name: run(dirs[0] / name) for name in names}
-    ref = per_episode(rs.get("full"))
-    print("| variant | held-out utilization % per evaluation | best % | test % (items) "
-          "| Δ vs full ± paired SE | steps | parameters | s per update |")
+    print("| variant | held-out utilization % per evaluation | best % | test % ± SE (items) "
+          "| Δ vs full (rR-unified: vs rR) ± paired SE | steps | parameters | s per update |")
     print("|---|---|---|---|---|---|---|---|")
     for name, r in rs.items():
         test = "–" if r["test"] is None else \
-            f"{100 * r['test']['utilization_mean']:.1f} ({r['test']['items_mean']:.1f})"
+            f"{100 * r['test']['utilization_mean']:.1f} ± " \
+            f"{100 * np.std(per_episode(r), ddof=1) / math.sqrt(len(per_episode(r))):.2f} " \
+            f"({r['test']['items_mean']:.1f})"
         e = per_episode(r)
-        delta = "–" if name == "full" or e is None or ref is None else paired(e, ref)
+        base = name[:-len("-unified")] if name.startswith("r") and name.endswith("-unified") \
+            else None if name.startswith("r") and name[1:].isdigit() else "full"
+        ref = per_episode(rs.get(base)) if base in rs else None
+        delta = "–" if name == base or e is None or ref is None else paired(e, ref)
         curve = " → ".join(f"{v:.1f}" for v in r["curve"])
         print(f"| {name} | {curve} | {r['best']:.1f} | {test} | {delta} | {r['steps']:,} "
               f"| {r['n_par']:,} | {r['spu']:.3f} |")
