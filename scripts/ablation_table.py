@@ -59,6 +59,16 @@ def per_episode(r):
         np.asarray(r["test"]["utilization_per_episode"], dtype=float)
 
 
+def reference(name: str) -> str | None:
+    """The run a variant is paired against: ``rR`` for ``rR-unified``, none for ``full`` and
+    ``rR`` themselves, ``full`` for every other variant."""
+    if name.startswith("r") and name.endswith("-unified"):
+        return name.removesuffix("-unified")
+    if name == "full" or (name.startswith("r") and name[1:].isdigit()):
+        return None
+    return "full"
+
+
 def paired(a, b) -> str:
     """a − b over the same test sequences, in points, ± its standard error."""
     mean, se = _paired(a, b)
@@ -73,15 +83,13 @@ if len(dirs) == 1:
           "| Δ vs full (rR-unified: vs rR) ± paired SE | steps | parameters | s per update |")
     print("|---|---|---|---|---|---|---|---|")
     for name, r in rs.items():
-        test = "–" if r["test"] is None else \
-            f"{100 * r['test']['utilization_mean']:.1f} ± " \
-            f"{100 * np.std(per_episode(r), ddof=1) / math.sqrt(len(per_episode(r))):.2f} " \
-            f"({r['test']['items_mean']:.1f})"
         e = per_episode(r)
-        base = name[:-len("-unified")] if name.startswith("r") and name.endswith("-unified") \
-            else None if name.startswith("r") and name[1:].isdigit() else "full"
-        ref = per_episode(rs.get(base)) if base in rs else None
-        delta = "–" if name == base or e is None or ref is None else paired(e, ref)
+        test = "–" if e is None else \
+            f"{100 * e.mean():.1f} ± {100 * e.std(ddof=1) / math.sqrt(len(e)):.2f} " \
+            f"({r['test']['items_mean']:.1f})"
+        base = reference(name)
+        ref = per_episode(rs.get(base))
+        delta = "–" if e is None or ref is None else paired(e, ref)
         curve = " → ".join(f"{v:.1f}" for v in r["curve"])
         print(f"| {name} | {curve} | {r['best']:.1f} | {test} | {delta} | {r['steps']:,} "
               f"| {r['n_par']:,} | {r['spu']:.3f} |")
