@@ -167,3 +167,22 @@ def test_load_beyond_contact_centre_tips_the_plank(ck):
     assert ck.check([post, plank, [2, 0, 3, 3, 2, 2]]).stable
     r = ck.check([post, plank, [2, 0, 3, 3, 2, 4]])
     assert r.first_unstable == 2
+
+
+@pytest.mark.parametrize("w, x, stands", [(21, 39, False), (20, 39, True)])
+def test_default_margin_is_a_length_on_a_fine_grid(w, x, stands):
+    """At 1 cm cells the default hull margin is 6 mm (0.6 cell), not 0.06 cell (0.6 mm): a box
+    whose centroid is 5 mm inside its support's edge is rejected, where 0.06 cell would take
+    it, and Bullet tips it over; 1 cm inside, every margin takes it and it stands."""
+    b = Bin(100, 100, 100)
+    b.place((50, 50, 20), 0, 0, 0)
+    item = (w, 20, 10)
+    rule = get_rule("stacking_tree")
+    assert rule.margin_on(b) == pytest.approx(0.6) and rule.margin_on(Bin(10, 10, 10)) == 0.06
+    assert get_rule("stacking_tree:margin=0.06").feasible(b, item, 0, x, 10)
+    assert rule.feasible(b, item, 0, x, 10) is stands
+    assert bool(rule.mask(b, item)[0, x, 10]) is stands
+    c = b.copy()
+    c.place(item, 0, x, 10)
+    with PhysicsChecker.for_bin(100) as fine:
+        assert fine.check(c.boxes[:c.n]).stable is stands

@@ -134,3 +134,22 @@ def test_rule_options_in_name():
     for bad in ("centroid:margin", "centroid:margin=abc", "centroid:size=3"):
         with pytest.raises(ValueError, match="rule"):
             get_rule(bad)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from([20, 30, 50]))
+def test_default_tree_margin_is_the_scaled_explicit_one(seed, side):
+    """On a bin ``side`` cells long the default stacking tree is the tree with
+    ``margin = 0.06 · side / 10`` cells (a length), in its mask and single-LP verdicts; on
+    10 cells it is 0.06 itself."""
+    rng = np.random.default_rng(seed)
+    b = random_bin(rng, size=(side, side, side), n_items=int(rng.integers(3, 20)),
+                   rule="stacking_tree")
+    item = rng.integers(1, 6, 3) * (side // 10)
+    auto, set_ = get_rule("stacking_tree"), get_rule(f"stacking_tree:margin={0.06 * side / 10!r}")
+    m = auto.mask(b.copy(), item)
+    assert (m == set_.mask(b.copy(), item)).all()
+    for o, x, y in zip(rng.integers(0, 2, 40), rng.integers(0, side, 40),
+                       rng.integers(0, side, 40)):
+        assert auto.feasible(b, item, int(o), int(x), int(y)) == bool(m[o, x, y])
+    assert get_rule("stacking_tree").margin_on(Bin(10, 10, 10)) == 0.06

@@ -309,6 +309,16 @@ def test_token_is_required_when_set():
         s.kill(signal.SIGTERM)
 
 
+def test_sigterm_with_a_client_connected_stops_cleanly():
+    s = Server()
+    with s.client() as c:
+        assert c.call("hello")["ok"]
+        s.kill(signal.SIGTERM)  # the client is still connected
+    err = s.proc.stderr.read()
+    assert s.proc.returncode == 0
+    assert "Traceback" not in err and "Exception" not in err, err
+
+
 def test_non_loopback_without_token_is_refused():
     r = subprocess.run(BPP3D + ["serve", "--host", "0.0.0.0", "--port", "0"],
                        capture_output=True, text=True, timeout=60)

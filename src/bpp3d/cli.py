@@ -885,6 +885,8 @@ def audit_stability(
     samples: int = typer.Option(2000, "--samples", min=0,
                                 help="physics-labelled candidates for the accuracy audit"),
     seed: int = typer.Option(0, "--seed"),
+    nonunit: bool = typer.Option(False, "--nonunit", help="non-unit cartons (sides on a 5 cm "
+                                 "lattice: --resolution 20 or 100 holds them exactly)"),
     json_out: Optional[Path] = typer.Option(None, "--json"),
     cases_out: Optional[Path] = typer.Option(None, "--cases", help="labelled samples, JSONL"),
 ):
@@ -907,13 +909,14 @@ def audit_stability(
         get_policy(policy)
         _out(json_out)
         _out(cases_out)
-        ss = _dataset(dataset, resolution)
+        ss = _dataset(dataset, resolution, nonunit)
         n = min(episodes, len(ss))
         with Progress(transient=True, console=Console(stderr=True)) as prog:
             task = prog.add_task("audit", total=n * len(names) + samples)
             res = run_audit(names, policy, ss, n, samples, seed,
                             progress=lambda k: prog.advance(task, k))
         res["dataset"] = dataset
+        res["nonunit"] = nonunit
         t = Table(title=f"stability audit · {policy} · {dataset} {tuple(res['bin'])} · {n} bins")
         for c in ("rule", "util.", "items", "stable placements", "stable bins",
                   "estimator µs/mask", "agreement", "false stable", "false unstable"):

@@ -157,7 +157,8 @@ class Planner:
             from bpp3d.stability.rules import StackingTreeRule
 
             lp = base.lp if virtual == "same" else 0
-            self.rule_virtual = StackingTreeRule(mass_coef=mass_coef, margin=base.margin,
+            self.rule_virtual = StackingTreeRule(mass_coef=mass_coef,
+                                                 margin=base.margin if base.margin_set else None,
                                                  tilt_deg=base.tilt_deg, cop=base.cop,
                                                  lp=lp, mu=base.mu if lp == 2 else 0.0)
         else:

@@ -499,6 +499,10 @@ async def _client(service: PlanningService, reader: asyncio.StreamReader,
             await writer.drain()
     except (ConnectionError, asyncio.IncompleteReadError):
         pass
+    except asyncio.CancelledError:
+        # the server is stopping (SIGINT/SIGTERM) with this client still connected: end the
+        # handler quietly. Re-raised, Python 3.11's stream callback logs it as a traceback.
+        pass
     finally:
         writer.close()
 

@@ -40,6 +40,10 @@ STRICT = 1e-6
 # has fewest disagreements there, 17 of 20,000 against 24 at 0.05; then checked on fresh
 # draws: docs/results/physics.md). Until session 10 it was 0.05.
 TREE_MARGIN = 0.06
+# The bin side the margin's cells are cells of: TREE_MARGIN is a length, 6 mm on a 1 m side
+# cut into 10 cells. On a finer grid of the same side the default scales with it (0.6 cell
+# at 100 cells): a carton's rounded edge does not shrink with the grid.
+MARGIN_SIDE_CELLS = 10
 
 
 class Rule:
@@ -75,6 +79,11 @@ class KernelRule(Rule):
     params: np.ndarray = field(default_factory=lambda: np.zeros(3))
     name: str = "none"
 
+    def kernel_params(self, bin) -> np.ndarray:
+        """The kernel's parameters on ``bin`` (the same on every bin, unless a subclass
+        scales them to its grid)."""
+        return self.params
+
     def mask(self, bin, item, out=None, z_out=None, mass=None):
         L, W = bin.L, bin.W
         if out is None:
@@ -82,7 +91,7 @@ class KernelRule(Rule):
         if z_out is None:
             z_out = np.empty((2, L, W), dtype=np.int32)
         K.full_mask(bin.heightmap, bin.boxes, bin.n, int(item[0]), int(item[1]), int(item[2]),
-                    bin.H, self.kind, self.params, out, z_out)
+                    bin.H, self.kind, self.kernel_params(bin), out, z_out)
         return out
 
     def feasible(self, bin, item, o, x, y, mass=None):  # these rules weigh nothing
@@ -100,7 +109,7 @@ class KernelRule(Rule):
             sup = np.empty(bin.n + 1, dtype=np.int64)
             rects = np.empty((bin.n + 1, 4))
             return bool(K.centroid_supported(x, y, a, b, z, bin.boxes, bin.n, order, tops, sup,
-                                             rects, pts, float(self.params[0])))
+                                             rects, pts, float(self.kernel_params(bin)[0])))
         return bool(K.heuristic_supported(bin.heightmap, x, y, a, b, z, bin.boxes, order, tops,
                                           self.params))
 
@@ -111,9 +120,12 @@ class StackingTreeRule(KernelRule):
     The bin's :class:`~bpp3d.stability.stacking_tree.StackingTree` is built on first use and
     then kept up to date by ``Bin.place``/``undo``/``copy``. The new item's mass defaults to
     its volume (uniform density); ``mass_coef`` scales it (virtual items, section 3.4).
-    ``margin`` (cells, default :data:`TREE_MARGIN`; ``margin=1e-6`` is the paper's strict
-    test) and ``tilt_deg`` (a lean the stack beneath must tolerate) make the hull test
-    stricter. ``cop=0`` applies support forces at the contact centres instead of where they
+    ``margin`` (cells; ``margin=1e-6`` is the paper's strict test) and ``tilt_deg`` (a lean
+    the stack beneath must tolerate) make the hull test stricter. Unset, the margin is a
+    length: :data:`TREE_MARGIN` cells of a bin :data:`MARGIN_SIDE_CELLS` cells long (6 mm on
+    a 1 m side), so ``TREE_MARGIN · L / 10`` cells on a bin ``L`` cells long — 0.6 cell at
+    100×100, where 0.06 cell (0.6 mm) let boxes stand that Bullet tips over
+    (docs/results/physics.md). ``cop=0`` applies support forces at the contact centres instead of where they
     keep each group's moment balance (see ``stacking_tree.load_points``). ``lp`` gives the LPs
     the tree rejects a second chance (``bpp3d.stability.equilibrium``): by default (``lp=2``)
     they are feasible when the whole bin admits a static equilibrium; ``lp=0`` is the plain
@@ -159,7 +171,7 @@ class StackingTreeRule(KernelRule):
     the whole pallet's XY centre of mass, the new item included, inside that rectangle).
     """
 
-    def __init__(self, mass_coef: float = 1.0, margin: float = TREE_MARGIN,
+    def __init__(self, mass_coef: float = 1.0, margin: float | None = None,
                  tilt_deg: float = 0.0, cop: bool = True, lp: int = 2, mu: float = 0.0,
                  drift: float = 0.0, landing: bool = False, load_limits: bool = True,
                  load_factor: float = 1.0,
@@ -167,7 +179,9 @@ class StackingTreeRule(KernelRule):
                  max_height: float = math.inf,
                  com_x0: float = -math.inf, com_x1: float = math.inf,
                  com_y0: float = -math.inf, com_y1: float = math.inf):
-        if margin < 0:
+        self.margin_set = margin is not None  # else a length: scaled to each bin's grid
+        margin = TREE_MARGIN if margin is None else margin
+        if not margin >= 0:
             raise ValueError(f"margin must be ≥ 0, got {margin}")
         if not 0 <= tilt_deg < 45:
             raise ValueError(f"tilt_deg must be in [0, 45), got {tilt_deg}")
@@ -188,6 +202,7 @@ class StackingTreeRule(KernelRule):
         super().__init__(K.RULE_CENTROID, np.array([margin, 0.0, 0.0]), "stacking_tree")
         self.mass_coef = float(mass_coef)
         self.margin = float(margin)
+        self._scaled: dict = {}  # the centroid screen's parameters at each scaled margin
         self.tilt_deg = float(tilt_deg)
         self.tilt = float(np.tan(np.radians(tilt_deg)))
         self.cop = bool(cop)
@@ -205,6 +220,22 @@ class StackingTreeRule(KernelRule):
                                    (float(com_x0), float(com_y0), float(com_x1), float(com_y1)))
         self._pallet_on = self.pallet.active
 
+    def margin_on(self, bin) -> float:
+        """The hull margin in ``bin``'s cells: ``margin`` where it was set, else
+        :data:`TREE_MARGIN` scaled to the bin's length (the class docstring)."""
+        if self.margin_set or bin.L == MARGIN_SIDE_CELLS:
+            return self.margin
+        return self.margin * bin.L / MARGIN_SIDE_CELLS
+
+    def kernel_params(self, bin) -> np.ndarray:
+        m = self.margin_on(bin)
+        if m == self.margin:
+            return self.params
+        p = self._scaled.get(m)
+        if p is None:
+            p = self._scaled[m] = np.array([m, 0.0, 0.0])
+        return p
+
     def drift_lattice(self) -> tuple[int, int]:
         """``(k, J)``: offsets of ``j/k`` cell for integers ``|j| ≤ J`` (see the class)."""
         k = max(1, math.ceil(2.0 / self.drift - 1e-9))
@@ -219,7 +250,8 @@ class StackingTreeRule(KernelRule):
             Mk, Zk, fine = out.copy(), z_out, bin
         else:
             fine = bin.refined(k)
-            plain = StackingTreeRule(self.mass_coef, self.margin * k, self.tilt_deg, self.cop,
+            plain = StackingTreeRule(self.mass_coef, self.margin_on(bin) * k, self.tilt_deg,
+                                     self.cop,
                                      self.lp, self.mu, load_limits=self.load_limits,
                                      load_factor=self.load_factor, load_bound=self.load_bound)
             Zk = np.empty((2, fine.L, fine.W), dtype=np.int32)
@@ -241,10 +273,10 @@ class StackingTreeRule(KernelRule):
         """The bin's stacking tree, built (or rebuilt for another margin) when needed."""
         from bpp3d.stability.stacking_tree import StackingTree
 
-        t = bin.tree
-        if (t is None or t.n != bin.n or t.margin != self.margin or t.tilt != self.tilt
+        t, mg = bin.tree, self.margin_on(bin)
+        if (t is None or t.n != bin.n or t.margin != mg or t.tilt != self.tilt
                 or t.cop != self.cop):
-            bin.tree = StackingTree.build(bin, self.margin, self.tilt, self.cop)
+            bin.tree = StackingTree.build(bin, mg, self.tilt, self.cop)
         return bin.tree
 
     def mask(self, bin, item, out=None, z_out=None, mass=None, only=None):
@@ -262,7 +294,7 @@ class StackingTreeRule(KernelRule):
                 keep = _dilate(keep, self.drift_lattice()[1])
             out &= keep.astype(out.dtype)
         l, w, h = int(item[0]), int(item[1]), int(item[2])
-        t = self.tree_of(bin)
+        t, mg = self.tree_of(bin), self.margin_on(bin)
         m = float(l * w * h) if mass is None else float(mass)
         m *= self.mass_coef
         screen = out.copy() if self.lp else None
@@ -278,7 +310,7 @@ class StackingTreeRule(KernelRule):
             a, b = (l, w) if o == 0 else (w, l)
             tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m, out[o], z_out[o],
                           t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
-                          t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop,
+                          t.e_rect, t.e_F, t.e_Q, mg, self.tilt, self.cop,
                           ml, lim, lbad[o if lim else 0], t.upper, self.load_bound)
         if self.lp:
             from bpp3d.stability.equilibrium import equilibrium_exists, rescue
@@ -290,12 +322,12 @@ class StackingTreeRule(KernelRule):
                 lps = lps[lps[:, 0] == 0]
             if self.lp == 2:
                 z = z_out[lps[:, 0], lps[:, 1], lps[:, 2]]
-                out[lps[:, 0], lps[:, 1], lps[:, 2]] = rescue(bin, t, item, lps, m, self.margin,
+                out[lps[:, 0], lps[:, 1], lps[:, 2]] = rescue(bin, t, item, lps, m, mg,
                                                               self.mu, z, self.tilt)
             else:
                 for o, x, y in lps:
                     out[o, x, y] = equilibrium_exists(bin, t, item, int(o), int(x), int(y), m,
-                                                      self.margin, tilt=self.tilt)
+                                                      mg, tilt=self.tilt)
             if l == w:
                 out[1] = out[0]
         if self.drift > 0:
@@ -330,13 +362,13 @@ class StackingTreeRule(KernelRule):
         one[x, y] = 1
         z = np.zeros((bin.L, bin.W), dtype=np.int32)
         z[x, y] = bin.z_at(x, y, a, b)
-        t = self.tree_of(bin)
+        t, mg = self.tree_of(bin), self.margin_on(bin)
         m = float(a * b * h) if mass is None else float(mass)
         lim = self.load_limits and bin.limited()
         lbad = np.zeros((bin.L, bin.W), dtype=np.uint8) if lim else _NO_LBAD[0]
         tree_mask_one(bin.heightmap, bin.boxes, bin.n, a, b, h, bin.H, m * self.mass_coef, one,
                       z, t.robust, bin.mass, t.load, t.moment, t.e_start, t.e_cnt, t.e_dst,
-                      t.e_rect, t.e_F, t.e_Q, self.margin, self.tilt, self.cop,
+                      t.e_rect, t.e_F, t.e_Q, mg, self.tilt, self.cop,
                       self._limits(bin) if lim else bin.max_load, lim, lbad, t.upper,
                       self.load_bound)
         if lim and lbad[x, y]:
@@ -344,12 +376,12 @@ class StackingTreeRule(KernelRule):
         if not one[x, y] and self.lp == 2:
             from bpp3d.stability.equilibrium import rescue
 
-            return bool(rescue(bin, t, item, [(o, x, y)], m * self.mass_coef, self.margin,
+            return bool(rescue(bin, t, item, [(o, x, y)], m * self.mass_coef, mg,
                                self.mu, tilt=self.tilt)[0])
         if not one[x, y] and self.lp == 1:
             from bpp3d.stability.equilibrium import equilibrium_exists
 
-            return equilibrium_exists(bin, t, item, o, x, y, m * self.mass_coef, self.margin,
+            return equilibrium_exists(bin, t, item, o, x, y, m * self.mass_coef, mg,
                                       tilt=self.tilt)
         return bool(one[x, y])
 
