@@ -125,11 +125,12 @@ class StackingTreeRule(KernelRule):
     length: :data:`TREE_MARGIN` cells of a bin :data:`MARGIN_SIDE_CELLS` cells long (6 mm on
     a 1 m side), so ``TREE_MARGIN · L / 10`` cells on a bin ``L`` cells long — 0.6 cell at
     100×100, where 0.06 cell (0.6 mm) let boxes stand that Bullet tips over
-    (docs/results/physics.md). ``cop=0`` applies support forces at the contact centres instead of where they
-    keep each group's moment balance (see ``stacking_tree.load_points``). ``lp`` gives the LPs
-    the tree rejects a second chance (``bpp3d.stability.equilibrium``): by default (``lp=2``)
-    they are feasible when the whole bin admits a static equilibrium; ``lp=0`` is the plain
-    tree. ``mu`` (with ``lp=2``) lets the LP's contact forces carry friction.
+    (docs/results/physics.md). ``cop=0`` applies support forces at the contact centres
+    instead of where they keep each group's moment balance (see
+    ``stacking_tree.load_points``). ``lp`` gives the LPs the tree rejects a second chance
+    (``bpp3d.stability.equilibrium``): by default (``lp=2``) they are feasible when the whole
+    bin admits a static equilibrium; ``lp=0`` is the plain tree. ``mu`` (with ``lp=2``) lets
+    the LP's contact forces carry friction.
 
     ``drift`` (cells, default 0): *drift-robust* feasibility for a robot that places a box up
     to ``±drift`` off target in x and y. A placement is feasible only if the rule accepts the
