@@ -153,3 +153,19 @@ def test_default_tree_margin_is_the_scaled_explicit_one(seed, side):
                        rng.integers(0, side, 40)):
         assert auto.feasible(b, item, int(o), int(x), int(y)) == bool(m[o, x, y])
     assert get_rule("stacking_tree").margin_on(Bin(10, 10, 10)) == 0.06
+
+
+def test_a_rule_pickled_before_the_scaled_margin_keeps_its_cells(rng):
+    """A stacking tree unpickled from a checkpoint of before (no ``margin_set``) masks as the
+    rule with that margin in cells did."""
+    import pickle
+
+    b = random_bin(rng, size=(100, 100, 100), n_items=15, rule="stacking_tree")
+    old = get_rule("stacking_tree")
+    for k in ("margin_set", "_scaled"):
+        del old.__dict__[k]
+    old = pickle.loads(pickle.dumps(old))
+    item = np.array([30, 20, 20])
+    assert old.margin_on(b) == 0.06
+    assert (old.mask(b.copy(), item) == get_rule("stacking_tree:margin=0.06").mask(b.copy(),
+                                                                                  item)).all()

@@ -172,6 +172,11 @@ class StackingTreeRule(KernelRule):
     the whole pallet's XY centre of mass, the new item included, inside that rectangle).
     """
 
+    # a rule pickled before the default margin scaled (an env in a training run's checkpoint)
+    # keeps what it had, the margin in cells on every grid
+    margin_set = True
+    _scaled = None
+
     def __init__(self, mass_coef: float = 1.0, margin: float | None = None,
                  tilt_deg: float = 0.0, cop: bool = True, lp: int = 2, mu: float = 0.0,
                  drift: float = 0.0, landing: bool = False, load_limits: bool = True,
@@ -203,7 +208,7 @@ class StackingTreeRule(KernelRule):
         super().__init__(K.RULE_CENTROID, np.array([margin, 0.0, 0.0]), "stacking_tree")
         self.mass_coef = float(mass_coef)
         self.margin = float(margin)
-        self._scaled: dict = {}  # the centroid screen's parameters at each scaled margin
+        self._scaled = {}  # the centroid screen's parameters at each scaled margin
         self.tilt_deg = float(tilt_deg)
         self.tilt = float(np.tan(np.radians(tilt_deg)))
         self.cop = bool(cop)
@@ -232,6 +237,8 @@ class StackingTreeRule(KernelRule):
         m = self.margin_on(bin)
         if m == self.margin:
             return self.params
+        if self._scaled is None:
+            self._scaled = {}
         p = self._scaled.get(m)
         if p is None:
             p = self._scaled[m] = np.array([m, 0.0, 0.0])
