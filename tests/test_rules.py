@@ -162,8 +162,7 @@ def test_a_rule_pickled_before_the_scaled_margin_keeps_its_cells(rng):
 
     b = random_bin(rng, size=(100, 100, 100), n_items=15, rule="stacking_tree")
     old = get_rule("stacking_tree")
-    for k in ("margin_set", "_scaled"):
-        del old.__dict__[k]
+    del old.__dict__["margin_set"]
     old = pickle.loads(pickle.dumps(old))
     item = np.array([30, 20, 20])
     assert old.margin_on(b) == 0.06

@@ -175,7 +175,6 @@ class StackingTreeRule(KernelRule):
     # a rule pickled before the default margin scaled (an env in a training run's checkpoint)
     # keeps what it had, the margin in cells on every grid
     margin_set = True
-    _scaled = None
 
     def __init__(self, mass_coef: float = 1.0, margin: float | None = None,
                  tilt_deg: float = 0.0, cop: bool = True, lp: int = 2, mu: float = 0.0,
@@ -208,7 +207,6 @@ class StackingTreeRule(KernelRule):
         super().__init__(K.RULE_CENTROID, np.array([margin, 0.0, 0.0]), "stacking_tree")
         self.mass_coef = float(mass_coef)
         self.margin = float(margin)
-        self._scaled = {}  # the centroid screen's parameters at each scaled margin
         self.tilt_deg = float(tilt_deg)
         self.tilt = float(np.tan(np.radians(tilt_deg)))
         self.cop = bool(cop)
@@ -235,14 +233,7 @@ class StackingTreeRule(KernelRule):
 
     def kernel_params(self, bin) -> np.ndarray:
         m = self.margin_on(bin)
-        if m == self.margin:
-            return self.params
-        if self._scaled is None:
-            self._scaled = {}
-        p = self._scaled.get(m)
-        if p is None:
-            p = self._scaled[m] = np.array([m, 0.0, 0.0])
-        return p
+        return self.params if m == self.margin else np.array([m, 0.0, 0.0])
 
     def drift_lattice(self) -> tuple[int, int]:
         """``(k, J)``: offsets of ``j/k`` cell for integers ``|j| ≤ J`` (see the class)."""
