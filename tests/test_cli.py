@@ -155,6 +155,18 @@ def test_file_keeps_its_bin_size(tmp_path):
     assert r.exit_code == 2 and "differs" in r.output
 
 
+def test_nonunit_set_on_a_grid_the_unit_set_does_not_divide(tmp_path):
+    # non-unit sizes round up to any grid; the env must not check the bin against the
+    # default (unit, 125-type) set, which needs sides divisible by 10
+    f = tmp_path / "nu7.npz"
+    datasets.save(datasets.generate("rs", 2, 7, 0, nonunit=True), f)
+    js = tmp_path / "r.json"
+    r = run("evaluate", "--policy", "br", "--dataset", f, "--json", js)
+    assert r.exit_code == 0, r.output
+    out = json.loads(js.read_text())
+    assert out["bin"] == [7, 7, 7] and 0 < out["utilization_mean"] <= 1
+
+
 def test_model_off_its_grid_is_one_line(tmp_path):
     f = tmp_path / "b12.json"
     f.write_text('{"bin": [12, 12, 12], "sequences": [[[2, 3, 4], [5, 5, 5]]]}')

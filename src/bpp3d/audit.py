@@ -26,7 +26,7 @@ def packing_audit(rule: str, policy: str, seqset, episodes: int, checker, seed: 
                   progress=None) -> dict:
     """Pack ``episodes`` sequences under ``rule``; physics counts up to the first failure."""
     bin_size = tuple(int(v) for v in seqset.bin_size)
-    env = OnlineBPPEnv(bin_size=bin_size, stability=rule)
+    env = OnlineBPPEnv(bin_size=bin_size, sequences=seqset, stability=rule)
     vol_bin = float(np.prod(bin_size))
     utils, items, ok_place, n_place, ok_bins, phys_ms = [], [], 0, 0, 0, []
     raw_util = []
@@ -69,7 +69,7 @@ def estimator_time_us(rule: str, seqset, states: int = 20, seed: int = 0) -> dic
     bin_size = tuple(int(v) for v in seqset.bin_size)
     r = get_rule(rule)
     rng = np.random.default_rng(seed)
-    env = OnlineBPPEnv(bin_size=bin_size, stability=_STATES_RULE)
+    env = OnlineBPPEnv(bin_size=bin_size, sequences=seqset, stability=_STATES_RULE)
     pol = get_policy("dblf")
     ts = []
     for i in range(states):
@@ -109,7 +109,7 @@ def sample_candidates(seqset, n_samples: int, checker, rules, seed: int = 0,
     """Physics-labelled candidate LPs on random reachable states; every rule's verdicts."""
     bin_size = tuple(int(v) for v in seqset.bin_size)
     rng = np.random.default_rng(seed)
-    env = OnlineBPPEnv(bin_size=bin_size, stability=_STATES_RULE)
+    env = OnlineBPPEnv(bin_size=bin_size, sequences=seqset, stability=_STATES_RULE)
     rule_objs = {name: get_rule(name) for name in rules}
     none = get_rule("none")
     labels, verdicts, label_ms, skipped = [], {name: [] for name in rules}, [], 0

@@ -95,7 +95,7 @@ def collect(lookahead, seqset, *, rule: str = "stacking_tree", episodes: int | N
     from bpp3d.env.env import OnlineBPPEnv
     from bpp3d.env.generator import sequence_with_volumes
 
-    env = OnlineBPPEnv(bin_size=seqset.bin_size, stability=rule)
+    env = OnlineBPPEnv(bin_size=seqset.bin_size, sequences=seqset, stability=rule)
     lookahead.bind(env)
     rng = np.random.default_rng(seed)
     dtype = np.int8 if seqset.bin_size[2] <= 127 else np.int16  # the heights, in cells

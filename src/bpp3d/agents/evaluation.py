@@ -129,7 +129,10 @@ def run_chunk(args, make_policy, play_episode, warm_policy) -> list[EpisodeResul
     (:func:`run_episode`) plays each episode."""
     (policy_name, seqset, indices, bin_size, rule, seed, record, lookahead, search,
      warm, drift, threads) = args
-    env = OnlineBPPEnv(bin_size=bin_size, stability=rule, lookahead=lookahead, **drift)
+    # the env plays the set's sequences (its own generator would check the bin against the
+    # default item set, which a non-unit set at an odd resolution does not divide)
+    env = OnlineBPPEnv(bin_size=bin_size, sequences=seqset, stability=rule, lookahead=lookahead,
+                       **drift)
     from bpp3d.env.generator import sequence_with_volumes
 
     key = (policy_name if isinstance(policy_name, str) else id(policy_name), bin_size, rule,
