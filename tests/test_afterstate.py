@@ -1,10 +1,13 @@
 """After-state networks for the critic lookahead (bpp3d.agents.afterstate, +critic:after=)."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
 
-from bpp3d.agents.afterstate import AfterConfig, AfterstateNet, agreement, collect, concat, fit
+from bpp3d.agents.afterstate import (AfterConfig, AfterstateNet, agreement, collect, collect_td,
+                                     concat, fit, td_targets)
 from bpp3d.agents.critic import CriticConfig, CriticLookahead
 from bpp3d.agents.networks import ActorCritic, NetConfig
 from bpp3d.agents.policy import NetPolicy
@@ -161,3 +164,75 @@ def test_cli_fit_after_and_bad_data(tmp_path):
         r = CliRunner().invoke(app, ["fit-after", *args, "--out", str(tmp_path / "b.pt")])
         assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
         assert not (tmp_path / "b.pt").exists()
+
+
+class _Const(AfterstateNet):
+    """Values every bin at ``c`` (for known-answer λ-returns)."""
+
+    def __init__(self, c):
+        super().__init__()
+        self.c = c
+
+    def values(self, heightmaps):
+        return np.full(len(heightmaps), self.c, float)
+
+
+def _hm(v):
+    return np.full((1, 10, 10), v, np.int8)
+
+
+def test_td_targets_are_the_lambda_returns():
+    # one episode of three decisions, rewards 1, 2, 4 (the reward of decision t's placement)
+    ep = [(_hm(0), 0, 1.0), (np.concatenate([_hm(1), _hm(2)]), 1, 2.0), (_hm(3), 0, 4.0)]
+    X, G = td_targets(_Const(10.0), [ep, []], lam=0.0)  # an empty episode adds nothing
+    assert [int(x[0, 0]) for x in X] == [0, 2, 3]     # the chosen after-states
+    assert np.allclose(G, [2 + 10, 4 + 10, 0])        # one step, then the value; 0 at the end
+    _, G1 = td_targets(_Const(10.0), [ep], lam=1.0)
+    assert np.allclose(G1, [2 + 4, 4, 0])             # Monte Carlo: the rewards still to come
+    _, Gh = td_targets(_Const(10.0), [ep], lam=0.5)
+    assert np.allclose(Gh, [2 + 0.5 * 10 + 0.5 * 9, 4 + 0.5 * 10, 0])
+
+
+def test_collect_td_records_the_networks_choices_and_rewards():
+    ss = datasets.generate("rs", 2, 10, 3)
+    net = AfterstateNet()
+    eps = collect_td(_lookahead(net), net, ss, explore=0.0, seed=1)
+    assert len(eps) == 2 and all(len(e) > 0 for e in eps)
+    for i, ep in enumerate(eps):
+        seq = ss.sequences[i]
+        for t, (hms, j, r) in enumerate(ep):
+            assert hms.dtype == np.int8 and hms.shape[1:] == (10, 10) and 0 <= j < len(hms)
+            assert j == int(np.argmax(net.values(hms)))         # greedy: the net's best
+            assert r == pytest.approx(10 * np.prod(seq[t]) / 1000)  # α · vol / bin volume
+            assert int(hms[j].sum()) >= int(np.prod(seq[:t + 1], axis=1).sum())  # all in
+        again = collect_td(_lookahead(net), net, ss, explore=0.0, seed=1)[i]
+        assert all(np.array_equal(a[0], b[0]) and a[1:] == b[1:] for a, b in zip(ep, again))
+
+
+def test_cli_train_after_writes_its_checkpoints_and_refuses_bad_options(tmp_path):
+    from typer.testing import CliRunner
+
+    from bpp3d.cli import app
+
+    out = tmp_path / "td"
+    args = ["train-after", "--iterations", "2", "--episodes", "2", "--eval-episodes", "2",
+            "--buffer", "1", "--out", str(out)]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert [x["iter"] for x in rows] == [0, 1, 2]
+    assert rows[1]["n"] > 0 and np.isfinite(rows[1]["loss"])
+    best, last = AfterstateNet.load(out / "best.pt"), AfterstateNet.load(out / "last.pt")
+    assert best.cfg.L == last.cfg.L == 10
+    hm = np.zeros((1, 10, 10), np.int8)
+    shipped = get_policy("pretrained:rs-10+critic:top=2,brf=2,after=pretrained:rs-10").after
+    assert not np.allclose(last.values(hm), shipped.values(hm))  # it trained
+    top = max(rows, key=lambda x: x["heldout"])
+    want = shipped if top["iter"] == 0 else last if top["iter"] == 2 else None
+    if want is not None:  # best.pt is the best held-out iteration's network
+        assert np.allclose(best.values(hm), want.values(hm))
+    for bad in (["--policy", "pretrained:rs-10+critic"], ["--policy", "br"],
+                ["--dataset", "x.npz"]):
+        r = CliRunner().invoke(app, ["train-after", *bad, "--out", str(tmp_path / "b")])
+        assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+        assert not (tmp_path / "b").exists()

@@ -793,6 +793,103 @@ def fit_after(
     _run(go)
 
 
+@app.command("train-after", epilog=_example(
+    "bpp3d train-after --iterations 2 --episodes 20 --out runs/td",
+    "then --policy \"pretrained:rs-10+critic:top=2,brf=2,after=runs/td/best.pt\""))
+def train_after(
+    policy: str = typer.Option("pretrained:rs-10+critic:top=2,brf=2,after=pretrained:rs-10",
+                               "--policy", help="the critic lookahead that plays, with after=: "
+                               "the after-state network it starts from and trains"),
+    dataset: str = typer.Option("rs", "--dataset", help="the generator kind of the fresh "
+                                "training and held-out sequences"),
+    resolution: int = typer.Option(10, "--resolution"),
+    iterations: int = typer.Option(25, "--iterations", min=1),
+    episodes: int = typer.Option(300, "--episodes", min=1, help="fresh sequences an iteration"),
+    lam: float = typer.Option(0.7, "--lambda", min=0.0, max=1.0, help="of the λ-returns"),
+    lr: float = typer.Option(1e-4, "--lr", min=0.0),
+    explore: float = typer.Option(0.1, "--explore", min=0.0, max=1.0,
+                                  help="share of decisions that take a random candidate"),
+    buffer: int = typer.Option(4, "--buffer", min=1, help="fit on the last N iterations' "
+                               "episodes"),
+    epochs: int = typer.Option(2, "--epochs", min=1, help="passes over the buffer an iteration"),
+    seed: int = typer.Option(30_000, "--seed", help="iteration i plays generate(DATASET, "
+                             "EPISODES, R, SEED + i); keep it off the test and held-out seeds"),
+    eval_episodes: int = typer.Option(200, "--eval-episodes", min=1, help="held-out "
+                                      "sequences (seed 10,000, as scripts/heldout.py's)"),
+    stability: str = typer.Option("stacking_tree", "--stability"),
+    out: Path = typer.Option(..., "--out", help="a folder: best.pt (best held-out), last.pt, "
+                             "log.jsonl"),
+):
+    """Train an after-state network by TD(λ) on the returns of its own choices."""
+    def go():
+        import json
+
+        import numpy as np
+
+        from bpp3d.extras import requires
+
+        with requires("bpp3d train-after"):
+            import torch
+
+            from bpp3d.agents import afterstate
+        from bpp3d.agents.critic import CriticLookahead
+        from bpp3d.agents.registry import get_policy
+        from bpp3d.core import datasets
+        from bpp3d.stability.rules import get_rule
+
+        if out.exists() and not out.is_dir():
+            raise UserError(f"--out {out} is a file, not a folder")
+        if not out.resolve().parent.is_dir():
+            raise UserError(f"output folder {out.resolve().parent} does not exist")
+        if dataset not in datasets.GENERATED_KINDS:
+            raise UserError(f"--dataset {dataset!r}: a generator kind "
+                            f"({', '.join(datasets.GENERATED_KINDS)})")
+        get_rule(stability)
+        torch.set_num_threads(1)
+        la = get_policy(policy)
+        if not isinstance(la, CriticLookahead) or la.after is None or la.cfg.keep:
+            raise UserError(f"--policy {policy!r}: a critic lookahead with after=NET and no "
+                            "keep= (MODEL+critic:...,after=NET)")
+        held = datasets.generate(dataset, eval_episodes, resolution, 10_000)
+        la.base.factor(held.bin_size)
+        out.mkdir(exist_ok=True)
+        log = out / "log.jsonl"
+        log.write_text("")
+
+        def tick(row):
+            with log.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            typer.echo(f"iteration {row['iter']}: held-out {row['heldout']:.2f}%, "
+                       f"{row['ms']:.1f} ms a decision", err=True)
+
+        meta = {"policy": policy, "dataset": dataset, "lambda": lam, "lr": lr,
+                "explore": explore, "buffer": buffer, "epochs": epochs, "seed": seed,
+                "episodes": episodes, "stability": stability}
+
+        def save(net, row, best):
+            net.save(out / "last.pt", dict(meta, **row))
+            if best:
+                net.save(out / "best.pt", dict(meta, **row))
+
+        la.after.save(out / "best.pt", dict(meta, iter=0))  # the start, until one beats it
+        from bpp3d.agents.evaluation import evaluate
+
+        def heldout():  # the greedy lookahead on the held-out sequences
+            r = evaluate(la, held, rule=stability)
+            return (100 * float(np.mean([e.utilization for e in r["episodes"]])),
+                    float(r["summary"]["decision_ms_median"]))
+
+        rows = afterstate.train_td(la, la.after, dataset, iterations=iterations,
+                                   episodes=episodes, bin_size=held.bin_size,
+                                   heldout=heldout, rule=stability, lam=lam,
+                                   lr=lr, explore=explore, buffer=buffer, epochs=epochs,
+                                   seed=seed, save=save, progress=tick)
+        top = max(rows, key=lambda r: r["heldout"])
+        typer.echo(f"wrote {out / 'best.pt'}: iteration {top['iter']}, held-out "
+                   f"{top['heldout']:.2f}% (the start {rows[0]['heldout']:.2f}%)")
+    _run(go)
+
+
 @app.command("physics-check",
              epilog=_example("bpp3d physics-check p.jsonl --index 0", _PLACEMENTS))
 def physics_check(

@@ -84,28 +84,18 @@ class AfterstateNet(nn.Module):
         return net.eval()
 
 
-def collect(lookahead, seqset, *, rule: str = "stacking_tree", episodes: int | None = None,
-            samples: int = 32, explore: float = 0.1, seed: int = 0, progress=None) -> dict:
-    """Play ``lookahead`` (a ``CriticLookahead``) on the first ``episodes`` sequences of
-    ``seqset`` and record every decision's feasible candidates: their after-state height maps
-    ``hm`` (int8; int16 for bins over 127 cells high), the judge's value ``v`` over
-    ``samples`` next-item draws, and the decision index ``g``. The episode goes on with the
-    best-valued candidate, or with a random one in an ``explore`` share of the decisions
-    (seeded by ``seed``)."""
+def _play(lookahead, seqset, choose, *, rule: str, episodes: int | None, seed: int,
+          fallback=None, progress=None) -> None:
+    """The decision loop of :func:`collect` and :func:`collect_td`: play ``lookahead`` (a
+    ``CriticLookahead``) on the first ``episodes`` sequences of ``seqset`` (episode i seeded by
+    ``seed + i``). At each decision with candidates the bin holds, ``choose(i, bins, volume)``
+    gets their after-state bins and returns the index of the one played. Where none is held
+    (the lookahead's own fallback) the env steps and ``fallback(i, env, volume)`` is told."""
     from bpp3d.env.env import OnlineBPPEnv
     from bpp3d.env.generator import sequence_with_volumes
 
     env = OnlineBPPEnv(bin_size=seqset.bin_size, sequences=seqset, stability=rule)
     lookahead.bind(env)
-    rng = np.random.default_rng(seed)
-    dtype = np.int8 if seqset.bin_size[2] <= 127 else np.int16  # the heights, in cells
-    L, W = seqset.bin_size[:2]
-    # the height maps go into chunks of 4096, not one small array each: tens of thousands of
-    # small long-lived buffers among the judge's large short-lived ones fragment the heap
-    # (the process grew by ~6 MB an episode that way)
-    chunks, fill = [np.empty((4096, L, W), dtype)], 0
-    v, g = [], []
-    decision = 0
     n = len(seqset) if episodes is None else min(int(episodes), len(seqset))
     for i in range(n):
         seq, vol = sequence_with_volumes(seqset, i)
@@ -118,26 +108,54 @@ def collect(lookahead, seqset, *, rule: str = "stacking_tree", episodes: int | N
             proposed = [c for c, _ in lookahead.candidates(np.asarray(obs["heightmap"]), item,
                                                            np.asarray(obs["mask"]))]
             cand = [c for c in proposed if b.fits(item, *c)]
-            if not cand:  # nothing the bin holds: the lookahead's own fallback, unrecorded
+            if not cand:  # nothing the bin holds: the lookahead's own fallback
                 obs, _, done, trunc, _ = env.step(proposed[0])
                 done = done or trunc
+                if fallback:
+                    fallback(i, env, volume)
                 continue
-            bins = lookahead.play(b, item, volume, cand)
-            val = lookahead.judge(bins, lookahead.draw((b.L, b.W, b.H), samples), env.rule)
-            for c, x in zip(bins, val):
-                if fill == len(chunks[-1]):
-                    chunks.append(np.empty_like(chunks[-1]))
-                    fill = 0
-                chunks[-1][fill] = c.heightmap
-                fill += 1
-                v.append(float(x))
-                g.append(decision)
-            decision += 1
-            j = int(rng.integers(len(cand))) if rng.random() < explore else int(np.argmax(val))
+            j = choose(i, lookahead.play(b, item, volume, cand), volume)
             obs, _, done, trunc, _ = env.step(cand[j])
             done = done or trunc
         if progress:
-            progress(i + 1, n, len(v))
+            progress(i + 1, n)
+
+
+def collect(lookahead, seqset, *, rule: str = "stacking_tree", episodes: int | None = None,
+            samples: int = 32, explore: float = 0.1, seed: int = 0, progress=None) -> dict:
+    """Play ``lookahead`` (a ``CriticLookahead``) on the first ``episodes`` sequences of
+    ``seqset`` and record every decision's feasible candidates: their after-state height maps
+    ``hm`` (int8; int16 for bins over 127 cells high), the judge's value ``v`` over
+    ``samples`` next-item draws, and the decision index ``g``. The episode goes on with the
+    best-valued candidate, or with a random one in an ``explore`` share of the decisions
+    (seeded by ``seed``)."""
+    rng = np.random.default_rng(seed)
+    dtype = np.int8 if seqset.bin_size[2] <= 127 else np.int16  # the heights, in cells
+    L, W = seqset.bin_size[:2]
+    # the height maps go into chunks of 4096, not one small array each: tens of thousands of
+    # small long-lived buffers among the judge's large short-lived ones fragment the heap
+    # (the process grew by ~6 MB an episode that way)
+    chunks, fill = [np.empty((4096, L, W), dtype)], 0
+    v, g = [], []
+    decision = 0
+
+    def choose(i, bins, volume):
+        nonlocal fill, decision
+        b = bins[0]
+        val = lookahead.judge(bins, lookahead.draw((b.L, b.W, b.H), samples), lookahead.env.rule)
+        for c, x in zip(bins, val):
+            if fill == len(chunks[-1]):
+                chunks.append(np.empty_like(chunks[-1]))
+                fill = 0
+            chunks[-1][fill] = c.heightmap
+            fill += 1
+            v.append(float(x))
+            g.append(decision)
+        decision += 1
+        return int(rng.integers(len(bins))) if rng.random() < explore else int(np.argmax(val))
+
+    _play(lookahead, seqset, choose, rule=rule, episodes=episodes, seed=seed,
+          progress=progress and (lambda i, n: progress(i, n, len(v))))
     chunks[-1] = chunks[-1][:fill]
     return {"hm": np.concatenate(chunks),
             "v": np.asarray(v, np.float32), "g": np.asarray(g, np.int64)}
@@ -232,3 +250,125 @@ def fit(data: dict, bin_size=(10, 10, 10), *, epochs: int = 12, lr: float = 1e-3
         if progress:
             progress(row)
     return net.eval(), history
+
+
+# --- TD(λ) on the network's own choices -------------------------------------------------------
+#
+# The fit above copies a judge, so it is bounded by that judge's choices. `train_td` instead
+# trains the network on the returns of the policy it defines (fitted value iteration on
+# after-states, as TD-Gammon did): the lookahead plays by argmax A(s'_a) (ε-greedy), and the
+# target of each chosen after-state X_t is the λ-return
+#
+#     G_t = r_{t+1} + (1 − λ) max_a A(s'_{t+1,a}) + λ G_{t+1},   G = 0 after the last decision,
+#
+# with r the env's reward for the next placement, α · vol / bin volume (section 3.3, the
+# collision-free term left out as in the judge) and A the network before the iteration's fit.
+
+
+def collect_td(lookahead, net: AfterstateNet, seqset, *, rule: str = "stacking_tree",
+               explore: float = 0.1, seed: int = 0, alpha: float = 10.0) -> list[list[tuple]]:
+    """Play ``lookahead`` on ``seqset`` choosing by ``net`` (a random candidate in an
+    ``explore`` share of the decisions, seeded by ``seed``). Per episode, per decision: the
+    candidates' after-state height maps (int8, (k, L, W)), the index played and its reward
+    ``alpha`` · volume / bin volume (a fallback step: its one resulting bin)."""
+    rng = np.random.default_rng(seed)
+    bv = float(np.prod(seqset.bin_size))
+    episodes: list[list[tuple]] = [[] for _ in range(len(seqset))]
+
+    def choose(i, bins, volume):
+        hms = np.stack([c.heightmap for c in bins]).astype(np.int8)
+        v = net.values(hms)
+        j = int(rng.integers(len(bins))) if rng.random() < explore else int(np.argmax(v))
+        episodes[i].append((hms, j, alpha * volume / bv))
+        return j
+
+    def fallback(i, env, volume):
+        episodes[i].append((np.asarray(env.state.bin.heightmap, np.int8)[None], 0,
+                            alpha * volume / bv))
+
+    _play(lookahead, seqset, choose, rule=rule, episodes=None, seed=seed, fallback=fallback)
+    return episodes
+
+
+def td_targets(net: AfterstateNet, episodes: list[list[tuple]], lam: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The chosen after-states of ``episodes`` (:func:`collect_td`'s) and their λ-returns
+    under ``net`` (module comment above): arrays (N, L, W) and (N,)."""
+    X, G = [], []
+    for ep in episodes:
+        T = len(ep)
+        if T == 0:
+            continue
+        m = [float(net.values(h).max()) for h, _, _ in ep]
+        gs, g = [0.0] * T, 0.0
+        for t in range(T - 2, -1, -1):
+            g = ep[t + 1][2] + (1 - lam) * m[t + 1] + lam * g
+            gs[t] = g
+        for t in range(T):
+            X.append(ep[t][0][ep[t][1]])
+            G.append(gs[t])
+    return np.stack(X), np.asarray(G, np.float32)
+
+
+def fit_td(net: AfterstateNet, X: np.ndarray, G: np.ndarray, rng: np.random.Generator, *,
+           epochs: int = 2, lr: float = 1e-4, batch: int = 256) -> float:
+    """Regress ``net`` (in place) on targets ``G`` of after-states ``X``: ``epochs`` passes
+    of Adam at ``lr``, the bins mirrored in x and y at random; the mean training loss."""
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    Xt, Gt = torch.as_tensor(X), torch.as_tensor(G)
+    net.train()
+    total, steps = 0.0, 0
+    for _ in range(epochs):
+        for idx in np.array_split(rng.permutation(len(X)), max(1, len(X) // batch)):
+            x = Xt[idx]
+            if rng.random() < 0.5:
+                x = x.flip(1)
+            if rng.random() < 0.5:
+                x = x.flip(2)
+            loss = F.mse_loss(net(x), Gt[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total, steps = total + float(loss.detach()), steps + 1
+    net.eval()
+    return total / max(steps, 1)
+
+
+def train_td(lookahead, net: AfterstateNet, dataset: str, *, iterations: int, episodes: int,
+             bin_size, heldout, rule: str = "stacking_tree", lam: float = 0.7,
+             lr: float = 1e-4, explore: float = 0.1, buffer: int = 4, epochs: int = 2,
+             seed: int = 30_000, save=None, progress=None) -> list[dict]:
+    """``iterations`` rounds of: ``episodes`` fresh ``dataset`` sequences played by
+    :func:`collect_td` (sequences ``datasets.generate(dataset, episodes, bin, seed + it)``,
+    choices seeded by ``seed + 1000 · it``), the λ-returns of the last ``buffer`` rounds'
+    episodes under the network as it stands, :func:`fit_td`, and ``heldout()``: the greedy
+    lookahead's held-out utilization (%) and decision ms (the caller evaluates: this layer
+    does not import the evaluation loop, which imports the registry). ``lookahead`` decides by
+    ``net`` (its ``after``), trained in place. ``save(net, row, best)`` after each round
+    (``best``: the held-out figure is the best so far, the start's included). Returns the
+    rows (round 0: the start)."""
+    from bpp3d.core import datasets
+
+    lookahead.after = net
+    rng = np.random.default_rng(0)
+    u, ms = heldout()
+    rows = [{"iter": 0, "heldout": u, "ms": ms}]
+    if progress:
+        progress(rows[-1])
+    best, buf = u, []
+    for it in range(1, iterations + 1):
+        t0 = time.perf_counter()
+        ss = datasets.generate(dataset, episodes, bin_size, seed + it)
+        buf = (buf + [collect_td(lookahead, net, ss, rule=rule, explore=explore,
+                                 seed=seed + 1000 * it)])[-buffer:]
+        X, G = td_targets(net, [e for b in buf for e in b], lam)
+        loss = fit_td(net, X, G, rng, epochs=epochs, lr=lr)
+        u, ms = heldout()
+        rows.append({"iter": it, "heldout": u, "ms": ms, "loss": loss, "n": len(X),
+                     "G_mean": float(G.mean()), "seconds": time.perf_counter() - t0})
+        if progress:
+            progress(rows[-1])
+        if save:
+            save(net, rows[-1], u > best)
+        best = max(best, u)
+    return rows
