@@ -269,21 +269,23 @@ def collect_td(lookahead, net: AfterstateNet, seqset, *, rule: str = "stacking_t
                explore: float = 0.1, seed: int = 0, alpha: float = 10.0) -> list[list[tuple]]:
     """Play ``lookahead`` on ``seqset`` choosing by ``net`` (a random candidate in an
     ``explore`` share of the decisions, seeded by ``seed``). Per episode, per decision: the
-    candidates' after-state height maps (int8, (k, L, W)), the index played and its reward
+    candidates' after-state height maps ((k, L, W); int8, int16 for bins over 127 cells
+    high), the index played and its reward
     ``alpha`` · volume / bin volume (a fallback step: its one resulting bin)."""
     rng = np.random.default_rng(seed)
     bv = float(np.prod(seqset.bin_size))
+    dtype = np.int8 if seqset.bin_size[2] <= 127 else np.int16  # the heights, in cells
     episodes: list[list[tuple]] = [[] for _ in range(len(seqset))]
 
     def choose(i, bins, volume):
-        hms = np.stack([c.heightmap for c in bins]).astype(np.int8)
+        hms = np.stack([c.heightmap for c in bins]).astype(dtype)
         v = net.values(hms)
         j = int(rng.integers(len(bins))) if rng.random() < explore else int(np.argmax(v))
         episodes[i].append((hms, j, alpha * volume / bv))
         return j
 
     def fallback(i, env, volume):
-        episodes[i].append((np.asarray(env.state.bin.heightmap, np.int8)[None], 0,
+        episodes[i].append((np.asarray(env.state.bin.heightmap, dtype)[None], 0,
                             alpha * volume / bv))
 
     _play(lookahead, seqset, choose, rule=rule, episodes=None, seed=seed, fallback=fallback)
