@@ -833,6 +833,7 @@ def train_after(
 
             from bpp3d.agents import afterstate
         from bpp3d.agents.critic import CriticLookahead
+        from bpp3d.agents.evaluation import evaluate
         from bpp3d.agents.registry import get_policy
         from bpp3d.core import datasets
         from bpp3d.stability.rules import get_rule
@@ -872,7 +873,6 @@ def train_after(
                 net.save(out / "best.pt", dict(meta, **row))
 
         la.after.save(out / "best.pt", dict(meta, iter=0))  # the start, until one beats it
-        from bpp3d.agents.evaluation import evaluate
 
         def heldout():  # the greedy lookahead on the held-out sequences
             r = evaluate(la, held, rule=stability)
