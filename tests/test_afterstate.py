@@ -236,3 +236,13 @@ def test_cli_train_after_writes_its_checkpoints_and_refuses_bad_options(tmp_path
         r = CliRunner().invoke(app, ["train-after", *bad, "--out", str(tmp_path / "b")])
         assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
         assert not (tmp_path / "b").exists()
+
+
+@pytest.mark.parametrize("name", ["rs-10", "rs-10-td", "cut1-10-td"])
+def test_the_shipped_after_state_networks_load_by_name(name):
+    p = get_policy(f"pretrained:rs-10+critic:top=2,brf=2,after=pretrained:{name}")
+    assert (p.after.cfg.L, p.after.cfg.W, p.after.cfg.H) == (10, 10, 10)
+    hm = np.zeros((2, 10, 10), np.int8)
+    hm[1, :5] = 5  # half the bin filled to half its height: less room, less value to come
+    v = p.after.values(hm)
+    assert np.isfinite(v).all() and v[0] > v[1]
