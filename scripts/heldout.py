@@ -31,7 +31,7 @@ def main(argv):
     if len(argv) < 4:
         sys.exit(__doc__)
     kind, seed, n, policies = argv[0], int(argv[1]), int(argv[2]), argv[3:]
-    val = datasets.generate(kind, n, res, 10_000 + seed, nonunit=nonunit)
+    val = datasets.heldout(kind, n, res, seed, nonunit=nonunit)  # generate(..., 10_000 + seed)
     base = None
     for p in policies:
         r = evaluate(p, val, rule=os.environ.get("STABILITY", "stacking_tree:lp=0,margin=0.05"))

@@ -824,8 +824,6 @@ def train_after(
     def go():
         import json
 
-        import numpy as np
-
         from bpp3d.extras import requires
 
         with requires("bpp3d train-after"):
@@ -851,7 +849,7 @@ def train_after(
         if not isinstance(la, CriticLookahead) or la.after is None or la.cfg.keep:
             raise UserError(f"--policy {policy!r}: a critic lookahead with after=NET and no "
                             "keep= (MODEL+critic:...,after=NET)")
-        held = datasets.generate(dataset, eval_episodes, resolution, 10_000)
+        held = datasets.heldout(dataset, eval_episodes, resolution)
         la.base.factor(held.bin_size)
         out.mkdir(exist_ok=True)
         log = out / "log.jsonl"
@@ -875,9 +873,8 @@ def train_after(
         la.after.save(out / "best.pt", dict(meta, iter=0))  # the start, until one beats it
 
         def heldout():  # the greedy lookahead on the held-out sequences
-            r = evaluate(la, held, rule=stability)
-            return (100 * float(np.mean([e.utilization for e in r["episodes"]])),
-                    float(r["summary"]["decision_ms_median"]))
+            s = evaluate(la, held, rule=stability)["summary"]
+            return 100 * s["utilization_mean"], s["decision_ms_median"]
 
         rows = afterstate.train_td(la, la.after, dataset, iterations=iterations,
                                    episodes=episodes, bin_size=held.bin_size,

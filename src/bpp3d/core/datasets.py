@@ -486,6 +486,16 @@ def generate(
     return ss
 
 
+HELDOUT_SEED = 10_000
+
+
+def heldout(kind: str, count: int, size, seed: int = 0, nonunit: bool = False) -> SequenceSet:
+    """The held-out sequences that training runs pick their checkpoints on (``bpp3d train``,
+    ``bpp3d train-after``, scripts/heldout.py): ``generate(kind, count, size,
+    HELDOUT_SEED + seed)``, off the test sets' seeds and the training runs' own."""
+    return generate(kind, count, size, HELDOUT_SEED + int(seed), nonunit=nonunit)
+
+
 def generate_mix(count: int, size, seed: int | None) -> SequenceSet:
     """``count`` sequences, each of a kind of :data:`MIX_KINDS` drawn uniformly, and then
     generated, from the sequence's own stream (so sequence ``i`` does not depend on

@@ -180,8 +180,7 @@ def _loop(cfg, out, model, optimizer, envs, step, best, history, progress, log,
 
     R = cfg.resolution
     ckpt = out / "checkpoint.pt"
-    val = datasets.generate(cfg.dataset, cfg.eval_episodes, R, 10_000 + cfg.seed,
-                            nonunit=cfg.nonunit)
+    val = datasets.heldout(cfg.dataset, cfg.eval_episodes, R, cfg.seed, nonunit=cfg.nonunit)
     writer = _writer(out)
     B, T = cfg.envs, cfg.n_steps
     next_eval = (step // cfg.eval_every + 1) * cfg.eval_every
@@ -281,8 +280,7 @@ def _warm_start(cfg: TrainConfig, model, optimizer, out: Path, log, evaluate=Non
     log(f"imitation of {cfg.bc}: {len(demos)} states from {cfg.bc_episodes} episodes")
     fit = imitation.fit(model, demos, R, epochs=cfg.bc_epochs, lr=cfg.bc_lr, seed=cfg.seed,
                         log=lambda d: log(json.dumps(d)))
-    val = datasets.generate(cfg.dataset, cfg.eval_episodes, R, 10_000 + cfg.seed,
-                            nonunit=cfg.nonunit)
+    val = datasets.heldout(cfg.dataset, cfg.eval_episodes, R, cfg.seed, nonunit=cfg.nonunit)
     ev = evaluate_model(model, cfg, val, cfg.eval_episodes, evaluate)
     rec = {"step": 0, "bc": cfg.bc, "eval_utilization": ev["utilization_mean"],
            "eval_items": ev["items_mean"], "teacher_agreement": fit["teacher_agreement"],
