@@ -246,3 +246,97 @@ def test_the_shipped_after_state_networks_load_by_name(name):
     hm[1, :5] = 5  # half the bin filled to half its height: less room, less value to come
     v = p.after.values(hm)
     assert np.isfinite(v).all() and v[0] > v[1]
+
+
+def _low(hm):  # an after-state value that prefers a low bin
+    return -np.asarray(hm).reshape(len(hm), -1).max(1).astype(float)
+
+
+def test_fits_after_picks_the_heuristics_candidate_the_network_values_most(monkeypatch):
+    """``brf+fits:after=``: among brf's ``top`` placements the network's best is played and
+    the next-item judge is not consulted; with ``keep=2`` the judge sees exactly the
+    network's two best, in its order."""
+    from bpp3d.agents.fits import FitsConfig, FitsLookahead
+    from bpp3d.agents.heuristics import FlatBoundaryRule
+
+    env = OnlineBPPEnv(bin_size=(10, 10, 10))
+    seq = [[5, 5, 2], [2, 2, 5], [1, 1, 1]]
+
+    def second_item(pol):
+        pol.bind(env)
+        obs, _ = env.reset(options={"sequence": seq})
+        obs, *_ = env.step(pol.act(obs))
+        a = pol.act(obs)
+        b = env.state.bin.copy()
+        b.place(env.state.sequence[1], *a)
+        return b
+
+    net = AfterstateNet()
+    monkeypatch.setattr(net, "values", _low)
+    pol = FitsLookahead(FlatBoundaryRule(), FitsConfig(top=200, after="x.pt"), after=net)
+    monkeypatch.setattr(pol, "judge", lambda *a, **k: pytest.fail("the judge judged"))
+    assert second_item(pol).heightmap.max() == 5  # the column on the floor, not the slab
+
+    pol = FitsLookahead(FlatBoundaryRule(), FitsConfig(top=200, after="x.pt", keep=2),
+                        after=net)
+    seen = []
+
+    def judge(c, draws, rule, hints, w, beat=None):
+        seen.append(c.heightmap.copy())
+        return [0.0, 1.0][len(seen) - 1]  # the second kept candidate keeps more
+    monkeypatch.setattr(pol, "judge", judge)
+    pol.bind(env)
+    obs, _ = env.reset(options={"sequence": seq})
+    obs, *_ = env.step(pol.act(obs))
+    seen.clear()
+    a = pol.act(obs)
+    assert len(seen) == 2 and all(hm.max() == 5 for hm in seen)
+    b = env.state.bin.copy()
+    b.place(env.state.sequence[1], *a)
+    assert np.array_equal(b.heightmap, seen[1])
+
+
+def test_after_state_heightmaps_of_a_finer_bin_are_its_block_maxima():
+    from bpp3d.core.bin import Bin
+
+    net = AfterstateNet(AfterConfig(5, 5, 5))
+    b = Bin(10, 10, 10)
+    b.place((1, 1, 3), 0, 0, 0)  # 3 of 10 high in one fine cell: 2 of 5 on the coarse grid
+    want = np.zeros((1, 5, 5), int)
+    want[0, 0, 0] = 2
+    assert np.array_equal(net.heightmaps([b]), want)
+    assert np.array_equal(AfterstateNet(AfterConfig()).heightmaps([b])[0], b.heightmap)
+    with pytest.raises(ValueError, match="values 5×5×5 bins"):
+        net.heightmaps([Bin(10, 10, 12)])
+    with pytest.raises(ValueError, match="fits keep="):
+        get_policy("brf+fits:keep=2")
+    with pytest.raises(ValueError, match="fits after='pretrained:nothing'"):
+        get_policy("brf+fits:after=pretrained:nothing")
+
+
+def test_cli_train_after_fresh_trains_a_network_for_a_heuristics_lookahead(tmp_path):
+    """``--fresh`` with ``brf+fits`` at 20×20, non-unit cartons: a new 20×20 network, saved
+    and loadable by ``+fits:after=FILE``; an after= with --fresh, or keep=, is refused."""
+    from typer.testing import CliRunner
+
+    from bpp3d.cli import app
+
+    out = tmp_path / "td"
+    args = ["train-after", "--fresh", "--policy", "brf+fits:items=nonunit,top=3",
+            "--resolution", "20", "--nonunit", "--iterations", "1", "--episodes", "2",
+            "--eval-episodes", "2", "--out", str(out)]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert [x["iter"] for x in rows] == [0, 1] and rows[1]["n"] > 0
+    net = AfterstateNet.load(out / "last.pt")
+    assert (net.cfg.L, net.cfg.W, net.cfg.H) == (20, 20, 20)
+    s = evaluate(f"brf+fits:items=nonunit,top=3,after={out / 'last.pt'}",
+                 datasets.generate("rs", 2, 20, 5, nonunit=True))["summary"]
+    assert 0 < s["utilization_mean"] <= 1
+    for bad in (["--policy", f"brf+fits:after={out / 'last.pt'}", "--fresh"],
+                ["--policy", f"brf+fits:after={out / 'last.pt'},keep=2"],
+                ["--policy", "brf+fits"]):
+        r = CliRunner().invoke(app, ["train-after", *bad, "--out", str(tmp_path / "b")])
+        assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+        assert not (tmp_path / "b").exists()

@@ -798,11 +798,17 @@ def fit_after(
     "then --policy \"pretrained:rs-10+critic:top=2,brf=2,after=runs/td/best.pt\""))
 def train_after(
     policy: str = typer.Option("pretrained:rs-10+critic:top=2,brf=2,after=pretrained:rs-10",
-                               "--policy", help="the critic lookahead that plays, with after=: "
-                               "the after-state network it starts from and trains"),
+                               "--policy", help="the lookahead that plays (MODEL+critic or "
+                               "brf+fits), with after=: the after-state network it starts "
+                               "from and trains"),
+    fresh: bool = typer.Option(False, "--fresh", help="start from an untrained network on "
+                               "the bin's grid instead (the policy names no after=; seeded "
+                               "by --seed)"),
     dataset: str = typer.Option("rs", "--dataset", help="the generator kind of the fresh "
                                 "training and held-out sequences"),
     resolution: int = typer.Option(10, "--resolution"),
+    nonunit: bool = typer.Option(False, "--nonunit", help="non-unit cartons (sides on a 5 cm "
+                                 "lattice: --resolution 20 holds them exactly)"),
     iterations: int = typer.Option(25, "--iterations", min=1),
     episodes: int = typer.Option(300, "--episodes", min=1, help="fresh sequences an iteration"),
     lam: float = typer.Option(0.7, "--lambda", min=0.0, max=1.0, help="of the λ-returns"),
@@ -832,6 +838,7 @@ def train_after(
             from bpp3d.agents import afterstate
         from bpp3d.agents.critic import CriticLookahead
         from bpp3d.agents.evaluation import evaluate
+        from bpp3d.agents.fits import FitsLookahead
         from bpp3d.agents.registry import get_policy
         from bpp3d.core import datasets
         from bpp3d.stability.rules import get_rule
@@ -846,11 +853,19 @@ def train_after(
         get_rule(stability)
         torch.set_num_threads(1)
         la = get_policy(policy)
-        if not isinstance(la, CriticLookahead) or la.after is None or la.cfg.keep:
-            raise UserError(f"--policy {policy!r}: a critic lookahead with after=NET and no "
-                            "keep= (MODEL+critic:...,after=NET)")
-        held = datasets.heldout(dataset, eval_episodes, resolution)
-        la.base.factor(held.bin_size)
+        if not isinstance(la, (CriticLookahead, FitsLookahead)) or la.cfg.keep or \
+                (la.after is None) != fresh:
+            raise UserError(f"--policy {policy!r}: a lookahead with after=NET and no keep= "
+                            "(MODEL+critic:...,after=NET or brf+fits:...,after=NET), or "
+                            "with --fresh one without after=")
+        held = datasets.heldout(dataset, eval_episodes, resolution, nonunit=nonunit)
+        if isinstance(la, CriticLookahead):
+            la.base.factor(held.bin_size)
+        if fresh:  # an untrained network on the proposer's grid (a critic's) or the bin's
+            torch.manual_seed(seed)
+            g = (la.base.model.cfg.L, la.base.model.cfg.W, la.base.H) \
+                if isinstance(la, CriticLookahead) else tuple(int(v) for v in held.bin_size)
+            la.after = afterstate.AfterstateNet(afterstate.AfterConfig(*g)).eval()
         out.mkdir(exist_ok=True)
         log = out / "log.jsonl"
         log.write_text("")
@@ -861,7 +876,8 @@ def train_after(
             typer.echo(f"iteration {row['iter']}: held-out {row['heldout']:.2f}%, "
                        f"{row['ms']:.1f} ms a decision", err=True)
 
-        meta = {"policy": policy, "dataset": dataset, "lambda": lam, "lr": lr,
+        meta = {"policy": policy, "fresh": fresh, "dataset": dataset, "nonunit": nonunit,
+                "resolution": resolution, "lambda": lam, "lr": lr,
                 "explore": explore, "buffer": buffer, "epochs": epochs, "seed": seed,
                 "episodes": episodes, "stability": stability}
 
@@ -880,7 +896,7 @@ def train_after(
                                    episodes=episodes, bin_size=held.bin_size,
                                    heldout=heldout, rule=stability, lam=lam,
                                    lr=lr, explore=explore, buffer=buffer, epochs=epochs,
-                                   seed=seed, save=save, progress=tick)
+                                   seed=seed, nonunit=nonunit, save=save, progress=tick)
         top = max(rows, key=lambda r: r["heldout"])
         typer.echo(f"wrote {out / 'best.pt'}: iteration {top['iter']}, held-out "
                    f"{top['heldout']:.2f}% (the start {rows[0]['heldout']:.2f}%)")

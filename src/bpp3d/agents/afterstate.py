@@ -27,6 +27,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from bpp3d.agents.policy import coarse_heights
 from bpp3d.io import atomic_write
 
 
@@ -62,6 +63,21 @@ class AfterstateNet(nn.Module):
         """Values of a stack of height maps (numpy in, numpy out), without gradients."""
         with torch.no_grad():
             return self(torch.as_tensor(np.asarray(heightmaps))).numpy()
+
+    def heightmaps(self, bins: list) -> np.ndarray:
+        """The bins' height maps on the network's grid, (B, L, W): a bin f× as fine in every
+        dimension gives its block maxima ÷ f, rounded up; another bin is a ``ValueError``."""
+        b, c = bins[0], self.cfg
+        f = b.L // c.L
+        if f < 1 or (b.L, b.W, b.H) != (f * c.L, f * c.W, f * c.H):
+            raise ValueError(f"the after-state network values {c.L}×{c.W}×{c.H} bins (or "
+                             f"whole multiples), not {b.L}×{b.W}×{b.H}")
+        hms = np.stack([x.heightmap for x in bins])
+        return hms if f == 1 else coarse_heights(hms, f)
+
+    def score(self, bins: list) -> np.ndarray:
+        """The values of the after-state ``bins`` (Bin objects), (B,): one batched pass."""
+        return self.values(self.heightmaps(bins))
 
     def save(self, path, meta: dict | None = None) -> None:
         """Write ``{"after": config, "state_dict", "meta"}`` atomically."""
@@ -278,14 +294,14 @@ def collect_td(lookahead, net: AfterstateNet, seqset, *, rule: str = "stacking_t
     episodes: list[list[tuple]] = [[] for _ in range(len(seqset))]
 
     def choose(i, bins, volume):
-        hms = np.stack([c.heightmap for c in bins]).astype(dtype)
+        hms = net.heightmaps(bins).astype(dtype)
         v = net.values(hms)
         j = int(rng.integers(len(bins))) if rng.random() < explore else int(np.argmax(v))
         episodes[i].append((hms, j, alpha * volume / bv))
         return j
 
     def fallback(i, env, volume):
-        episodes[i].append((np.asarray(env.state.bin.heightmap, dtype)[None], 0,
+        episodes[i].append((net.heightmaps([env.state.bin]).astype(dtype), 0,
                             alpha * volume / bv))
 
     _play(lookahead, seqset, choose, rule=rule, episodes=None, seed=seed, fallback=fallback)
@@ -339,9 +355,11 @@ def fit_td(net: AfterstateNet, X: np.ndarray, G: np.ndarray, rng: np.random.Gene
 def train_td(lookahead, net: AfterstateNet, dataset: str, *, iterations: int, episodes: int,
              bin_size, heldout, rule: str = "stacking_tree", lam: float = 0.7,
              lr: float = 1e-4, explore: float = 0.1, buffer: int = 4, epochs: int = 2,
-             seed: int = 30_000, save=None, progress=None) -> list[dict]:
+             seed: int = 30_000, nonunit: bool = False, save=None,
+             progress=None) -> list[dict]:
     """``iterations`` rounds of: ``episodes`` fresh ``dataset`` sequences played by
-    :func:`collect_td` (sequences ``datasets.generate(dataset, episodes, bin, seed + it)``,
+    :func:`collect_td` (sequences ``datasets.generate(dataset, episodes, bin, seed + it,
+    nonunit=nonunit)``,
     choices seeded by ``seed + 1000 · it``), the λ-returns of the last ``buffer`` rounds'
     episodes under the network as it stands, :func:`fit_td`, and ``heldout()``: the greedy
     lookahead's held-out utilization (%) and decision ms (the caller evaluates: this layer
@@ -360,7 +378,7 @@ def train_td(lookahead, net: AfterstateNet, dataset: str, *, iterations: int, ep
     best, buf = u, []
     for it in range(1, iterations + 1):
         t0 = time.perf_counter()
-        ss = datasets.generate(dataset, episodes, bin_size, seed + it)
+        ss = datasets.generate(dataset, episodes, bin_size, seed + it, nonunit=nonunit)
         buf = (buf + [collect_td(lookahead, net, ss, rule=rule, explore=explore,
                                  seed=seed + 1000 * it)])[-buffer:]
         X, G = td_targets(net, [e for b in buf for e in b], lam)

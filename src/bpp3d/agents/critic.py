@@ -37,9 +37,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from bpp3d.agents.fits import NextItemDraws, parse_options
+from bpp3d.agents.fits import NextItemDraws, parse_options, play
 from bpp3d.agents.heuristics import FlatBoundaryRule, Policy
-from bpp3d.agents.policy import _lift, coarse_heights
+from bpp3d.agents.policy import _lift
 
 
 @dataclass(frozen=True)
@@ -208,12 +208,7 @@ class CriticLookahead(NextItemDraws, Policy):
     def play(b, item, volume: float, placements: list) -> list:
         """A copy of bin ``b`` for each (o, x, y) of ``placements``, with ``item`` placed
         there as the environment places it (its true ``volume`` is its mass)."""
-        bins = []
-        for o, x, y in placements:
-            c = b.copy()
-            c.place(item, o, x, y, volume=volume)
-            bins.append(c)
-        return bins
+        return play(b, item, placements, volume=volume)
 
     def plan(self, b, item, volume: float, heightmap: np.ndarray, mask: np.ndarray, rule):
         """The placement of ``item`` (true ``volume``, which is its mass) on bin ``b`` (its
@@ -227,11 +222,7 @@ class CriticLookahead(NextItemDraws, Policy):
         bins = self.play(b, item, volume, [a for a, _ in cand])
         lp = self.cfg.tau * np.array([lp for _, lp in cand])
         if self.after is not None:  # the after-state network: one pass, no draws
-            hms = np.stack([c.heightmap for c in bins])
-            f = b.L // self.after.cfg.L
-            if f > 1:  # a bin f× the network's grid: its heights on the coarse lattice
-                hms = coarse_heights(hms, f)
-            score = self.after.values(hms) + lp
+            score = self.after.score(bins) + lp
             if not self.cfg.keep:
                 return cand[int(np.argmax(score))][0]
             # its `keep` best go on to the critic's judgement (stable: ties keep their order)

@@ -80,16 +80,22 @@ _MODELS: dict = {}
 
 
 def _model_key(name):
-    """A cache key for a model policy named by string (its file's mtime for a path), else None."""
+    """A cache key for a model policy named by string (with the mtimes of the files it
+    names: a model path, a lookahead's ``after=FILE``), else None (a heuristic, or a file
+    that is not there: ``get_policy`` says so)."""
+    import os
+    import re
+
     if not isinstance(name, str):
         return None
-    if name.startswith("pretrained:"):
-        return name
-    if name.endswith(".pt") or name.startswith("sb3:"):
-        import os
-
-        return (name, os.stat(name.removeprefix("sb3:")).st_mtime_ns)
-    return None
+    files = [f for f in re.findall(r"after=([^,]+)", name) if not f.startswith("pretrained:")]
+    if name.startswith("sb3:") or (name.endswith(".pt") and "+" not in name):
+        files.append(name.removeprefix("sb3:"))
+    if not files:
+        return name if name.startswith("pretrained:") else None
+    if not all(os.path.isfile(f) for f in files):
+        return None
+    return (name, tuple(os.stat(f).st_mtime_ns for f in files))
 
 
 def _policy(name, seed: int, rule: str, search: dict | None):

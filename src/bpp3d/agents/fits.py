@@ -71,12 +71,16 @@ class NextItemDraws:
 class FitsConfig:
     """``top`` candidates of the heuristic, ``samples`` next-item draws, the item set. The
     defaults were chosen on 200 RS sequences at 10×10 and 200 non-unit ones at 100×100 that
-    are not test sets (docs/results/heuristics.md)."""
+    are not test sets (docs/results/heuristics.md). ``after``: an after-state network's file
+    (:mod:`bpp3d.agents.afterstate`) ranks the candidates by the bins they leave and picks
+    the best; ``keep``: its ``keep`` best, in its order, go on to the judge instead."""
 
     top: int = 16
     samples: int = 64
     items: str = "125"
     second: float = 0.0
+    after: str = ""
+    keep: int = 0
 
     def __post_init__(self):
         if int(self.top) < 1:
@@ -85,12 +89,18 @@ class FitsConfig:
             raise ValueError(f"fits samples must be ≥ 1, got {self.samples}")
         if not 0 <= float(self.second) < float("inf"):
             raise ValueError(f"fits second must be a number ≥ 0, got {self.second}")
+        if int(self.keep) < 0 or (self.keep and not self.after):
+            raise ValueError(f"fits keep={self.keep}: the after-state network's best N "
+                             "for the judge, N ≥ 1, with after=")
         from bpp3d.core.items import get_spec
 
         get_spec(self.items)  # fails on an unknown set
 
     def spec(self) -> str:
-        return f"top={self.top},samples={self.samples},items={self.items},second={self.second:g}"
+        v = f",after={self.after}" if self.after else ""
+        v += f",keep={self.keep}" if self.keep else ""
+        return (f"top={self.top},samples={self.samples},items={self.items},"
+                f"second={self.second:g}{v}")
 
 
 def parse_options(opts: str, kinds: dict, what: str, usage: str) -> dict:
@@ -115,8 +125,20 @@ def parse_fits(opts: str) -> FitsConfig:
     """``FitsConfig`` from ``"top=8,samples=16,items=nonunit,second=1"`` (any subset; "" =
     defaults)."""
     return FitsConfig(**parse_options(opts, {"top": int, "samples": int, "items": str,
-                                             "second": float},
-                                      "fits", "top=N, samples=N, items=SET, second=W"))
+                                             "second": float, "after": str, "keep": int},
+                                      "fits", "top=N, samples=N, items=SET, second=W, "
+                                      "after=FILE, keep=N"))
+
+
+def play(b, item, placements: list, **place) -> list:
+    """A copy of bin ``b`` for each (o, x, y) of ``placements``, with ``item`` placed there
+    as the environment places it (``place``: its ``mass``/``volume``/``max_load``)."""
+    bins = []
+    for a in placements:
+        c = b.copy()
+        c.place(item, *a, **place)
+        bins.append(c)
+    return bins
 
 
 class FitsLookahead(NextItemDraws, Policy):
@@ -124,11 +146,18 @@ class FitsLookahead(NextItemDraws, Policy):
     leaving the most room for the next box (module docstring). Named ``BASE+fits[:OPTIONS]``,
     e.g. ``brf+fits:items=nonunit``."""
 
-    def __init__(self, base, cfg: FitsConfig | None = None):
+    def __init__(self, base, cfg: FitsConfig | None = None, after=None):
+        """``after``: the after-state network ``cfg.after`` names (default: the file
+        ``cfg.after`` loaded; the registry resolves ``after=pretrained:NAME``)."""
         self.check_base(base)
         NextItemDraws.__init__(self)
         self.base, self.cfg = base, cfg or FitsConfig()
         self.items = self.cfg.items
+        self.after = after
+        if self.cfg.after and after is None:
+            from bpp3d.agents.afterstate import AfterstateNet
+
+            self.after = AfterstateNet.load(self.cfg.after)
         self.name = f"{getattr(base, 'name', 'heuristic')}+fits:{self.cfg.spec()}"
         self.env = None
         self._hints: dict = {}  # item type -> the last placement that stood (judge)
@@ -147,6 +176,19 @@ class FitsLookahead(NextItemDraws, Policy):
         self.base.reset(seed)
         self.reset_draws(seed)
         self._hints = {}
+
+    def candidates(self, heightmap: np.ndarray, item, mask: np.ndarray) -> list:
+        """The heuristic's ``top`` placements, best first, as ``(action, 0.0)`` (the shape of
+        :meth:`~bpp3d.agents.critic.CriticLookahead.candidates`, for
+        :func:`bpp3d.agents.afterstate.train_td`); none: its own fallback pick."""
+        obs = {"heightmap": heightmap, "boxes": np.asarray(item, np.int32)[None], "mask": mask}
+        return [(a, 0.0) for a in self.base.ranked(obs, self.cfg.top)] or \
+            [(self.base.act(obs), 0.0)]
+
+    @staticmethod
+    def play(b, item, volume: float, placements: list) -> list:
+        """:func:`play` with ``item``'s true ``volume`` as its mass (uniform density)."""
+        return play(b, item, placements, volume=volume)
 
     def act(self, obs):
         env = self.env
@@ -169,13 +211,21 @@ class FitsLookahead(NextItemDraws, Policy):
         cand = [a for a in ranked if b.fits(item, *a)]
         if len(cand) <= 1:
             return (cand or ranked or [self.base.act(obs)])[0]
+        place = {"mass": mass, "max_load": max_load}  # as the environment places it
+        bins = None
+        if self.after is not None:  # the after-state network ranks them (stable on ties)
+            bins = play(b, item, cand, **place)
+            order = np.argsort(-self.after.score(bins), kind="stable")
+            if not self.cfg.keep:
+                return cand[int(order[0])]
+            order = order[:self.cfg.keep]
+            cand, bins = [cand[i] for i in order], [bins[i] for i in order]
         draws = self.draw((b.L, b.W, b.H), self.cfg.samples)
         w = float(self.cfg.second)
         full = float(np.prod(draws.astype(np.float64), axis=1).sum()) * (1.0 + w)
         best, best_v = cand[0], -1.0
-        for a in cand:
-            c = b.copy()
-            c.place(item, *a, mass=mass, max_load=max_load)  # as the environment does
+        for k, a in enumerate(cand):
+            c = bins[k] if bins is not None else play(b, item, [a], **place)[0]
             v = self.judge(c, draws, rule, self._hints, w, beat=best_v if best_v >= 0 else None)
             if v > best_v:
                 best, best_v = a, v

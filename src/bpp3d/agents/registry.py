@@ -62,6 +62,23 @@ def pretrained_for(bin_size) -> list[str]:
     return out
 
 
+def _shipped_after(after: str, what: str):
+    """The shipped after-state network ``after=pretrained:NAME`` names (models/after), or
+    ``None`` for a file name (the lookahead loads it) or none."""
+    if not after.startswith("pretrained:"):
+        return None
+    from bpp3d.agents.afterstate import AfterstateNet
+
+    shipped = _models_dir() / "after"
+    f = shipped / f"{after.split(':', 1)[1]}.pt"
+    if not f.is_file():
+        names = sorted(g.name[:-3] for g in shipped.iterdir()
+                       if g.name.endswith(".pt")) if shipped.is_dir() else []
+        raise ValueError(f"{what} after={after!r}: no such after-state network ships; choose "
+                         f"from {', '.join('pretrained:' + n for n in names) or 'none'}")
+    return AfterstateNet.load(f)
+
+
 def get_policy(name: str | Policy, seed: int | None = 0) -> Policy:
     """A policy instance by name. Unknown names raise ``ValueError`` with the choices; a
     model without torch installed :class:`~bpp3d.extras.MissingExtra`."""
@@ -73,7 +90,12 @@ def get_policy(name: str | Policy, seed: int | None = 0) -> Policy:
             raise ValueError(f"bad policy {name!r}: write NAME+fits or NAME+fits:top=N,...")
         from bpp3d.agents.fits import FitsLookahead, parse_fits
 
-        p = FitsLookahead(get_policy(base, seed=seed), parse_fits(opts[1:]))
+        cfg = parse_fits(opts[1:])
+        if cfg.after:
+            with requires(f"policy {name!r}"):
+                import torch  # noqa: F401 - the extra, named if missing
+        p = FitsLookahead(get_policy(base, seed=seed), cfg,
+                          after=_shipped_after(cfg.after, "fits"))
         p.name = name
         return p
     if "+critic" in name:  # one-step critic lookahead over the network's top placements
@@ -91,21 +113,8 @@ def get_policy(name: str | Policy, seed: int | None = 0) -> Policy:
                 cfg = dataclasses.replace(cfg, value=f"pretrained:{judge}")
         proposer = get_policy(base, seed=seed)
         CriticLookahead.check_base(proposer)  # before loading another model as the judge
-        after = None
-        if cfg.after.startswith("pretrained:"):  # a shipped after-state network
-            from bpp3d.agents.afterstate import AfterstateNet
-
-            shipped = _models_dir() / "after"
-            f = shipped / f"{cfg.after.split(':', 1)[1]}.pt"
-            if not f.is_file():
-                names = sorted(g.name[:-3] for g in shipped.iterdir()
-                               if g.name.endswith(".pt")) if shipped.is_dir() else []
-                raise ValueError(f"critic after={cfg.after!r}: no such after-state network "
-                                 f"ships; choose from "
-                                 f"{', '.join('pretrained:' + n for n in names) or 'none'}")
-            after = AfterstateNet.load(f)
         p = CriticLookahead(proposer, cfg, get_policy(cfg.value) if cfg.value else None,
-                            after=after)
+                            after=_shipped_after(cfg.after, "critic"))
         p.name = name
         return p
     if name in HEURISTICS:
