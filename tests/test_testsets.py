@@ -29,3 +29,13 @@ def test_test_set_digest(kind, res, tmp_path, monkeypatch):
     assert len(ss) == 2000 and tuple(ss.bin_size) == (res,) * 3
     assert digest(ss) == DIGESTS[(kind, res)]
     assert digest(datasets.test_set(kind, res)) == DIGESTS[(kind, res)]  # from the cache
+
+
+def test_the_cli_test_set_at_the_5cm_grid_is_the_100_nonunit_one_box_for_box():
+    """``--dataset rs --resolution 20 --nonunit`` plays the 100×100 non-unit test sequences
+    on the 5 cm lattice (the test seed at every grid)."""
+    from bpp3d.cli import _dataset
+
+    fine, coarse = datasets.test_set("rs", 100, nonunit=True), _dataset("rs", 20, nonunit=True)
+    assert coarse.bin_size == (20, 20, 20) and len(coarse) == len(fine)
+    assert all(np.array_equal(5 * c, f) for c, f in zip(coarse.sequences[:50], fine.sequences))

@@ -120,12 +120,10 @@ def _dataset(name: str, resolution: Optional[int], nonunit: bool = False):
     """
     from bpp3d.core import datasets
 
-    if name in datasets.ALL_KINDS:
-        resolution = 10 if resolution is None else resolution
-        if resolution in (10, 100):
-            return datasets.test_set(name, resolution, nonunit=nonunit)
-        return datasets.generate(name, datasets.TEST_SET_COUNT, resolution,
-                                 datasets.TEST_SET_SEEDS[name], nonunit=nonunit)
+    if name in datasets.ALL_KINDS:  # the test seed at any grid: --resolution 20 --nonunit
+        # is the 100×100 non-unit test set on the 5 cm lattice, box for box
+        return datasets.test_set(name, 10 if resolution is None else resolution,
+                                 nonunit=nonunit)
     p = Path(name)
     if not p.exists():
         raise UserError(f"unknown dataset {name!r}: not one of {', '.join(datasets.ALL_KINDS)} "
