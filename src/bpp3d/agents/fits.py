@@ -20,6 +20,12 @@ finds no stable place (docs/results/heuristics.md). This keeps such places open.
 critic lookahead (:mod:`bpp3d.agents.critic`), it sees only the current item and assumes
 the item distribution; unlike it, it needs no network.
 
+With ``after=`` an after-state network (:mod:`bpp3d.agents.afterstate`, trained by
+``bpp3d train-after --fresh`` on the returns of its own choices among these candidates)
+ranks the candidates by the bins they leave, in one batched pass; with ``keep=N`` its N best,
+in its order, go on to the judge above. A bin a whole multiple of the network's grid is
+valued on its coarse lattice (a 20×20 network at 100×100).
+
 With a bound environment (``bind(env)``, which ``evaluate`` does) the candidates are played
 on the environment's own bin under its rule; the planning service calls ``plan`` with its
 pallet's bin. Unbound, ``act`` is the heuristic's own choice.
