@@ -340,3 +340,20 @@ def test_cli_train_after_fresh_trains_a_network_for_a_heuristics_lookahead(tmp_p
         r = CliRunner().invoke(app, ["train-after", *bad, "--out", str(tmp_path / "b")])
         assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
         assert not (tmp_path / "b").exists()
+
+
+def test_the_shipped_non_unit_after_state_network_judges_brfs_candidates():
+    """``after=pretrained:nu-20-td`` (20×20×20, trained for ``brf+fits`` on non-unit cartons)
+    loads by name, values an empty bin above a half-full one, and values a 100×100 bin on
+    its 5 cm lattice."""
+    from bpp3d.core.bin import Bin
+
+    p = get_policy("brf+fits:items=nonunit,top=8,after=pretrained:nu-20-td,keep=2")
+    assert (p.after.cfg.L, p.after.cfg.W, p.after.cfg.H) == (20, 20, 20)
+    hm = np.zeros((2, 20, 20), np.int8)
+    hm[1, :10] = 10
+    v = p.after.values(hm)
+    assert np.isfinite(v).all() and v[0] > v[1]
+    b = Bin(100, 100, 100)
+    b.place((50, 100, 50), 0, 0, 0)
+    assert np.allclose(p.after.score([b]), p.after.values(hm[1:]))

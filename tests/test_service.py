@@ -215,6 +215,23 @@ def test_model_policy_rejects_a_foreign_grid(tmp_path):
     assert r["ok"], r
 
 
+
+def test_a_lookahead_judged_by_an_after_state_network_plans_its_grid_and_multiples():
+    """``brf+fits:...,after=pretrained:nu-20-td`` values 20×20 bins: 5 cm and 1 cm cells
+    plan (the warm-up too), 10 cm cells are a bad request, and the service keeps serving."""
+    svc = PlanningService("brf+fits:items=nonunit,top=8,after=pretrained:nu-20-td,keep=2")
+    svc.warm_up()
+    r = svc.handle({"op": "open", "pallet": "p", "bin_cm": [100] * 3, "cell_cm": 10})
+    assert r["code"] == "bad_request" and "20×20×20" in r["error"]
+    for pid, cell in (("a", 5), ("b", 1)):
+        assert svc.handle({"op": "open", "pallet": pid, "bin_cm": [100] * 3,
+                           "cell_cm": cell})["ok"]
+        for item in ([35, 20, 15], [50, 45, 10]):
+            r = svc.handle({"op": "plan", "pallet": pid, "items_cm": [item]})
+            assert r["ok"], r
+            assert svc.handle({"op": "place", "pallet": pid, "item_cm": item,
+                               "pos_cm": r["pos_cm"], "orientation": r["orientation"]})["ok"]
+
 # ---------------------------------------------------------------------------- durability
 def test_kill_and_restart_resumes_every_pallet(tmp_path):
     j = tmp_path / "j.db"

@@ -64,14 +64,22 @@ class AfterstateNet(nn.Module):
         with torch.no_grad():
             return self(torch.as_tensor(np.asarray(heightmaps))).numpy()
 
+    def factor(self, bin_size) -> int:
+        """The lattice factor f of a bin f× as fine as the network's grid in every side (1:
+        its own grid); ``ValueError`` for another bin."""
+        c = self.cfg
+        L, W, H = (int(v) for v in bin_size)
+        f = L // c.L
+        if f < 1 or (L, W, H) != (f * c.L, f * c.W, f * c.H):
+            raise ValueError(f"the after-state network values {c.L}×{c.W}×{c.H} bins (or "
+                             f"whole multiples), not {L}×{W}×{H}")
+        return f
+
     def heightmaps(self, bins: list) -> np.ndarray:
         """The bins' height maps on the network's grid, (B, L, W): a bin f× as fine in every
         dimension gives its block maxima ÷ f, rounded up; another bin is a ``ValueError``."""
-        b, c = bins[0], self.cfg
-        f = b.L // c.L
-        if f < 1 or (b.L, b.W, b.H) != (f * c.L, f * c.W, f * c.H):
-            raise ValueError(f"the after-state network values {c.L}×{c.W}×{c.H} bins (or "
-                             f"whole multiples), not {b.L}×{b.W}×{b.H}")
+        b = bins[0]
+        f = self.factor((b.L, b.W, b.H))
         hms = np.stack([x.heightmap for x in bins])
         return hms if f == 1 else coarse_heights(hms, f)
 

@@ -102,8 +102,13 @@ class PlanningService:
                 self.resumed += 1
         model = getattr(self.policy, "model", None)
         self.policy_grid = None if model is None else (model.cfg.L, model.cfg.W, model.cfg.H)
-        if model is not None:  # one small forward pass a decision: intra-op threads only
-            import torch        # contend with the event loop and the other clients
+        # a lookahead judged by an after-state network plans that network's grid (multiples)
+        self._after = getattr(self.policy, "after", None) if model is None else None
+        if self._after is not None:
+            c = self._after.cfg
+            self.policy_grid = (c.L, c.W, c.H)
+        if model is not None or self._after is not None:  # small forward passes: intra-op
+            import torch  # threads only contend with the event loop and the other clients
 
             torch.set_num_threads(1)
 
@@ -112,7 +117,7 @@ class PlanningService:
         if self.policy_grid is None:
             return True
         try:
-            self.policy.factor(tuple(grid))
+            (self._after or self.policy).factor(tuple(grid))
             return True
         except ValueError:
             return False
