@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from bpp3d.agents.policy import coarse_heights
+from bpp3d.agents.policy import coarse_heights, lattice_factor
 from bpp3d.io import atomic_write
 
 
@@ -68,12 +68,7 @@ class AfterstateNet(nn.Module):
         """The lattice factor f of a bin f× as fine as the network's grid in every side (1:
         its own grid); ``ValueError`` for another bin."""
         c = self.cfg
-        L, W, H = (int(v) for v in bin_size)
-        f = L // c.L
-        if f < 1 or (L, W, H) != (f * c.L, f * c.W, f * c.H):
-            raise ValueError(f"the after-state network values {c.L}×{c.W}×{c.H} bins (or "
-                             f"whole multiples), not {L}×{W}×{H}")
-        return f
+        return lattice_factor(bin_size, (c.L, c.W, c.H), "the after-state network values")
 
     def heightmaps(self, bins: list) -> np.ndarray:
         """The bins' height maps on the network's grid, (B, L, W): a bin f× as fine in every

@@ -48,12 +48,7 @@ class NetPolicy(Policy):
         """The lattice factor f of a bin for this model (1: its own grid). ``ValueError`` when
         the bin is not an integer multiple of the model's grid in all three sides."""
         cfg = self.model.cfg
-        L, W, H = (int(v) for v in bin_size)
-        f = L // cfg.L
-        if f < 1 or (L, W, H) != (f * cfg.L, f * cfg.W, f * self.H):
-            raise ValueError(f"model {self.name!r} plays {cfg.L}×{cfg.W}×{self.H} bins or "
-                             f"integer multiples of them, not {L}×{W}×{H}")
-        return f
+        return lattice_factor(bin_size, (cfg.L, cfg.W, self.H), f"model {self.name!r} plays")
 
     def act(self, obs):
         return self.act_batch([obs])[0]
@@ -106,6 +101,18 @@ def coarse_view(hm: np.ndarray, items: np.ndarray, mask: np.ndarray, f: int):
     mask at the lattice points (L, W multiples of f)."""
     it_c = -(-np.asarray(items).astype(np.int64) // f)
     return coarse_heights(hm, f), it_c, np.asarray(mask)[:, :, ::f, ::f]
+
+
+def lattice_factor(bin_size, grid, what: str) -> int:
+    """The factor f of a bin f× ``grid`` (L, W, H) in all three sides; ``ValueError``
+    ("``what`` L×W×H bins or integer multiples of them, not ...") for another bin."""
+    L, W, H = (int(v) for v in bin_size)
+    gl, gw, gh = grid
+    f = L // gl
+    if f < 1 or (L, W, H) != (f * gl, f * gw, f * gh):
+        raise ValueError(f"{what} {gl}×{gw}×{gh} bins or integer multiples of them, not "
+                         f"{L}×{W}×{H}")
+    return f
 
 
 def coarse_heights(hm: np.ndarray, f: int) -> np.ndarray:
