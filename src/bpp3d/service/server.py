@@ -117,7 +117,7 @@ class PlanningService:
         if self.policy_grid is None:
             return True
         try:
-            (self._after or self.policy).factor(tuple(grid))
+            (self.policy if self._after is None else self._after).factor(tuple(grid))
             return True
         except ValueError:
             return False
